@@ -1,0 +1,1 @@
+"""bronchovo: vision-only bronchoscope navigation."""

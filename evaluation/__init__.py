@@ -1,0 +1,1 @@
+"""Benchmarks and (with issue #6) ATE/RPE evaluation."""

@@ -1,0 +1,1 @@
+"""The pipeline services, each runnable as `python -m services.<name>`."""

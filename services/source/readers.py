@@ -1,0 +1,124 @@
+"""Where frames come from: an image folder, a video file, a camera, or an MCAP recording.
+
+Each reader is an iterator of items that :class:`services.source.core.FrameSource`
+turns into messages. Readers know nothing of Zenoh or of pacing.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from shared.errors import BronchovoError, ConfigError
+from shared.messages import Stream
+
+log = logging.getLogger(__name__)
+
+IMAGE_SUFFIXES = {".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff"}
+JPEG_SUFFIXES = {".jpg", ".jpeg"}
+
+
+class SourceError(BronchovoError):
+    """A source that cannot be opened or read."""
+
+
+@dataclasses.dataclass(frozen=True)
+class CapturedImage:
+    """One image from a folder, video or camera.
+
+    ``jpeg`` holds the file's own bytes when the file is a JPEG, so that it is
+    published unchanged (no second lossy encode); otherwise ``image_bgr``.
+    ``media_time_s`` is the image's time on the source's own clock.
+    """
+
+    width: int
+    height: int
+    media_time_s: float
+    image_bgr: np.ndarray | None = None
+    jpeg: bytes | None = None
+    name: str = ""
+
+
+@dataclasses.dataclass(frozen=True)
+class RecordedMessage:
+    """One message of a recording, replayed as it was recorded."""
+
+    stream: Stream
+    payload: bytes
+    log_time_ns: int
+
+
+def image_folder(folder: str | Path, fps: float) -> Iterator[CapturedImage]:
+    """The folder's images in name order, at media times ``index / fps``."""
+    folder = Path(folder)
+    if not folder.is_dir():
+        raise ConfigError(f"image folder not found: {folder}")
+    files = sorted(p for p in folder.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)
+    if not files:
+        raise ConfigError(f"no images ({', '.join(sorted(IMAGE_SUFFIXES))}) in {folder}")
+    return _read_images(files, fps)
+
+
+def _read_images(files: list[Path], fps: float) -> Iterator[CapturedImage]:
+    for index, path in enumerate(files):
+        raw = path.read_bytes()
+        image = cv2.imdecode(np.frombuffer(raw, np.uint8), cv2.IMREAD_COLOR)
+        if image is None:
+            log.warning("skipping %s: not a readable image", path)
+            continue
+        height, width = image.shape[:2]
+        if path.suffix.lower() in JPEG_SUFFIXES:
+            yield CapturedImage(width, height, index / fps, jpeg=raw, name=path.name)
+        else:
+            yield CapturedImage(width, height, index / fps, image_bgr=image, name=path.name)
+
+
+def _capture_frames(capture: cv2.VideoCapture, what: str, live: bool) -> Iterator[CapturedImage]:
+    try:
+        while True:
+            ok, image = capture.read()
+            if not ok:
+                return
+            media_time_s = time.time() if live else capture.get(cv2.CAP_PROP_POS_MSEC) / 1000.0
+            height, width = image.shape[:2]
+            yield CapturedImage(width, height, media_time_s, image_bgr=image, name=what)
+    finally:
+        capture.release()
+
+
+def video_file(path: str | Path) -> Iterator[CapturedImage]:
+    """A video's frames at the video's own timestamps."""
+    path = Path(path)
+    if not path.is_file():
+        raise ConfigError(f"video file not found: {path}")
+    capture = cv2.VideoCapture(str(path))
+    if not capture.isOpened():
+        raise SourceError(f"cannot open video {path}")
+    return _capture_frames(capture, path.name, live=False)
+
+
+def camera(index: int) -> Iterator[CapturedImage]:
+    """A live camera (cv2 device index); media time is the wall clock."""
+    capture = cv2.VideoCapture(index)
+    if not capture.isOpened():
+        raise SourceError(f"cannot open camera {index}")
+    return _capture_frames(capture, f"camera{index}", live=True)
+
+
+def mcap_recording(path: str | Path, streams: tuple[Stream, ...]) -> Iterator[RecordedMessage]:
+    """The recording's messages on ``streams``, in file order, as recorded."""
+    from services.recorder.reading import iter_recorded
+
+    if not Path(path).is_file():
+        raise ConfigError(f"recording not found: {path}")
+    return (
+        RecordedMessage(stream, payload, log_ns)
+        for _key, stream, payload, log_ns, _pub_ns in iter_recorded(path)
+        if stream in streams
+    )

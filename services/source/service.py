@@ -1,0 +1,96 @@
+"""The source service: a reader, a pacer and a FrameSource, publishing frames (and truth)."""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import threading
+from collections.abc import Iterator
+
+from services.source import readers
+from services.source.core import FrameSource, FrameSourceConfig
+from services.source.pacing import Pacer, Rate
+from shared.bus import Bus
+from shared.errors import ConfigError, MessageError
+from shared.messages import Stream
+
+log = logging.getLogger(__name__)
+
+# An image folder has no timing of its own; it plays at the paper's rate.
+IMAGE_FOLDER_FPS = 10.0
+SPEC_HELP = "images:DIR | video:FILE | camera:INDEX | mcap:FILE"
+
+
+@dataclasses.dataclass(frozen=True)
+class SourceConfig:
+    spec: str
+    rate: Rate = Rate("orig")
+    loop: bool = False
+    max_frames: int | None = None
+    frame_source: FrameSourceConfig = FrameSourceConfig()
+    replay_streams: tuple[Stream, ...] = (Stream.FRAME, Stream.TRUTH)
+    wait_for: tuple[str, ...] = ()  # services whose liveliness must be seen before publishing
+    wait_timeout_s: float = 10.0
+    linger_s: float = 0.5  # after the last frame, so the transport can deliver it
+
+
+def open_reader(spec: str, rate: Rate, replay_streams: tuple[Stream, ...]) -> Iterator:
+    kind, sep, arg = spec.partition(":")
+    if not sep or not arg:
+        raise ConfigError(f"--source {spec!r}: expected {SPEC_HELP}")
+    if kind == "images":
+        return readers.image_folder(arg, rate.fps if rate.mode == "fixed" else IMAGE_FOLDER_FPS)
+    if kind == "video":
+        return readers.video_file(arg)
+    if kind == "camera":
+        try:
+            return readers.camera(int(arg))
+        except ValueError:
+            raise ConfigError(f"--source {spec!r}: camera index must be an integer") from None
+    if kind == "mcap":
+        return readers.mcap_recording(arg, replay_streams)
+    raise ConfigError(f"--source {spec!r}: unknown kind {kind!r}; expected {SPEC_HELP}")
+
+
+def _media_time(item) -> float:
+    if isinstance(item, readers.RecordedMessage):
+        return item.log_time_ns / 1e9
+    return item.media_time_s
+
+
+def run(bus: Bus, config: SourceConfig, stop: threading.Event) -> None:
+    # Open first, so that a bad path fails before we wait on anyone.
+    reader = open_reader(config.spec, config.rate, config.replay_streams)
+    if config.rate.mode == "max":
+        for stream in (Stream.FRAME, Stream.TRUTH):
+            bus.make_lossless(stream)
+    bus.announce()
+    if config.wait_for:
+        missing = bus.wait_for(config.wait_for, config.wait_timeout_s, stop)
+        if missing:
+            log.warning("source: starting without %s (not seen in %.0f s)", missing, config.wait_timeout_s)
+    core = FrameSource(config.frame_source)
+    pacer = Pacer(config.rate, stop)
+    frames = 0
+    while not stop.is_set():
+        for item in reader:
+            if not pacer.wait(_media_time(item)):
+                return
+            try:
+                outputs = core.update(item)
+            except MessageError as exc:  # a corrupt message in a recording
+                log.warning("source: skipping a recorded message: %s", exc)
+                continue
+            for stream, payload in outputs:
+                bus.publish_bytes(stream, payload)
+                frames += stream is Stream.FRAME
+            if config.max_frames is not None and frames >= config.max_frames:
+                break
+        else:
+            if config.loop:
+                reader = open_reader(config.spec, config.rate, config.replay_streams)
+                pacer = Pacer(config.rate, stop)
+                continue
+        break
+    log.info("source: published %d frames from %s", frames, config.spec)
+    stop.wait(config.linger_s)

@@ -1,0 +1,214 @@
+"""The bus a service talks to: publish and subscribe by stream, with QoS, counters and liveliness.
+
+:class:`ZenohBus` is the real one; :class:`shared.fake_bus.FakeBus` has the same
+surface in memory for unit tests. A service's adapter code is written against
+this surface only: receive, decode, update, encode, put.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import logging
+import threading
+import time
+from typing import Protocol
+
+from shared.channels import Inbox, Received
+from shared.errors import MessageError
+from shared.keys import KeySpace
+from shared.messages import Message, Stream, decode
+from shared.stats import ServiceStats
+
+log = logging.getLogger(__name__)
+
+# How many decode errors per stream are logged one by one before the log only
+# reports every LOG_EVERY-th: a hostile publisher must not flood the log.
+LOG_FIRST = 10
+LOG_EVERY = 1000
+
+
+@dataclasses.dataclass(frozen=True)
+class StreamQos:
+    """How a stream is published and how deep a subscriber's inbox is."""
+
+    drop_when_congested: bool
+    priority: str  # name of a zenoh.Priority member
+    express: bool
+    latest_wins: bool
+    inbox: int
+
+
+# Frames and depth are large and only the newest one is worth processing: a
+# publisher drops instead of blocking when the network is congested, and
+# subscribers keep a short ring that overwrites the oldest. The measurement
+# streams are small and every message is joined by seq downstream, so they
+# block briefly rather than drop and queue deeper. State is small and urgent:
+# the highest data priority and express (no batching delay) so the observer's
+# output overtakes bulk traffic on a shared link. Truth only feeds evaluation,
+# so it yields to everything else but is never dropped.
+QOS: dict[Stream, StreamQos] = {
+    Stream.FRAME: StreamQos(True, "DATA", False, True, 2),
+    Stream.DEPTH: StreamQos(True, "DATA", False, True, 2),
+    Stream.LUMENS: StreamQos(False, "DATA_HIGH", True, False, 64),
+    Stream.HEADING: StreamQos(False, "DATA_HIGH", True, False, 64),
+    Stream.VO: StreamQos(False, "DATA_HIGH", True, False, 64),
+    Stream.LOOMING: StreamQos(False, "DATA_HIGH", True, False, 64),
+    Stream.STATE: StreamQos(False, "INTERACTIVE_HIGH", True, False, 64),
+    Stream.TRUTH: StreamQos(False, "DATA_LOW", False, False, 256),
+}
+
+
+class Bus(Protocol):
+    keys: KeySpace
+    stats: ServiceStats
+
+    def publish(self, stream: Stream, message: Message) -> None: ...
+
+    def subscribe(self, stream: Stream, capacity: int | None = None) -> Inbox: ...
+
+    def wait(self, timeout: float) -> bool: ...
+
+    def announce(self) -> None: ...
+
+    def make_lossless(self, stream: Stream) -> None: ...
+
+    def wait_for(self, services: tuple[str, ...], timeout: float, stop: threading.Event) -> list[str]: ...
+
+
+class BusBase:
+    """Decoding and counting shared by the real and the fake bus."""
+
+    def __init__(self, keys: KeySpace, service: str) -> None:
+        self.keys = keys
+        self.service = service
+        self.stats = ServiceStats(service)
+        self._wake = threading.Event()
+        self._inboxes: dict[str, Inbox] = {}
+
+    def _inbox(self, name: str, capacity: int, latest_wins: bool) -> Inbox:
+        inbox = Inbox(capacity, latest_wins=latest_wins, wake=self._wake)
+        self._inboxes[name] = inbox
+        return inbox
+
+    def wait(self, timeout: float) -> bool:
+        """Wait until any inbox of this bus may have something; True if woken."""
+        woken = self._wake.wait(timeout)
+        self._wake.clear()
+        return woken
+
+    def decode(self, stream: Stream, item: Received) -> Message | None:
+        """Decode one received payload; a bad one is counted, logged and dropped (None)."""
+        try:
+            message = decode(stream, item.payload)
+        except MessageError as exc:
+            n = self.stats.decode_error(stream.value)
+            if n <= LOG_FIRST or n % LOG_EVERY == 0:
+                log.warning("%s: dropped bad message #%d on %s: %s", self.service, n, item.key, exc)
+            return None
+        self.stats.received(stream.value, getattr(message, "stamp_ns", None), item.recv_ns)
+        return message
+
+    def sync_dropped(self) -> None:
+        for name, inbox in self._inboxes.items():
+            self.stats.set_dropped(name, inbox.dropped)
+
+    def snapshot(self) -> dict:
+        self.sync_dropped()
+        return self.stats.snapshot()
+
+
+class ZenohBus(BusBase):
+    """The bus over a zenoh.Session. Declares the service's liveliness token and stats queryable."""
+
+    def __init__(self, session, keys: KeySpace, service: str) -> None:
+        import zenoh
+
+        super().__init__(keys, service)
+        self._zenoh = zenoh
+        self.session = session
+        self._publishers = {}
+        self._lossless: set[Stream] = set()
+        self._declared = [session.declare_queryable(keys.stats(service), self._on_stats_query)]
+
+    def announce(self) -> None:
+        """Declare this service alive. Call it once its subscribers are declared, so that
+        whoever waits for the token (a source, a test) knows they will receive."""
+        self._declared.append(self.session.liveliness().declare_token(self.keys.alive(self.service)))
+
+    def alive_services(self) -> set[str]:
+        replies = self.session.liveliness().get(self.keys.alive_all(), timeout=1.0)
+        return {str(r.ok.key_expr).rsplit("/", 1)[-1] for r in replies if r.ok is not None}
+
+    def wait_for(self, services: tuple[str, ...], timeout: float, stop: threading.Event) -> list[str]:
+        """Wait until every named service is alive; the ones still missing at the timeout."""
+        deadline = time.monotonic() + timeout
+        while True:
+            missing = sorted(set(services) - self.alive_services())
+            if not missing or stop.is_set() or time.monotonic() >= deadline:
+                return missing
+            stop.wait(0.05)
+
+    def _on_stats_query(self, query) -> None:
+        query.reply(self.keys.stats(self.service), json.dumps(self.snapshot()).encode())
+
+    def make_lossless(self, stream: Stream) -> None:
+        """Publish ``stream`` with blocking congestion control, whatever its QoS says.
+
+        For a source that runs as fast as the transport takes it (replay at
+        ``--rate max``): there, dropping on congestion would lose the frames
+        that a paced run never loses. Call it before the first publish.
+        """
+        if stream in self._publishers:
+            raise RuntimeError(f"{stream.value} already has a publisher")
+        self._lossless.add(stream)
+
+    def _publisher(self, stream: Stream):
+        publisher = self._publishers.get(stream)
+        if publisher is None:
+            z, qos = self._zenoh, QOS[stream]
+            drop = qos.drop_when_congested and stream not in self._lossless
+            congestion = z.CongestionControl.DROP if drop else z.CongestionControl.BLOCK
+            publisher = self.session.declare_publisher(
+                self.keys.stream(stream),
+                congestion_control=congestion,
+                priority=getattr(z.Priority, qos.priority),
+                express=qos.express,
+            )
+            self._publishers[stream] = publisher
+        return publisher
+
+    def publish(self, stream: Stream, message: Message) -> None:
+        self.publish_bytes(stream, message.to_msgpack())
+
+    def publish_bytes(self, stream: Stream, payload: bytes) -> None:
+        self._publisher(stream).put(payload)
+        self.stats.published(stream.value)
+
+    def _subscribe_key(self, key: str, inbox: Inbox) -> None:
+        def on_sample(sample) -> None:
+            # Runs on a zenoh thread: copy out and hand over, never block here.
+            inbox.push(Received(str(sample.key_expr), sample.payload.to_bytes(), time.time_ns()))
+
+        self._declared.append(self.session.declare_subscriber(key, on_sample))
+
+    def subscribe(self, stream: Stream, capacity: int | None = None) -> Inbox:
+        qos = QOS[stream]
+        inbox = self._inbox(stream.value, capacity or qos.inbox, qos.latest_wins)
+        self._subscribe_key(self.keys.stream(stream), inbox)
+        return inbox
+
+    def subscribe_everything(self, capacity: int) -> Inbox:
+        """Every data key of the scope, in arrival order (the recorder)."""
+        inbox = self._inbox("**", capacity, latest_wins=False)
+        self._subscribe_key(self.keys.everything(), inbox)
+        return inbox
+
+    def close(self) -> None:
+        for entity in reversed(self._declared + list(self._publishers.values())):
+            try:
+                entity.undeclare()
+            except Exception:  # already gone with the session; nothing to release
+                log.debug("undeclare failed", exc_info=True)
+        self._declared.clear()
+        self._publishers.clear()

@@ -1,0 +1,64 @@
+"""An in-memory bus with the surface of :class:`shared.bus.ZenohBus`, for unit tests.
+
+Publishing encodes to msgpack and subscribers decode it again, so a unit test
+exercises the same wire format as production; nothing leaves the process.
+"""
+
+from __future__ import annotations
+
+import time
+from collections import defaultdict
+
+from shared.bus import QOS, BusBase
+from shared.channels import Inbox, Received
+from shared.keys import KeySpace
+from shared.messages import Message, Stream
+
+
+class FakeBus(BusBase):
+    def __init__(self, service: str = "test", keys: KeySpace | None = None) -> None:
+        super().__init__(keys or KeySpace(), service)
+        self.sent: dict[Stream, list[bytes]] = defaultdict(list)
+        self._subscribers: dict[str, list[Inbox]] = defaultdict(list)
+
+    def publish(self, stream: Stream, message: Message) -> None:
+        self.publish_bytes(stream, message.to_msgpack())
+
+    def publish_bytes(self, stream: Stream, payload: bytes) -> None:
+        self.sent[stream].append(payload)
+        self.stats.published(stream.value)
+        self.inject(self.keys.stream(stream), payload)
+
+    def inject(self, key: str, payload: bytes) -> None:
+        """Deliver a payload as if it arrived from the network on ``key``."""
+        item = Received(key, payload, time.time_ns())
+        for inbox in self._subscribers[key] + self._subscribers["**"]:
+            inbox.push(item)
+
+    def subscribe(self, stream: Stream, capacity: int | None = None) -> Inbox:
+        qos = QOS[stream]
+        inbox = self._inbox(stream.value, capacity or qos.inbox, qos.latest_wins)
+        self._subscribers[self.keys.stream(stream)].append(inbox)
+        return inbox
+
+    def subscribe_everything(self, capacity: int) -> Inbox:
+        inbox = self._inbox("**", capacity, latest_wins=False)
+        self._subscribers["**"].append(inbox)
+        return inbox
+
+    def announce(self) -> None:
+        self.announced = True
+
+    def make_lossless(self, stream: Stream) -> None:
+        self.lossless = getattr(self, "lossless", set()) | {stream}
+
+    def wait_for(self, services, timeout, stop) -> list[str]:
+        return []
+
+    def sent_messages(self, stream: Stream) -> list[Message]:
+        from shared.messages import decode
+
+        return [decode(stream, p) for p in self.sent[stream]]
+
+    def close(self) -> None:
+        self._subscribers.clear()

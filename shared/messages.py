@@ -1,0 +1,399 @@
+"""The message schemas: one frozen dataclass per stream, versioned msgpack on the wire.
+
+Conventions (written down here once, and tested in ``tests/shared``):
+
+- Units are millimetres, radians and seconds; stamps are integer nanoseconds.
+- Camera frame is OpenCV's: x right, y down, z forward. ``K`` is in pixels.
+- ``T_world_cam`` maps camera coordinates to world coordinates (4x4, mm).
+- Every derived message carries the ``seq`` and capture ``stamp_ns`` of the
+  frame it was computed from, so that joins are exact and latency can be
+  measured anywhere downstream.
+
+A payload is a msgpack map ``{"schema": SCHEMA_VERSION, "type": <name>, **fields}``.
+Decoding checks the version, the type and every field, and raises only
+:class:`shared.errors.MessageError`, which names the stream and the field.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import enum
+from typing import Any, ClassVar, Self
+
+import cv2
+import msgpack
+import numpy as np
+
+from shared import codec
+from shared.codec import (
+    Array,
+    Bool,
+    Bytes,
+    Enum,
+    Float,
+    Int,
+    ListOf,
+    Nested,
+    Optional,
+    Str,
+    check,
+    spec,
+)
+from shared.errors import MessageError
+
+SCHEMA_VERSION = 1
+# msgpack's own limits, so that a hostile header cannot make it allocate much.
+_UNPACK_LIMITS = {
+    "max_bin_len": codec.MAX_ARRAY_BYTES,
+    "max_str_len": 64 * 1024,
+    "max_array_len": 64 * 1024,
+    "max_map_len": 1024,
+    "max_ext_len": 0,
+}
+
+
+class Stream(enum.StrEnum):
+    """The streams of a scope; the value is the last segment of the key."""
+
+    FRAME = "frame"
+    LUMENS = "lumens"
+    DEPTH = "depth"
+    HEADING = "heading"
+    VO = "vo"
+    LOOMING = "looming"
+    STATE = "state"
+    TRUTH = "truth"
+
+
+class FrameEncoding(enum.StrEnum):
+    BGR8 = "bgr8"
+    JPEG = "jpeg"
+
+
+class DepthEncoding(enum.StrEnum):
+    FLOAT16 = "float16"  # value * scale_mm is depth in mm
+    UINT16 = "uint16"  # value * scale_mm is depth in mm; 0 means no depth
+
+
+class TrackingState(enum.StrEnum):
+    INITIALIZING = "initializing"
+    TRACKING = "tracking"
+    LOST = "lost"
+
+
+class ObserverStatus(enum.StrEnum):
+    INITIALIZING = "initializing"  # no vanishing direction seen yet
+    OK = "ok"
+    DEGRADED = "degraded"  # some inputs missing or stale; estimate coasts
+    LOST = "lost"
+
+
+class TruthSource(enum.StrEnum):
+    SIM = "sim"
+    EM = "em"
+
+
+_SEQ = Int(0, 2**63 - 1)
+_STAMP = Int(0, 2**63 - 1)
+_PX = Int(1, codec.MAX_DIM)
+_MAT3 = Array(("float64",), (3, 3))
+_MAT4 = Array(("float64",), (4, 4))
+_VEC3 = Array(("float64",), (3,))
+
+
+class Message:
+    """Base of every message: versioned msgpack in, validated dataclass out."""
+
+    STREAM: ClassVar[Stream]
+
+    def to_msgpack(self) -> bytes:
+        body = codec.encode_fields(self)
+        return msgpack.packb(
+            {"schema": SCHEMA_VERSION, "type": type(self).__name__, **body}, use_bin_type=True
+        )
+
+    @classmethod
+    def from_msgpack(cls, payload: bytes | bytearray | memoryview) -> Self:
+        stream = cls.STREAM.value
+        try:
+            raw = msgpack.unpackb(payload, raw=False, strict_map_key=True, **_UNPACK_LIMITS)
+        except Exception as exc:  # msgpack raises many types for corrupt input
+            raise MessageError(stream, "<payload>", f"not msgpack: {type(exc).__name__}: {exc}") from None
+        if not isinstance(raw, dict):
+            raise MessageError(stream, "<payload>", f"expected a map, got {type(raw).__name__}")
+        version = raw.pop("schema", None)
+        if version != SCHEMA_VERSION:
+            raise MessageError(stream, "schema", f"version {version!r}, this build reads {SCHEMA_VERSION}")
+        name = raw.pop("type", None)
+        if name != cls.__name__:
+            raise MessageError(stream, "type", f"{name!r} where {cls.__name__} was expected")
+        try:
+            return codec.decode_fields(cls, raw)
+        except codec.Bad as exc:
+            raise MessageError(stream, exc.path or "<payload>", exc.reason) from None
+
+
+def _check_K(K: np.ndarray) -> None:
+    check(K[2, 0] == 0 and K[2, 1] == 0 and K[2, 2] == 1, "K", "last row must be [0, 0, 1]")
+    check(K[0, 0] > 0 and K[1, 1] > 0, "K", "focal lengths must be positive")
+
+
+def _check_rigid(T: np.ndarray, name: str) -> None:
+    R = T[:3, :3]
+    check(np.allclose(T[3], [0, 0, 0, 1]), name, "last row must be [0, 0, 0, 1]")
+    check(np.allclose(R.T @ R, np.eye(3), atol=1e-6), name, "rotation block is not orthonormal")
+    check(np.linalg.det(R) > 0, name, "rotation block is a reflection")
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class Frame(Message):
+    """One camera image with its intrinsics."""
+
+    STREAM: ClassVar[Stream] = Stream.FRAME
+
+    seq: int = spec(_SEQ, "frame counter of the source, starting at 0")
+    stamp_ns: int = spec(_STAMP, "capture time, ns (wall clock of the source, or the recording's)")
+    width: int = spec(_PX, "image width, px")
+    height: int = spec(_PX, "image height, px")
+    encoding: FrameEncoding = spec(Enum(FrameEncoding), "how `data` holds the image")
+    data: bytes = spec(Bytes(), "BGR8: height*width*3 bytes, row-major; JPEG: the file bytes")
+    K: np.ndarray = spec(_MAT3, "camera intrinsics, px, 3x3, OpenCV convention")
+
+    def __post_init__(self) -> None:
+        _check_K(self.K)
+        if self.encoding is FrameEncoding.BGR8:
+            check(
+                len(self.data) == self.width * self.height * 3,
+                "data",
+                f"{len(self.data)} bytes for a {self.width}x{self.height} BGR8 image",
+            )
+
+    @classmethod
+    def from_image(
+        cls,
+        image_bgr: np.ndarray,
+        *,
+        seq: int,
+        stamp_ns: int,
+        K: np.ndarray,
+        encoding: FrameEncoding = FrameEncoding.BGR8,
+        jpeg_quality: int = 90,
+    ) -> Frame:
+        if image_bgr.ndim != 3 or image_bgr.shape[2] != 3 or image_bgr.dtype != np.uint8:
+            raise ValueError(f"expected an HxWx3 uint8 BGR image, got {image_bgr.shape} {image_bgr.dtype}")
+        height, width = image_bgr.shape[:2]
+        if encoding is FrameEncoding.JPEG:
+            ok, buf = cv2.imencode(".jpg", image_bgr, [cv2.IMWRITE_JPEG_QUALITY, jpeg_quality])
+            if not ok:
+                raise ValueError("JPEG encoding failed")
+            data = buf.tobytes()
+        else:
+            data = np.ascontiguousarray(image_bgr).tobytes()
+        return cls(seq, stamp_ns, width, height, encoding, data, np.asarray(K, dtype=np.float64))
+
+    def image(self) -> np.ndarray:
+        """The image as HxWx3 uint8 BGR; raises MessageError if a JPEG does not decode."""
+        if self.encoding is FrameEncoding.BGR8:
+            return np.frombuffer(self.data, np.uint8).reshape(self.height, self.width, 3)
+        image = cv2.imdecode(np.frombuffer(self.data, np.uint8), cv2.IMREAD_COLOR)
+        if image is None or image.shape[:2] != (self.height, self.width):
+            raise MessageError(self.STREAM.value, "data", "JPEG does not decode to the stated size")
+        return image
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class LumenTrack:
+    track_id: int = spec(Int(0, 2**31 - 1), "SORT track id, unique within one detector run")
+    box_xyxy: np.ndarray = spec(Array(("float64",), (4,)), "x1, y1, x2, y2 in px, image coordinates")
+    score: float = spec(Float(0.0, 1.0), "detector confidence of the latest matched detection")
+    class_id: int = spec(Int(0, 1023), "detector class; 0 is lumen")
+
+    def __post_init__(self) -> None:
+        x1, y1, x2, y2 = self.box_xyxy
+        check(x2 >= x1 and y2 >= y1, "box_xyxy", "expects x2 >= x1 and y2 >= y1")
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class LumenTracks(Message):
+    """The tracked lumens of one frame."""
+
+    STREAM: ClassVar[Stream] = Stream.LUMENS
+
+    seq: int = spec(_SEQ, "seq of the frame these come from")
+    stamp_ns: int = spec(_STAMP, "stamp_ns of that frame")
+    width: int = spec(_PX, "width of that frame, px (boxes may extend past it)")
+    height: int = spec(_PX, "height of that frame, px")
+    tracks: tuple[LumenTrack, ...] = spec(ListOf(Nested(LumenTrack), 256), "confirmed tracks")
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class DepthMap(Message):
+    """Dense depth along the optical axis (z), in mm once scaled."""
+
+    STREAM: ClassVar[Stream] = Stream.DEPTH
+
+    seq: int = spec(_SEQ, "seq of the frame this comes from")
+    stamp_ns: int = spec(_STAMP, "stamp_ns of that frame")
+    encoding: DepthEncoding = spec(Enum(DepthEncoding), "dtype of `data`")
+    scale_mm: float = spec(Float(1e-9, 1e9), "mm per unit of `data`")
+    data: np.ndarray = spec(Array(("float16", "uint16"), (None, None)), "HxW depth in units of scale_mm")
+
+    def __post_init__(self) -> None:
+        check(self.data.dtype.name == self.encoding.value, "data", "dtype differs from encoding")
+
+    @classmethod
+    def from_mm(
+        cls, depth_mm: np.ndarray, *, seq: int, stamp_ns: int, encoding: DepthEncoding, scale_mm: float = 1.0
+    ) -> DepthMap:
+        scaled = np.asarray(depth_mm, dtype=np.float64) / scale_mm
+        if encoding is DepthEncoding.UINT16:
+            data = np.clip(np.rint(scaled), 0, np.iinfo(np.uint16).max).astype(np.uint16)
+        else:
+            data = np.clip(scaled, 0, np.finfo(np.float16).max).astype(np.float16)
+        return cls(seq, stamp_ns, encoding, scale_mm, data)
+
+    def depth_mm(self) -> np.ndarray:
+        """Depth in mm as HxW float32."""
+        return self.data.astype(np.float32) * np.float32(self.scale_mm)
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class Heading(Message):
+    """The vanishing-point heading of one frame, from its lumens and depth."""
+
+    STREAM: ClassVar[Stream] = Stream.HEADING
+
+    seq: int = spec(_SEQ, "seq of the frame this comes from")
+    stamp_ns: int = spec(_STAMP, "stamp_ns of that frame")
+    valid: bool = spec(Bool(), "False when no lumen gave a usable ray")
+    d_cam: np.ndarray = spec(_VEC3, "unit vanishing direction in the camera frame")
+    d_world: np.ndarray | None = spec(
+        Optional(_VEC3), "the same direction in the world frame, when an orientation is known"
+    )
+    theta: float = spec(Float(), "bend angle, rad, from d_cam as the paper defines it")
+    phi: float = spec(Float(), "twist angle, rad, from d_cam as the paper defines it")
+    rays_cam: np.ndarray = spec(Array(("float64",), (None, 3)), "Nx3 unit rays, one per lumen")
+    weights: np.ndarray = spec(Array(("float64",), (None,)), "N ray weights, 1/(eps+median depth)")
+    track_ids: np.ndarray = spec(Array(("int64",), (None,)), "N lumen track ids, matching rays")
+
+    def __post_init__(self) -> None:
+        n = len(self.rays_cam)
+        check(len(self.weights) == n, "weights", f"{len(self.weights)} weights for {n} rays")
+        check(len(self.track_ids) == n, "track_ids", f"{len(self.track_ids)} ids for {n} rays")
+        if self.valid:
+            check(abs(np.linalg.norm(self.d_cam) - 1) < 1e-6, "d_cam", "must be a unit vector")
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class VoPose(Message):
+    """One visual-odometry pose; scale is the VO's own, not mm, until fused."""
+
+    STREAM: ClassVar[Stream] = Stream.VO
+
+    seq: int = spec(_SEQ, "seq of the frame this comes from")
+    stamp_ns: int = spec(_STAMP, "stamp_ns of that frame")
+    T_world_cam: np.ndarray = spec(_MAT4, "4x4 camera-to-world pose, VO units")
+    state: TrackingState = spec(Enum(TrackingState), "whether the pose is tracked")
+    n_inliers: int = spec(Int(0, 10**7), "RANSAC inliers of the last motion estimate")
+    backend: str = spec(Str(32), "which VO produced it: orb, sift, flow")
+
+    def __post_init__(self) -> None:
+        _check_rigid(self.T_world_cam, "T_world_cam")
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class Looming(Message):
+    """The looming speed cue of one frame pair."""
+
+    STREAM: ClassVar[Stream] = Stream.LOOMING
+
+    seq: int = spec(_SEQ, "seq of the later frame of the pair")
+    stamp_ns: int = spec(_STAMP, "stamp_ns of that frame")
+    rho_dot_median: float = spec(Float(), "median radial image speed, px/s; > 0 on insertion")
+    n_features: int = spec(Int(0, 10**7), "tracked features the median is over")
+    valid: bool = spec(Bool(), "False when too few features were tracked")
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class Innovations:
+    """The observer's error terms on one step (the paper's innovations)."""
+
+    e_p: np.ndarray = spec(_VEC3, "p_m - p_hat, mm, world frame (zero when p_m was absent)")
+    e_par: float = spec(Float(), "along-track error d_hat . e_p, mm")
+    e_perp: np.ndarray = spec(_VEC3, "cross-track error, mm, world frame")
+    e_d: np.ndarray = spec(_VEC3, "d_hat x d_m, world frame (zero when d_m was absent)")
+    r_v: float = spec(Float(), "scaled speed residual v_tilde - kappa_hat v_hat")
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class FusedState(Message):
+    """The observer's fused tip state."""
+
+    STREAM: ClassVar[Stream] = Stream.STATE
+
+    seq: int = spec(_SEQ, "seq of the newest frame that contributed")
+    stamp_ns: int = spec(_STAMP, "stamp_ns of that frame")
+    p_hat: np.ndarray = spec(_VEC3, "tip position, mm, world frame")
+    phi: float = spec(Float(), "twist angle of d_hat, rad")
+    theta: float = spec(Float(), "bend angle of d_hat, rad")
+    d_hat: np.ndarray = spec(_VEC3, "unit forward axis, world frame")
+    v_hat: float = spec(Float(), "insertion speed, mm/s")
+    kappa_hat: float = spec(Float(), "scale of the looming cue, v_tilde = kappa v")
+    innovations: Innovations = spec(Nested(Innovations), "error terms of this step")
+    status: ObserverStatus = spec(Enum(ObserverStatus), "health of the estimate")
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class TruthPose(Message):
+    """A reference pose from the simulator or an EM tracker; only evaluation reads it."""
+
+    STREAM: ClassVar[Stream] = Stream.TRUTH
+
+    seq: int = spec(_SEQ, "seq of the frame it belongs to")
+    stamp_ns: int = spec(_STAMP, "stamp_ns of that frame")
+    T_world_cam: np.ndarray = spec(_MAT4, "4x4 camera-to-world pose, mm")
+    source: TruthSource = spec(Enum(TruthSource), "where the pose comes from")
+
+    def __post_init__(self) -> None:
+        _check_rigid(self.T_world_cam, "T_world_cam")
+
+
+MESSAGE_TYPES: dict[Stream, type[Message]] = {
+    cls.STREAM: cls for cls in (Frame, LumenTracks, DepthMap, Heading, VoPose, Looming, FusedState, TruthPose)
+}
+
+
+def decode(stream: Stream, payload: bytes | bytearray | memoryview) -> Message:
+    """Decode a payload of ``stream``; raises MessageError naming stream and field."""
+    return MESSAGE_TYPES[stream].from_msgpack(payload)
+
+
+def parse_streams(text: str) -> tuple[Stream, ...]:
+    """``"frame,truth"`` -> (Stream.FRAME, Stream.TRUTH); an unknown name is a ConfigError."""
+    from shared.errors import ConfigError
+
+    names = [n.strip() for n in text.split(",") if n.strip()]
+    unknown = [n for n in names if n not in Stream._value2member_map_]
+    if unknown:
+        raise ConfigError(f"unknown streams {unknown}; streams are {[s.value for s in Stream]}")
+    return tuple(Stream(n) for n in names)
+
+
+def field_docs(cls: type) -> dict[str, str]:
+    """Each field's documentation (unit, shape, frame), e.g. for the README or an API."""
+    return {f.name: f.metadata["doc"] for f in dataclasses.fields(cls)}
+
+
+def to_plain(obj: Any) -> Any:
+    """A JSON-friendly view of a message (arrays as lists, enums as values)."""
+    if dataclasses.is_dataclass(obj):
+        return {f.name: to_plain(getattr(obj, f.name)) for f in dataclasses.fields(obj)}
+    if isinstance(obj, np.ndarray):
+        return obj.tolist()
+    if isinstance(obj, enum.Enum):
+        return obj.value
+    if isinstance(obj, (list, tuple)):
+        return [to_plain(v) for v in obj]
+    if isinstance(obj, bytes):
+        return f"<{len(obj)} bytes>"
+    return obj

@@ -1,0 +1,87 @@
+"""What every service process shares: the flag parser, logging, signals and the session.
+
+A service's ``__main__`` builds its parser with :func:`service_parser`, turns
+the flags into its own config, and hands a ``run(bus, stop)`` callable to
+:func:`serve`. ``serve`` opens the Zenoh session in a context manager,
+declares the bus, and stops the run cleanly on SIGINT or SIGTERM.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import signal
+import threading
+from collections.abc import Callable
+
+from shared.errors import BronchovoError
+from shared.zenoh_config import add_zenoh_arguments, build_zenoh_config, keyspace_from, zenoh_settings
+
+log = logging.getLogger(__name__)
+
+LOG_FORMAT = "%(asctime)s %(levelname)s %(name)s: %(message)s"
+
+
+def setup_logging(level: str = "INFO") -> None:
+    logging.basicConfig(level=getattr(logging, level.upper(), logging.INFO), format=LOG_FORMAT, force=True)
+
+
+def service_parser(name: str, description: str | None) -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog=f"python -m services.{name}",
+        description=description,
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    )
+    parser.add_argument(
+        "--log-level", default="INFO", choices=("DEBUG", "INFO", "WARNING", "ERROR"), help="log verbosity"
+    )
+    add_zenoh_arguments(parser)
+    return parser
+
+
+def install_stop_handlers(stop: threading.Event) -> None:
+    def on_signal(signum: int, _frame) -> None:
+        log.info("%s received, stopping", signal.Signals(signum).name)
+        stop.set()
+
+    signal.signal(signal.SIGINT, on_signal)
+    signal.signal(signal.SIGTERM, on_signal)
+
+
+def serve(name: str, args: argparse.Namespace, make_run: Callable[[], Callable[..., None]]) -> int:
+    """Build the run from the flags, open the session and the bus, call ``run(bus, stop)``.
+
+    Returns the exit status: 0 on a clean stop, 1 on a known error (one log line).
+    """
+    import zenoh
+
+    from shared.bus import ZenohBus
+
+    setup_logging(args.log_level)
+    zenoh.init_log_from_env_or("error")
+    stop = threading.Event()
+    install_stop_handlers(stop)
+    try:
+        run = make_run()
+        settings = zenoh_settings(args)
+        keys = keyspace_from(args)
+        conf = build_zenoh_config(settings)
+        log.info(
+            "%s: %s mode, connect %s, listen %s, keys %s/**",
+            name,
+            settings["mode"],
+            settings["connect"],
+            settings["listen"],
+            keys.base,
+        )
+        with zenoh.open(conf) as session:
+            bus = ZenohBus(session, keys, name)
+            try:
+                run(bus, stop)
+            finally:
+                log.info("%s: final counters %s", name, bus.snapshot()["streams"])
+                bus.close()
+    except BronchovoError as exc:
+        log.error("%s: %s", name, exc)
+        return 1
+    return 0

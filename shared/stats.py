@@ -1,0 +1,81 @@
+"""Per-stream counters that every service keeps and serves: received, dropped, errors, latency."""
+
+from __future__ import annotations
+
+import collections
+import dataclasses
+import threading
+import time
+from typing import Any
+
+import numpy as np
+
+LATENCY_WINDOW = 2048
+
+
+@dataclasses.dataclass
+class StreamCounters:
+    received: int = 0
+    published: int = 0
+    dropped: int = 0
+    decode_errors: int = 0
+    latencies_ms: collections.deque = dataclasses.field(
+        default_factory=lambda: collections.deque(maxlen=LATENCY_WINDOW)
+    )
+
+    def snapshot(self) -> dict[str, Any]:
+        lat = np.asarray(self.latencies_ms, dtype=np.float64)
+        out: dict[str, Any] = {
+            "received": self.received,
+            "published": self.published,
+            "dropped": self.dropped,
+            "decode_errors": self.decode_errors,
+        }
+        if lat.size:
+            p50, p95, p99 = np.percentile(lat, [50, 95, 99])
+            out["latency_ms"] = {"p50": float(p50), "p95": float(p95), "p99": float(p99), "n": int(lat.size)}
+        return out
+
+
+class ServiceStats:
+    """Counters of one service, keyed by stream name; thread-safe."""
+
+    def __init__(self, service: str) -> None:
+        self.service = service
+        self.started_ns = time.time_ns()
+        self._streams: dict[str, StreamCounters] = collections.defaultdict(StreamCounters)
+        self._lock = threading.Lock()
+
+    def received(self, stream: str, stamp_ns: int | None = None, now_ns: int | None = None) -> None:
+        with self._lock:
+            c = self._streams[stream]
+            c.received += 1
+            if stamp_ns is not None:
+                now_ns = time.time_ns() if now_ns is None else now_ns
+                c.latencies_ms.append((now_ns - stamp_ns) / 1e6)
+
+    def published(self, stream: str) -> None:
+        with self._lock:
+            self._streams[stream].published += 1
+
+    def decode_error(self, stream: str) -> int:
+        with self._lock:
+            c = self._streams[stream]
+            c.decode_errors += 1
+            return c.decode_errors
+
+    def set_dropped(self, stream: str, dropped: int) -> None:
+        with self._lock:
+            self._streams[stream].dropped = dropped
+
+    def counters(self, stream: str) -> StreamCounters:
+        with self._lock:
+            return self._streams[stream]
+
+    def snapshot(self) -> dict[str, Any]:
+        with self._lock:
+            return {
+                "service": self.service,
+                "uptime_s": (time.time_ns() - self.started_ns) / 1e9,
+                "streams": {name: c.snapshot() for name, c in sorted(self._streams.items())},
+            }

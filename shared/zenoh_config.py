@@ -1,0 +1,153 @@
+"""The one place where Zenoh is configured: flags, ``--cfg KEY:VALUE`` and environment.
+
+Precedence, lowest first: Zenoh's defaults, ``--config FILE``, the environment
+(for compose), then flags. Peer mode is the default and multicast scouting is
+off unless asked for, so that a service only talks to the endpoints it is given.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+from collections.abc import Mapping
+from typing import Any
+
+from shared.errors import ConfigError
+from shared.keys import KeySpace
+
+ENV = {
+    "mode": "BRONCHOVO_ZENOH_MODE",
+    "connect": "BRONCHOVO_ZENOH_CONNECT",  # comma-separated endpoints
+    "listen": "BRONCHOVO_ZENOH_LISTEN",  # comma-separated endpoints
+    "config": "BRONCHOVO_ZENOH_CONFIG",  # path to a json5 file
+    "cfg": "BRONCHOVO_ZENOH_CFG",  # ';'-separated KEY:VALUE pairs
+    "multicast": "BRONCHOVO_ZENOH_MULTICAST",  # 1 to enable multicast scouting
+    "prefix": "BRONCHOVO_PREFIX",
+    "scope": "BRONCHOVO_SCOPE",
+}
+
+
+def add_zenoh_arguments(parser: argparse.ArgumentParser) -> None:
+    group = parser.add_argument_group("zenoh", "transport; each flag also reads an env var")
+    group.add_argument(
+        "--mode",
+        choices=("peer", "client", "router"),
+        default=None,
+        help=f"zenoh session mode (default peer; env {ENV['mode']})",
+    )
+    group.add_argument(
+        "--connect",
+        action="append",
+        default=None,
+        metavar="ENDPOINT",
+        help=f"endpoint to connect to, e.g. tcp/127.0.0.1:7447; repeatable (env {ENV['connect']})",
+    )
+    group.add_argument(
+        "--listen",
+        action="append",
+        default=None,
+        metavar="ENDPOINT",
+        help=f"endpoint to listen on; repeatable (env {ENV['listen']})",
+    )
+    group.add_argument(
+        "--config",
+        default=None,
+        metavar="FILE",
+        help=f"zenoh json5 config file, applied before the other flags (env {ENV['config']})",
+    )
+    group.add_argument(
+        "--cfg",
+        action="append",
+        default=None,
+        metavar="KEY:VALUE",
+        help="set one zenoh config key to a json5 value, e.g. 'scouting/multicast/enabled:true'; repeatable",
+    )
+    group.add_argument(
+        "--multicast",
+        action="store_true",
+        default=None,
+        help=f"enable multicast scouting (off by default; env {ENV['multicast']}=1)",
+    )
+    group.add_argument("--prefix", default=None, help=f"key prefix (default bronchovo; env {ENV['prefix']})")
+    group.add_argument(
+        "--scope",
+        default=None,
+        help=f"scope id, so two scopes on one network never mix (default 'default'; env {ENV['scope']})",
+    )
+
+
+def _split(value: str | None, sep: str = ",") -> list[str]:
+    return [v.strip() for v in (value or "").split(sep) if v.strip()]
+
+
+def _parse_cfg(item: str) -> tuple[str, str]:
+    key, sep, value = item.partition(":")
+    if not sep or not key:
+        raise ConfigError(f"--cfg {item!r}: expected KEY:VALUE")
+    return key.strip(), value.strip()
+
+
+def zenoh_settings(args: argparse.Namespace, env: Mapping[str, str] | None = None) -> dict[str, Any]:
+    """The resolved settings as plain data (testable without zenoh)."""
+    env = os.environ if env is None else env
+    mode = args.mode or env.get(ENV["mode"]) or "peer"
+    if mode not in ("peer", "client", "router"):
+        raise ConfigError(f"zenoh mode {mode!r}: use peer, client or router")
+    multicast = bool(args.multicast) or env.get(ENV["multicast"], "") in ("1", "true", "yes")
+    cfg = [_parse_cfg(c) for c in _split(env.get(ENV["cfg"]), ";")]
+    cfg += [_parse_cfg(c) for c in args.cfg or []]
+    config_file = args.config or env.get(ENV["config"]) or None
+    if config_file and not os.path.isfile(config_file):
+        raise ConfigError(f"zenoh config file not found: {config_file}")
+    return {
+        "mode": mode,
+        "connect": args.connect if args.connect is not None else _split(env.get(ENV["connect"])),
+        "listen": args.listen if args.listen is not None else _split(env.get(ENV["listen"])),
+        "config_file": config_file,
+        "multicast": multicast,
+        "cfg": cfg,
+    }
+
+
+def keyspace_from(args: argparse.Namespace, env: Mapping[str, str] | None = None) -> KeySpace:
+    env = os.environ if env is None else env
+    return KeySpace(
+        prefix=args.prefix or env.get(ENV["prefix"]) or "bronchovo",
+        scope=args.scope or env.get(ENV["scope"]) or "default",
+    )
+
+
+def build_zenoh_config(settings: Mapping[str, Any]):
+    """A zenoh.Config from :func:`zenoh_settings` output."""
+    import zenoh  # imported here so the settings logic stays testable without zenoh
+
+    try:
+        conf = zenoh.Config.from_file(settings["config_file"]) if settings["config_file"] else zenoh.Config()
+        conf.insert_json5("mode", json.dumps(settings["mode"]))
+        conf.insert_json5("scouting/multicast/enabled", json.dumps(settings["multicast"]))
+        if settings["connect"]:
+            conf.insert_json5("connect/endpoints", json.dumps(settings["connect"]))
+        if settings["listen"]:
+            conf.insert_json5("listen/endpoints", json.dumps(settings["listen"]))
+        for key, value in settings["cfg"]:
+            conf.insert_json5(key, value)
+    except zenoh.ZError as exc:
+        raise ConfigError(f"zenoh config: {exc}") from None
+    return conf
+
+
+def zenoh_flags(settings: Mapping[str, Any], keys: KeySpace) -> list[str]:
+    """Command-line flags that reproduce these settings in a child process (for the launcher)."""
+    flags = ["--mode", settings["mode"], "--prefix", keys.prefix, "--scope", keys.scope]
+    for endpoint in settings["connect"]:
+        flags += ["--connect", endpoint]
+    for endpoint in settings["listen"]:
+        flags += ["--listen", endpoint]
+    if settings["config_file"]:
+        flags += ["--config", settings["config_file"]]
+    if settings["multicast"]:
+        flags.append("--multicast")
+    for key, value in settings["cfg"]:
+        flags += ["--cfg", f"{key}:{value}"]
+    return flags

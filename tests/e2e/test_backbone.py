@@ -1,0 +1,209 @@
+"""The real processes: `bronchovo up`, the source and the recorder, over Zenoh on loopback."""
+
+import json
+import signal
+import subprocess
+import sys
+import time
+
+import cv2
+import msgpack
+import pytest
+
+from bronchovo.launcher import free_ports
+from evaluation.loopback import open_session
+from services.recorder.reading import iter_recorded
+from shared.bus import ZenohBus
+from shared.keys import KeySpace
+from shared.messages import SCHEMA_VERSION, Frame, FrameEncoding, Stream
+from tests.helpers import (
+    REPO,
+    every_message,
+    service_env,
+    start_service,
+    wait_alive,
+    wait_until,
+    write_image_folder,
+)
+
+pytestmark = pytest.mark.e2e
+N_IMAGES = 12
+
+
+def _up(*args: str, timeout: float = 60) -> subprocess.CompletedProcess:
+    return subprocess.run(
+        [sys.executable, "-m", "bronchovo.cli", "up", *args],
+        cwd=REPO,
+        env=service_env(),
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+    )
+
+
+def _frames(path) -> list[Frame]:
+    return [Frame.from_msgpack(p) for _k, s, p, _l, _pub in iter_recorded(path) if s is Stream.FRAME]
+
+
+@pytest.fixture(scope="module")
+def recorded(tmp_path_factory):
+    folder = tmp_path_factory.mktemp("images")
+    paths = write_image_folder(folder, N_IMAGES, jpeg_every=4)
+    out = folder / "run.mcap"
+    result = _up(
+        "--source", f"images:{folder}", "--only", "source,recorder", "--record", str(out), "--rate", "30"
+    )
+    assert result.returncode == 0, result.stderr
+    return paths, out
+
+
+def test_image_folder_is_recorded_exactly_in_order(recorded):
+    paths, out = recorded
+    frames = _frames(out)
+    assert [f.seq for f in frames] == list(range(N_IMAGES))
+    for path, frame in zip(paths, frames, strict=True):
+        if path.suffix == ".jpg":  # JPEG files travel as their own bytes
+            assert frame.encoding is FrameEncoding.JPEG and frame.data == path.read_bytes()
+        else:
+            assert frame.encoding is FrameEncoding.BGR8 and frame.data == cv2.imread(str(path)).tobytes()
+
+
+def test_replaying_the_recording_through_a_second_recorder_gives_the_same_frames(recorded, tmp_path):
+    _paths, first = recorded
+    second = tmp_path / "replay.mcap"
+    result = _up(
+        "--source", f"mcap:{first}", "--only", "source,recorder", "--record", str(second), "--rate", "max"
+    )
+    assert result.returncode == 0, result.stderr
+    assert [f.to_msgpack() for f in _frames(second)] == [f.to_msgpack() for f in _frames(first)]
+
+
+def test_record_info_reads_the_recording(recorded):
+    _paths, out = recorded
+    result = subprocess.run(
+        [sys.executable, "-m", "bronchovo.cli", "record", "info", str(out), "--json"],
+        cwd=REPO,
+        env=service_env(),
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    info = json.loads(result.stdout)
+    assert info["channels"]["bronchovo/default/frame"]["count"] == N_IMAGES
+    assert info["channels"]["bronchovo/default/frame"]["rate_hz"] == pytest.approx(30, rel=0.3)
+
+
+def test_a_dead_child_is_reported_with_its_code_and_log(tmp_path):
+    result = _up("--source", f"images:{tmp_path}/missing", "--only", "source", timeout=60)
+    assert result.returncode == 1
+    assert "source exited with code 1" in result.stderr
+    assert "image folder not found" in result.stderr
+
+
+def test_dry_run_prints_the_commands(tmp_path):
+    result = _up("--source", "images:x", "--only", "source,recorder", "--record", "r.mcap", "--dry-run")
+    lines = result.stdout.strip().splitlines()
+    assert len(lines) == 2
+    assert "-m services.source" in lines[0] and "--wait-for recorder" in lines[0]
+    assert "-m services.recorder" in lines[1] and "--out r.mcap" in lines[1]
+
+
+@pytest.fixture()
+def live_pair(tmp_path):
+    """A looping source and a recorder as real processes, plus a test session joined to both."""
+    folder = tmp_path / "images"
+    write_image_folder(folder, 4)
+    scope = f"live{time.time_ns()}"
+    p_source, p_recorder, p_test = (f"tcp/127.0.0.1:{p}" for p in free_ports(3))
+    common = ["--scope", scope]
+    source = start_service(
+        "source",
+        *common,
+        "--listen",
+        p_source,
+        "--connect",
+        p_recorder,
+        "--source",
+        f"images:{folder}",
+        "--loop",
+        "--rate",
+        "20",
+        log_path=tmp_path / "source.log",
+    )
+    recorder = start_service(
+        "recorder",
+        *common,
+        "--listen",
+        p_recorder,
+        "--connect",
+        p_source,
+        "--out",
+        str(tmp_path / "live.mcap"),
+        log_path=tmp_path / "recorder.log",
+    )
+    with open_session(listen=[p_test], connect=[p_source, p_recorder]) as session:
+        bus = ZenohBus(session, KeySpace(scope=scope), "test")
+        try:
+            wait_alive(bus, ("source", "recorder"))
+            yield {
+                "source": source,
+                "recorder": recorder,
+                "bus": bus,
+                "session": session,
+                "out": tmp_path / "live.mcap",
+                "logs": tmp_path,
+            }
+        finally:
+            bus.close()
+            for p in (source, recorder):
+                if p.poll() is None:
+                    p.kill()
+                p.wait()
+
+
+def _stats(session, keys: KeySpace, service: str) -> dict:
+    replies = list(session.get(keys.stats(service), timeout=5.0))
+    return json.loads(replies[0].ok.payload.to_bytes())
+
+
+def test_bad_input_is_counted_and_nothing_dies(live_pair):
+    bus, session = live_pair["bus"], live_pair["session"]
+    wrong_version = every_message()[0].to_msgpack()
+    raw = msgpack.unpackb(wrong_version)
+    raw["schema"] = SCHEMA_VERSION + 7
+    for payload in (b"\xc1garbage", b"", msgpack.packb(raw), msgpack.packb({"schema": 1, "type": "Frame"})):
+        bus.publish_bytes(Stream.FRAME, payload)
+    assert wait_until(lambda: _stats(session, bus.keys, "recorder")["streams"]["frame"]["decode_errors"] == 4)
+    before = _stats(session, bus.keys, "recorder")["streams"]["frame"]["received"]
+    assert wait_until(
+        lambda: _stats(session, bus.keys, "recorder")["streams"]["frame"]["received"] > before + 3
+    )
+    assert live_pair["source"].poll() is None and live_pair["recorder"].poll() is None
+    log = (live_pair["logs"] / "recorder.log").read_text()
+    assert "frame.schema: version 8" in log
+
+
+@pytest.mark.parametrize("service", ["source", "recorder"])
+def test_sigint_stops_a_service_cleanly_within_two_seconds(live_pair, service):
+    process = live_pair[service]
+    t0 = time.monotonic()
+    process.send_signal(signal.SIGINT)
+    code = process.wait(timeout=10)
+    elapsed = time.monotonic() - t0
+    assert code == 0
+    assert elapsed < 2.0, f"{service} took {elapsed:.2f} s to stop"
+    if service == "recorder":
+        frames = _frames(live_pair["out"])
+        assert frames and [f.seq for f in frames] == sorted(f.seq for f in frames)
+
+
+def test_every_flag_is_documented():
+    import argparse
+
+    from services.recorder.__main__ import build_parser as recorder_parser
+    from services.source.__main__ import build_parser as source_parser
+
+    for parser in (source_parser(), recorder_parser()):
+        for action in parser._actions:
+            if not isinstance(action, argparse._HelpAction):
+                assert action.help, f"{parser.prog}: {action.option_strings} has no help"

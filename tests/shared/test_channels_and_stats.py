@@ -1,0 +1,47 @@
+import threading
+
+from shared.channels import Inbox, Received
+from shared.fake_bus import FakeBus
+from shared.messages import Stream
+from tests.helpers import every_message
+
+
+def _item(i: int) -> Received:
+    return Received("k", bytes([i]), i)
+
+
+def test_ring_inbox_keeps_the_newest_and_counts_drops():
+    inbox = Inbox(2, latest_wins=True)
+    for i in range(5):
+        inbox.push(_item(i))
+    assert [inbox.pop().payload, inbox.pop().payload] == [b"\x03", b"\x04"]
+    assert inbox.dropped == 3 and inbox.pop() is None
+
+
+def test_fifo_inbox_keeps_order_and_drops_the_new():
+    inbox = Inbox(2, latest_wins=False)
+    for i in range(4):
+        inbox.push(_item(i))
+    assert [inbox.pop().payload, inbox.pop().payload] == [b"\x00", b"\x01"]
+    assert inbox.dropped == 2
+
+
+def test_get_waits_for_a_push_from_another_thread():
+    inbox = Inbox(4, latest_wins=False)
+    threading.Timer(0.05, inbox.push, args=(_item(9),)).start()
+    assert inbox.get(5.0).payload == b"\x09"
+    assert inbox.get(0.01) is None
+
+
+def test_fake_bus_counts_bad_messages_and_keeps_going():
+    bus = FakeBus("svc")
+    inbox = bus.subscribe(Stream.TRUTH)
+    truth = every_message()[-1]
+    bus.inject(bus.keys.stream(Stream.TRUTH), b"\x00garbage")
+    bus.inject(bus.keys.stream(Stream.TRUTH), every_message()[0].to_msgpack())  # a Frame on truth
+    bus.publish(Stream.TRUTH, truth)
+    decoded = [bus.decode(Stream.TRUTH, inbox.pop()) for _ in range(3)]
+    assert decoded[:2] == [None, None] and decoded[2] is not None
+    counters = bus.snapshot()["streams"]["truth"]
+    assert counters["decode_errors"] == 2 and counters["received"] == 1 and counters["published"] == 1
+    assert "latency_ms" in counters

@@ -1,0 +1,200 @@
+import contextlib
+import math
+
+import msgpack
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from shared import codec
+from shared.errors import MessageError
+from shared.messages import (
+    MESSAGE_TYPES,
+    SCHEMA_VERSION,
+    DepthMap,
+    Frame,
+    FrameEncoding,
+    Heading,
+    LumenTracks,
+    Stream,
+    TruthPose,
+    VoPose,
+    decode,
+    parse_streams,
+    to_plain,
+)
+from tests.helpers import every_message
+
+
+def _same(a, b) -> bool:
+    return type(a) is type(b) and _eq(to_plain(a), to_plain(b))
+
+
+def _eq(x, y) -> bool:
+    if isinstance(x, dict):
+        return x.keys() == y.keys() and all(_eq(x[k], y[k]) for k in x)
+    if isinstance(x, list):
+        return len(x) == len(y) and all(_eq(a, b) for a, b in zip(x, y, strict=True))
+    return x == y
+
+
+@pytest.mark.parametrize("message", every_message(), ids=lambda m: type(m).__name__)
+def test_every_message_round_trips(message):
+    back = type(message).from_msgpack(message.to_msgpack())
+    assert _same(message, back)
+    assert _same(message, decode(message.STREAM, message.to_msgpack()))
+
+
+def test_every_stream_has_a_message_type():
+    assert set(MESSAGE_TYPES) == set(Stream)
+
+
+def test_frame_image_survives_bgr8_exactly_and_jpeg_approximately():
+    raw, jpeg = every_message()[:2]
+    assert np.array_equal(Frame.from_msgpack(raw.to_msgpack()).image(), raw.image())
+    assert jpeg.encoding is FrameEncoding.JPEG
+    assert Frame.from_msgpack(jpeg.to_msgpack()).image().shape == (48, 64, 3)
+
+
+def test_depth_round_trips_in_mm():
+    depth = every_message()[4]
+    back = decode(Stream.DEPTH, depth.to_msgpack())
+    assert np.allclose(back.depth_mm(), depth.depth_mm())
+    assert back.depth_mm().max() > 1.0  # scale applied: uint16 units of 0.01 mm
+
+
+def _raw(message) -> dict:
+    return msgpack.unpackb(message.to_msgpack())
+
+
+def _pack(raw: dict) -> bytes:
+    return msgpack.packb(raw, use_bin_type=True)
+
+
+def _error(cls, raw: dict) -> MessageError:
+    with pytest.raises(MessageError) as info:
+        cls.from_msgpack(_pack(raw))
+    return info.value
+
+
+def test_wrong_schema_version_names_the_field():
+    raw = _raw(every_message()[0])
+    raw["schema"] = SCHEMA_VERSION + 1
+    err = _error(Frame, raw)
+    assert (err.stream, err.field) == ("frame", "schema")
+
+
+def test_wrong_type_is_refused():
+    raw = _raw(every_message()[-1])
+    err = _error(Frame, raw)
+    assert err.field == "type"
+
+
+def test_nan_in_an_array_names_stream_and_field():
+    message = every_message()[-1]
+    raw = _raw(message)
+    T = message.T_world_cam.copy()
+    T[0, 3] = math.nan
+    raw["T_world_cam"] = codec.Array(("float64",), (4, 4)).encode(T)
+    err = _error(TruthPose, raw)
+    assert (err.stream, err.field) == ("truth", "T_world_cam")
+    assert "NaN" in err.reason
+
+
+def test_wrong_shape_and_nested_paths_are_named():
+    tracks = every_message()[2]
+    raw = _raw(tracks)
+    raw["tracks"][1]["box_xyxy"] = codec.Array(("float64",), (3,)).encode(np.zeros(3))
+    err = _error(LumenTracks, raw)
+    assert err.field == "tracks.1.box_xyxy"
+
+
+def test_inverted_box_is_refused():
+    raw = _raw(every_message()[2])
+    raw["tracks"][0]["box_xyxy"] = codec.Array(("float64",), (4,)).encode(np.array([10.0, 0, 5, 5]))
+    assert _error(LumenTracks, raw).field == "tracks.0.box_xyxy"
+
+
+def test_array_beyond_the_size_limit_is_refused_before_allocation():
+    raw = _raw(every_message()[3])
+    raw["data"] = {"dtype": "<f2", "shape": [16384, 16384], "data": b""}
+    err = _error(DepthMap, raw)
+    assert err.field == "data" and "exceeds" in err.reason
+
+
+def test_bgr8_size_mismatch_and_bad_K_are_refused():
+    raw = _raw(every_message()[0])
+    raw["data"] = raw["data"][:-1]
+    assert _error(Frame, raw).field == "data"
+    raw = _raw(every_message()[0])
+    raw["K"] = codec.Array(("float64",), (3, 3)).encode(np.zeros((3, 3)))
+    assert _error(Frame, raw).field == "K"
+
+
+def test_huge_strings_and_unknown_fields_are_refused():
+    raw = _raw(every_message()[7])
+    raw["backend"] = "x" * 10_000
+    assert _error(VoPose, raw).field == "backend"
+    raw = _raw(every_message()[7])
+    raw["extra"] = 1
+    assert "unknown" in _error(VoPose, raw).reason
+
+
+def test_heading_lengths_must_agree():
+    raw = _raw(every_message()[5])
+    raw["weights"] = codec.Array(("float64",), (None,)).encode(np.ones(1))
+    assert _error(Heading, raw).field == "weights"
+
+
+def test_parse_streams():
+    assert parse_streams("frame, truth") == (Stream.FRAME, Stream.TRUTH)
+    with pytest.raises(Exception, match="unknown streams"):
+        parse_streams("frame,nope")
+
+
+# msgpack-able values, nested; the fuzzer mixes them with valid messages' maps.
+_leaves = st.one_of(
+    st.none(),
+    st.booleans(),
+    st.integers(-(2**63), 2**64 - 1),
+    st.floats(),
+    st.text(max_size=20),
+    st.binary(max_size=64),
+)
+_values = st.recursive(
+    _leaves,
+    lambda inner: st.one_of(
+        st.lists(inner, max_size=4), st.dictionaries(st.text(max_size=8), inner, max_size=4)
+    ),
+    max_leaves=12,
+)
+
+
+@settings(max_examples=300, deadline=None)
+@given(payload=st.binary(max_size=256), stream=st.sampled_from(list(Stream)))
+def test_random_bytes_raise_only_message_error(payload, stream):
+    with contextlib.suppress(MessageError):
+        decode(stream, payload)
+
+
+@settings(max_examples=300, deadline=None)
+@given(index=st.integers(0, len(every_message()) - 1), data=st.data())
+def test_mutated_maps_raise_only_message_error(index, data):
+    message = every_message()[index]
+    raw = _raw(message)
+    key = data.draw(st.sampled_from(sorted(raw)))
+    raw[key] = data.draw(_values)
+    if data.draw(st.booleans()):
+        raw[data.draw(st.text(max_size=8))] = data.draw(_values)
+    with contextlib.suppress(MessageError):
+        decode(message.STREAM, _pack(raw))
+
+
+@settings(max_examples=200, deadline=None)
+@given(raw=st.dictionaries(st.text(max_size=10), _values, max_size=8), stream=st.sampled_from(list(Stream)))
+def test_random_maps_raise_only_message_error(raw, stream):
+    raw.setdefault("schema", SCHEMA_VERSION)
+    raw.setdefault("type", MESSAGE_TYPES[stream].__name__)
+    with contextlib.suppress(MessageError):
+        decode(stream, _pack(raw))
