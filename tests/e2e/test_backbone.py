@@ -207,3 +207,81 @@ def test_every_flag_is_documented():
         for action in parser._actions:
             if not isinstance(action, argparse._HelpAction):
                 assert action.help, f"{parser.prog}: {action.option_strings} has no help"
+
+
+def test_sigkill_loses_at_most_about_a_second_of_recording(tmp_path):
+    endpoint_rec, endpoint_test = (f"tcp/127.0.0.1:{p}" for p in free_ports(2))
+    scope = f"kill{time.time_ns()}"
+    out = tmp_path / "killed.mcap"
+    recorder = start_service(
+        "recorder",
+        "--scope",
+        scope,
+        "--listen",
+        endpoint_rec,
+        "--out",
+        str(out),
+        log_path=tmp_path / "recorder.log",
+    )
+    try:
+        with open_session(listen=[endpoint_test], connect=[endpoint_rec]) as session:
+            bus = ZenohBus(session, KeySpace(scope=scope), "test")
+            wait_alive(bus, ("recorder",))
+            truth = every_message()[-1]
+            t_end = time.monotonic() + 3.0
+            while time.monotonic() < t_end:
+                bus.publish(Stream.TRUTH, truth)
+                time.sleep(0.01)
+            killed_ns = time.time_ns()
+            recorder.send_signal(signal.SIGKILL)
+            recorder.wait(10)
+            bus.close()
+    finally:
+        if recorder.poll() is None:
+            recorder.kill()
+    rows = list(iter_recorded(out))
+    assert len(rows) > 100
+    lost_s = (killed_ns - rows[-1][3]) / 1e9
+    assert lost_s < 1.2, f"the last recorded message is {lost_s:.2f} s older than the kill"
+
+
+def test_ctrl_c_on_the_launcher_stops_every_child_cleanly(tmp_path):
+    folder = tmp_path / "images"
+    write_image_folder(folder, 20)  # 10 s at 2 fps: still running when Ctrl-C comes
+    out = tmp_path / "up.mcap"
+    launcher = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "bronchovo.cli",
+            "up",
+            "--source",
+            f"images:{folder}",
+            "--record",
+            str(out),
+            "--scope",
+            f"up{time.time_ns()}",
+            "--log-dir",
+            str(tmp_path / "logs"),
+            "--rate",
+            "2",
+        ],
+        cwd=REPO,
+        env=service_env(),
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
+    assert wait_until(
+        lambda: (
+            (tmp_path / "logs" / "recorder.log").exists()
+            and "recording to" in (tmp_path / "logs" / "recorder.log").read_text()
+        ),
+        20,
+    )
+    launcher.send_signal(signal.SIGINT)
+    output, _ = launcher.communicate(timeout=20)
+    assert launcher.returncode == 0, output
+    assert "source finished" not in output  # it was stopped, not done
+    for name in ("source", "recorder"):
+        assert "Traceback" not in (tmp_path / "logs" / f"{name}.log").read_text()
