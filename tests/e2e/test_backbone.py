@@ -183,11 +183,12 @@ def test_bad_input_is_counted_and_nothing_dies(live_pair):
     assert "frame.schema: version 8" in log
 
 
+@pytest.mark.parametrize("signum", [signal.SIGINT, signal.SIGTERM], ids=["SIGINT", "SIGTERM"])
 @pytest.mark.parametrize("service", ["source", "recorder"])
-def test_sigint_stops_a_service_cleanly_within_two_seconds(live_pair, service):
+def test_a_signal_stops_a_service_cleanly_within_two_seconds(live_pair, service, signum):
     process = live_pair[service]
     t0 = time.monotonic()
-    process.send_signal(signal.SIGINT)
+    process.send_signal(signum)
     code = process.wait(timeout=10)
     elapsed = time.monotonic() - t0
     assert code == 0
