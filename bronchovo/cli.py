@@ -8,6 +8,7 @@ import logging
 import sys
 import threading
 
+from shared.camera import parse_size
 from shared.errors import BronchovoError
 from shared.service import install_stop_handlers, setup_logging
 
@@ -15,7 +16,6 @@ log = logging.getLogger("bronchovo")
 
 # Verbs whose issue has not landed yet. They say so and fail, rather than pretend.
 NOT_BUILT = {
-    "sim": "the airway simulator (issue #3)",
     "train": "detector and depth training (issue #4)",
     "eval": "ATE/RPE evaluation (issue #6)",
 }
@@ -29,7 +29,10 @@ def _add_up(sub) -> None:
         help="start the pipeline, each service in its own process",
         formatter_class=argparse.ArgumentDefaultsHelpFormatter,
     )
-    p.add_argument("--source", required=True, help="images:DIR | video:FILE | camera:INDEX | mcap:FILE")
+    p.add_argument(
+        "--source", required=True, help="sim:SEED | images:DIR | video:FILE | camera:INDEX | mcap:FILE"
+    )
+    p.add_argument("--sim-duration", type=float, default=None, help="for sim: seconds of fly-through")
     p.add_argument("--only", default=None, help=f"comma-separated subset of {','.join(PIPELINE_ORDER)}")
     p.add_argument("--record", default=None, metavar="FILE", help="also run the recorder into this MCAP")
     p.add_argument("--duration", type=float, default=None, metavar="S", help="stop after S seconds")
@@ -49,6 +52,8 @@ def _cmd_up(args) -> int:
         source_args += ["--rate", args.rate]
     if args.max_frames is not None:
         source_args += ["--max-frames", str(args.max_frames)]
+    if args.sim_duration is not None:
+        source_args += ["--sim-duration", str(args.sim_duration)]
     only = tuple(s.strip() for s in args.only.split(",") if s.strip()) if args.only else None
     commands = launcher.plan(
         args.source, only, args.record, scope=args.scope, prefix=args.prefix, source_args=tuple(source_args)
@@ -109,24 +114,187 @@ def _cmd_bench(args) -> int:
         return bench([int(s) for s in args.sizes.split(",")], args.n, args.burst, args.json)
     from evaluation.bench_recorder import main as bench
 
-    width, height = (int(v) for v in args.size.lower().split("x"))
+    width, height = parse_size(args.size)
     return bench(args.seconds, args.fps, width, height, args.compression, args.json)
 
 
-def _cmd_demo(args) -> int:
-    from bronchovo.launcher import AVAILABLE, PIPELINE_ORDER
+def _add_sim_options(p, duration: float = 30.0) -> None:
+    p.add_argument("--seed", type=int, default=0, help="airway tree and fly-through seed")
+    p.add_argument("--duration", type=float, default=duration, help="seconds of fly-through")
+    p.add_argument("--fps", type=float, default=10.0, help="frame rate (the paper evaluates at 10)")
+    p.add_argument("--size", default="256x256", help="image size WxH")
+    p.add_argument("--fx-per-width", type=float, default=None, help="focal length / width (default 0.9375)")
+    p.add_argument("--distortion", default="", help="OpenCV k1,k2,p1,p2[,k3] radial-tangential distortion")
+    p.add_argument("--mesh", default=None, help="an external airway surface (STL/OBJ/PLY/OFF/VTK)")
+    p.add_argument("--centreline", default=None, help="its centreline JSON (needed for a fly-through)")
+    p.add_argument("--randomize", action="store_true", help="domain-randomised appearance from the seed")
+    p.add_argument("--breathing-mm", type=float, default=0.0, help="peak distal breathing displacement")
+    p.add_argument("--breathing-period", type=float, default=4.0, help="seconds per breath")
+    p.add_argument("--em-jitter-mm", type=float, default=0.0, help="EM-tracker jitter for em.tum")
+    p.add_argument("--em-dropout", type=float, default=0.0, help="fraction of EM samples dropped")
 
-    print("bronchovo demo: the pipeline as it stands today")
-    for name in PIPELINE_ORDER:
-        print(f"  {name:<9} {'ready' if name in AVAILABLE else 'not built yet'}")
+
+def _sim_config(args):
+    from shared.camera import DEFAULT_FX_PER_WIDTH
+    from sim.simulation import SimConfig
+
+    width, height = parse_size(args.size)
+    try:
+        distortion = tuple(float(v) for v in args.distortion.split(",") if v.strip())
+    except ValueError:
+        raise BronchovoError(f"--distortion {args.distortion!r}: expected comma-separated numbers") from None
+    if args.duration <= 0 or args.fps <= 0:
+        raise BronchovoError("--duration and --fps must be positive")
+    return SimConfig(
+        seed=args.seed,
+        duration_s=args.duration,
+        fps=args.fps,
+        width=width,
+        height=height,
+        fx_per_width=args.fx_per_width or DEFAULT_FX_PER_WIDTH,
+        distortion=distortion,
+        mesh_path=args.mesh,
+        centreline_path=args.centreline,
+        randomize=args.randomize,
+        breathing_mm=args.breathing_mm,
+        breathing_period_s=args.breathing_period,
+        em_jitter_mm=args.em_jitter_mm,
+        em_dropout=args.em_dropout,
+    )
+
+
+def _seed_list(text: str) -> list[int]:
+    """``"0-9,20"`` -> [0, 1, ..., 9, 20]."""
+    seeds: list[int] = []
+    try:
+        for part in text.split(","):
+            if "-" in part:
+                lo, hi = part.split("-")
+                seeds += list(range(int(lo), int(hi) + 1))
+            elif part.strip():
+                seeds.append(int(part))
+    except ValueError:
+        raise BronchovoError(f"seeds {text!r}: expected e.g. 0-9,20") from None
+    return seeds
+
+
+def _add_sim(sub) -> None:
+    p = sub.add_parser("sim", help="the airway simulator")
+    verbs = p.add_subparsers(dest="sim_verb", required=True)
+    fmt = argparse.ArgumentDefaultsHelpFormatter
+    seq = verbs.add_parser(
+        "sequence", help="one fly-through to disk: frames, depth, truth, lumens", formatter_class=fmt
+    )
+    _add_sim_options(seq)
+    seq.add_argument("--out", required=True, help="output folder")
+    ds = verbs.add_parser(
+        "dataset", help="an ultralytics-ready lumen dataset with depth pairs", formatter_class=fmt
+    )
+    _add_sim_options(ds, duration=40.0)
+    ds.add_argument("--format", choices=("yolo",), default="yolo")
+    ds.add_argument("--out", required=True, help="output folder")
+    ds.add_argument("--train-seeds", default="1000-1019", help="tree seeds for training (never evaluation's)")
+    ds.add_argument("--val-seeds", default="2000-2003", help="held-out tree seeds for validation")
+    ds.add_argument("--every", type=int, default=5, help="keep every n-th frame")
+    pv = verbs.add_parser("preview", help="a contact sheet for eyeballing realism", formatter_class=fmt)
+    _add_sim_options(pv, duration=60.0)
+    pv.add_argument("--out", required=True, help="PNG to write")
+    pv.add_argument("--seeds", default="0-3", help="one row per seed")
+    pv.add_argument("--per-seed", type=int, default=6, help="frames per row")
+    pv.add_argument("--boxes", action="store_true", help="draw the ground-truth lumen boxes")
+    bench = verbs.add_parser("bench", help="render fps on one core", formatter_class=fmt)
+    bench.add_argument("--sizes", default="256x256,480x480", help="comma-separated WxH")
+    bench.add_argument("--frames", type=int, default=100, help="frames per size")
+    bench.add_argument("--json", default=None, metavar="FILE", help="also write the figures as JSON")
+    tree = verbs.add_parser("tree", help="statistics of a generated airway tree", formatter_class=fmt)
+    tree.add_argument("--seed", type=int, default=0)
+
+
+def _cmd_sim(args) -> int:
+    from sim import outputs
+
+    if args.sim_verb == "sequence":
+        out = outputs.write_sequence(_sim_config(args), args.out)
+        print(f"wrote {out}")
+    elif args.sim_verb == "dataset":
+        out = outputs.write_yolo_dataset(
+            args.out,
+            _seed_list(args.train_seeds),
+            _seed_list(args.val_seeds),
+            _sim_config(args),
+            every=args.every,
+        )
+        print(f"wrote {out / 'dataset.yaml'}")
+    elif args.sim_verb == "preview":
+        out = outputs.write_preview(
+            args.out, _seed_list(args.seeds), args.per_seed, _sim_config(args), args.boxes, args.randomize
+        )
+        print(f"wrote {out}")
+    elif args.sim_verb == "bench":
+        sizes = [parse_size(s) for s in args.sizes.split(",")]
+        results = outputs.bench_render(sizes, args.frames)
+        print("sim bench: one core, a real fly-through's poses (seed 0)")
+        for r in results:
+            print(
+                f"  {r['width']}x{r['height']}: render {r['render_fps']:.1f} fps ({r['render_ms']:.1f} ms), "
+                f"with lumen labels {r['with_labels_fps']:.1f} fps, {r['triangles']} triangles"
+            )
+        target = next((r for r in results if (r["width"], r["height"]) == (256, 256)), None)
+        if target:
+            verdict = "met" if target["render_fps"] >= 20 else "NOT met"
+            print(f"target (>= 20 fps at 256x256 on one core): {verdict}")
+        if args.json:
+            with open(args.json, "w") as f:
+                json.dump(results, f, indent=2)
+    else:
+        from sim.tree import generate_tree
+
+        print(json.dumps(generate_tree(args.seed).stats(), indent=2))
+    return 0
+
+
+def _cmd_demo(args) -> int:
+    """The main job on the built-in simulator, as far as the pipeline is built today."""
+    from pathlib import Path
+
+    from bronchovo import launcher
+    from services.recorder.info import format_info, recording_info
+    from sim import outputs
+    from sim.simulation import SimConfig
+
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    print("bronchovo demo: a simulated fly-through through the pipeline as it stands today")
+    for name in launcher.PIPELINE_ORDER:
+        print(f"  {name:<9} {'ready' if name in launcher.AVAILABLE else 'not built yet'}")
     for verb, what in NOT_BUILT.items():
         print(f"  missing: {what} (`bronchovo {verb}`)")
-    print("The full demo (simulated fly-through -> fused pose) needs the simulator and the perception")
-    print("and observer services. Until they land, the demo checks the streaming backbone on this")
-    print("machine: our bus against raw Zenoh over loopback.\n")
-    from evaluation.bench_bus import main as bench
-
-    return bench([1000, 200_000], 50, 50, None)
+    recording = out / "demo.mcap"
+    print(
+        f"\n1. streaming {args.duration:g} s of simulated bronchoscopy (seed {args.seed}) over Zenoh into "
+        f"{recording} ..."
+    )
+    commands = launcher.plan(
+        f"sim:{args.seed}",
+        ("source", "recorder"),
+        str(recording),
+        scope="demo",
+        source_args=("--rate", "max", "--sim-duration", str(args.duration)),
+    )
+    stop = threading.Event()
+    install_stop_handlers(stop)
+    code = launcher.run(commands, None, str(out / "logs"), stop)
+    if code != 0:
+        return code
+    print(format_info(recording_info(recording)))
+    sheet = out / "demo_sheet.png"
+    print(f"\n2. a contact sheet of the fly-through with its ground-truth lumen boxes: {sheet}")
+    outputs.write_preview(
+        sheet, [args.seed], 6, SimConfig(duration_s=args.duration), boxes=True, randomize=False
+    )
+    print("\nStill to come: lumen detection, depth and heading, VO and looming, and the fused pose")
+    print("(issues #4, #5, #6). Until then the demo stops at the recorded simulation.")
+    return 0
 
 
 def _not_built(verb: str):
@@ -141,17 +309,25 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="bronchovo", description="vision-only bronchoscope navigation")
     parser.add_argument("--log-level", default="INFO", choices=("DEBUG", "INFO", "WARNING", "ERROR"))
     sub = parser.add_subparsers(dest="verb", required=True)
-    sub.add_parser("demo", help="the main job on the built-in simulator, no setup")
+    demo = sub.add_parser(
+        "demo",
+        help="the main job on the built-in simulator, no setup",
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    )
+    demo.add_argument("--out", default="bronchovo-demo", help="folder for the recording, logs and pictures")
+    demo.add_argument("--seed", type=int, default=0, help="simulated airway and fly-through")
+    demo.add_argument("--duration", type=float, default=20.0, help="seconds of simulated bronchoscopy")
     _add_up(sub)
     _add_record(sub)
     _add_bench(sub)
+    _add_sim(sub)
     for verb, what in NOT_BUILT.items():
         p = sub.add_parser(verb, help=f"not built yet: {what}")
         p.add_argument("rest", nargs=argparse.REMAINDER)
     return parser
 
 
-COMMANDS = {"demo": _cmd_demo, "up": _cmd_up, "record": _cmd_record, "bench": _cmd_bench}
+COMMANDS = {"demo": _cmd_demo, "up": _cmd_up, "record": _cmd_record, "bench": _cmd_bench, "sim": _cmd_sim}
 
 
 def main(argv: list[str] | None = None) -> int:

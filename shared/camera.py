@@ -89,6 +89,17 @@ class Intrinsics:
             raise ConfigError(f"intrinsics file {path} is not JSON: {exc}") from None
 
 
+def parse_size(text: str) -> tuple[int, int]:
+    """``"256x256"`` -> (256, 256); a ConfigError for anything else."""
+    try:
+        width, height = (int(v) for v in text.lower().split("x"))
+    except ValueError:
+        raise ConfigError(f"size {text!r}: expected WxH, e.g. 256x256") from None
+    if not (16 <= width <= 4096 and 16 <= height <= 4096):
+        raise ConfigError(f"size {text!r}: each side must be 16 to 4096 px")
+    return width, height
+
+
 def resolve_intrinsics(path: str | None, width: int, height: int) -> Intrinsics:
     """The calibration in ``path`` scaled to the image size, or a typical bronchoscope guess."""
     if path:

@@ -10,7 +10,8 @@ import sys
 
 from services.source.core import FrameSourceConfig
 from services.source.pacing import Rate
-from services.source.service import SPEC_HELP, SourceConfig, run
+from services.source.service import SPEC_HELP, SimSourceOptions, SourceConfig, run
+from shared.camera import parse_size
 from shared.messages import FrameEncoding, parse_streams
 from shared.service import serve, service_parser
 from shared.trajectory import read_tum
@@ -57,6 +58,10 @@ def build_parser():
         action="store_true",
         help="for mcap: give replayed frames fresh stamps (for live latency)",
     )
+    parser.add_argument("--sim-duration", type=float, default=60.0, help="for sim: seconds of fly-through")
+    parser.add_argument("--sim-fps", type=float, default=10.0, help="for sim: frames per simulated second")
+    parser.add_argument("--sim-size", default="256x256", help="for sim: image size WxH")
+    parser.add_argument("--sim-randomize", action="store_true", help="for sim: domain-randomised appearance")
     parser.add_argument(
         "--wait-for", default="", help="comma-separated services to see alive before the first frame"
     )
@@ -78,6 +83,7 @@ def make_run(args):
             restamp=args.restamp,
         ),
         replay_streams=parse_streams(args.replay_streams),
+        sim=SimSourceOptions(args.sim_duration, args.sim_fps, parse_size(args.sim_size), args.sim_randomize),
         wait_for=tuple(s for s in args.wait_for.split(",") if s),
         wait_timeout_s=args.wait_timeout,
     )

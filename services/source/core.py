@@ -51,7 +51,7 @@ class FrameSource:
     def _capture(self, item: CapturedImage) -> list[Message]:
         seq, stamp_ns = self.seq, self.clock_ns()
         self.seq += 1
-        K = self._K(item.width, item.height)
+        K = item.intrinsics.K if item.intrinsics is not None else self._K(item.width, item.height)
         if item.jpeg is not None:
             frame = Frame(seq, stamp_ns, item.width, item.height, FrameEncoding.JPEG, item.jpeg, K)
         else:
@@ -59,7 +59,9 @@ class FrameSource:
                 item.image_bgr, seq=seq, stamp_ns=stamp_ns, K=K, encoding=self.config.encoding
             )
         out: list[Message] = [frame]
-        if self.config.truth is not None:
+        if item.truth_T_world_cam is not None:
+            out.append(TruthPose(seq, stamp_ns, item.truth_T_world_cam, TruthSource.SIM))
+        elif self.config.truth is not None:
             T = self.config.truth.at(item.media_time_s + self.config.truth_offset_s)
             if T is not None:
                 out.append(TruthPose(seq, stamp_ns, T, TruthSource.EM))

@@ -43,6 +43,8 @@ class CapturedImage:
     image_bgr: np.ndarray | None = None
     jpeg: bytes | None = None
     name: str = ""
+    truth_T_world_cam: np.ndarray | None = None  # exact pose, from the simulator only
+    intrinsics: object | None = None  # the image's own calibration, when the reader knows it
 
 
 @dataclasses.dataclass(frozen=True)
@@ -109,6 +111,31 @@ def camera(index: int) -> Iterator[CapturedImage]:
     if not capture.isOpened():
         raise SourceError(f"cannot open camera {index}")
     return _capture_frames(capture, f"camera{index}", live=True)
+
+
+def simulation(
+    seed: int, duration_s: float, fps: float, size: tuple[int, int], randomize: bool
+) -> Iterator[CapturedImage]:
+    """A simulated fly-through: each frame with its exact pose and the simulator's intrinsics."""
+    from sim.simulation import SimConfig, Simulation
+
+    sim = Simulation(
+        SimConfig(
+            seed=seed, duration_s=duration_s, fps=fps, width=size[0], height=size[1], randomize=randomize
+        )
+    )
+    return (
+        CapturedImage(
+            size[0],
+            size[1],
+            f.t_s,
+            image_bgr=f.image_bgr,
+            name=f"sim{seed}",
+            truth_T_world_cam=f.T_world_cam,
+            intrinsics=sim.intrinsics,
+        )
+        for f in sim.frames()
+    )
 
 
 def mcap_recording(path: str | Path, streams: tuple[Stream, ...]) -> Iterator[RecordedMessage]:

@@ -18,7 +18,15 @@ log = logging.getLogger(__name__)
 
 # An image folder has no timing of its own; it plays at the paper's rate.
 IMAGE_FOLDER_FPS = 10.0
-SPEC_HELP = "images:DIR | video:FILE | camera:INDEX | mcap:FILE"
+SPEC_HELP = "sim:SEED | images:DIR | video:FILE | camera:INDEX | mcap:FILE"
+
+
+@dataclasses.dataclass(frozen=True)
+class SimSourceOptions:
+    duration_s: float = 60.0
+    fps: float = 10.0
+    size: tuple[int, int] = (256, 256)
+    randomize: bool = False
 
 
 @dataclasses.dataclass(frozen=True)
@@ -29,15 +37,24 @@ class SourceConfig:
     max_frames: int | None = None
     frame_source: FrameSourceConfig = FrameSourceConfig()
     replay_streams: tuple[Stream, ...] = (Stream.FRAME, Stream.TRUTH)
+    sim: SimSourceOptions = SimSourceOptions()
     wait_for: tuple[str, ...] = ()  # services whose liveliness must be seen before publishing
     wait_timeout_s: float = 10.0
     linger_s: float = 0.5  # after the last frame, so the transport can deliver it
 
 
-def open_reader(spec: str, rate: Rate, replay_streams: tuple[Stream, ...]) -> Iterator:
+def open_reader(
+    spec: str, rate: Rate, replay_streams: tuple[Stream, ...], sim: SimSourceOptions = SimSourceOptions()
+) -> Iterator:
     kind, sep, arg = spec.partition(":")
     if not sep or not arg:
         raise ConfigError(f"--source {spec!r}: expected {SPEC_HELP}")
+    if kind == "sim":
+        try:
+            seed = int(arg)
+        except ValueError:
+            raise ConfigError(f"--source {spec!r}: the simulator seed must be an integer") from None
+        return readers.simulation(seed, sim.duration_s, sim.fps, sim.size, sim.randomize)
     if kind == "images":
         return readers.image_folder(arg, rate.fps if rate.mode == "fixed" else IMAGE_FOLDER_FPS)
     if kind == "video":
@@ -60,7 +77,7 @@ def _media_time(item) -> float:
 
 def run(bus: Bus, config: SourceConfig, stop: threading.Event) -> None:
     # Open first, so that a bad path fails before we wait on anyone.
-    reader = open_reader(config.spec, config.rate, config.replay_streams)
+    reader = open_reader(config.spec, config.rate, config.replay_streams, config.sim)
     if config.rate.mode == "max":
         for stream in (Stream.FRAME, Stream.TRUTH):
             bus.make_lossless(stream)
@@ -88,7 +105,7 @@ def run(bus: Bus, config: SourceConfig, stop: threading.Event) -> None:
                 break
         else:
             if config.loop:
-                reader = open_reader(config.spec, config.rate, config.replay_streams)
+                reader = open_reader(config.spec, config.rate, config.replay_streams, config.sim)
                 pacer = Pacer(config.rate, stop)
                 continue
         break

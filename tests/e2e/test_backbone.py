@@ -8,6 +8,7 @@ import time
 
 import cv2
 import msgpack
+import numpy as np
 import pytest
 
 from bronchovo.launcher import free_ports
@@ -286,3 +287,77 @@ def test_ctrl_c_on_the_launcher_stops_every_child_cleanly(tmp_path):
     assert "source finished" not in output  # it was stopped, not done
     for name in ("source", "recorder"):
         assert "Traceback" not in (tmp_path / "logs" / f"{name}.log").read_text()
+
+
+def test_the_live_sim_source_streams_the_same_truth_as_sim_sequence(tmp_path):
+    from shared.messages import TruthPose
+    from shared.trajectory import read_tum
+
+    out = tmp_path / "sim.mcap"
+    result = _up(
+        "--source",
+        "sim:4",
+        "--only",
+        "source,recorder",
+        "--record",
+        str(out),
+        "--rate",
+        "max",
+        "--sim-duration",
+        "3",
+        timeout=180,
+    )
+    assert result.returncode == 0, result.stderr
+    rows = list(iter_recorded(out))
+    frames = [Frame.from_msgpack(p) for _k, s, p, _l, _pub in rows if s is Stream.FRAME]
+    truths = [TruthPose.from_msgpack(p) for _k, s, p, _l, _pub in rows if s is Stream.TRUTH]
+    assert [f.seq for f in frames] == list(range(30)) and [t.seq for t in truths] == list(range(30))
+    assert all(f.stamp_ns == t.stamp_ns for f, t in zip(frames, truths, strict=True))
+    seq_dir = tmp_path / "seq"
+    cli = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "bronchovo.cli",
+            "sim",
+            "sequence",
+            "--seed",
+            "4",
+            "--duration",
+            "3",
+            "--out",
+            str(seq_dir),
+        ],
+        cwd=REPO,
+        env=service_env(),
+        capture_output=True,
+        text=True,
+        timeout=180,
+    )
+    assert cli.returncode == 0, cli.stderr
+    reference = read_tum(seq_dir / "groundtruth.tum")
+    streamed = np.stack([t.T_world_cam for t in truths])
+    assert np.allclose(streamed, reference.T_world_cam, atol=1e-5)
+    first = cv2.imread(str(seq_dir / "frames" / "000000.png"))
+    assert np.array_equal(frames[0].image(), first)
+    assert np.allclose(frames[0].K, json_K(seq_dir))
+
+
+def json_K(seq_dir):
+    from shared.camera import Intrinsics
+
+    return Intrinsics.load(seq_dir / "intrinsics.json").K
+
+
+def test_the_demo_runs_with_no_setup(tmp_path):
+    result = subprocess.run(
+        [sys.executable, "-m", "bronchovo.cli", "demo", "--out", str(tmp_path), "--duration", "3"],
+        cwd=REPO,
+        env=service_env(),
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert result.returncode == 0, result.stderr
+    assert "bronchovo/demo/frame" in result.stdout and "not built yet" in result.stdout
+    assert (tmp_path / "demo_sheet.png").stat().st_size > 10_000

@@ -1,0 +1,215 @@
+"""Writing simulations to disk: sequences, training datasets, contact sheets; and the render benchmark."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import logging
+import os
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+from tqdm import tqdm
+
+from shared.errors import ConfigError
+from shared.trajectory import Trajectory, write_tum
+from sim.simulation import DEPTH_PNG_SCALE_MM, SimConfig, SimFrame, Simulation
+
+log = logging.getLogger(__name__)
+
+
+def _prepare(out: str | Path) -> Path:
+    out = Path(out)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise ConfigError(f"cannot create output folder {out}: {exc}") from None
+    return out
+
+
+def depth_to_png(depth_mm: np.ndarray) -> np.ndarray:
+    return np.clip(np.rint(depth_mm / DEPTH_PNG_SCALE_MM), 0, 65535).astype(np.uint16)
+
+
+def depth_from_png(png: np.ndarray) -> np.ndarray:
+    return png.astype(np.float32) * DEPTH_PNG_SCALE_MM
+
+
+def config_json(config: SimConfig) -> dict:
+    return json.loads(json.dumps(dataclasses.asdict(config), default=str))
+
+
+def write_sequence(config: SimConfig, out: str | Path, progress: bool = True) -> Path:
+    """frames/*.png, depth/*.png (uint16, 0.01 mm), groundtruth.tum, intrinsics.json, lumens.jsonl,
+    trajectory.csv (state and inputs), meta.json, and em.tum when EM noise is asked for."""
+    out = _prepare(out)
+    (out / "frames").mkdir(exist_ok=True)
+    (out / "depth").mkdir(exist_ok=True)
+    sim = Simulation(config)
+    intrinsics = sim.intrinsics.to_json() | {"depth_scale_mm": DEPTH_PNG_SCALE_MM}
+    (out / "intrinsics.json").write_text(json.dumps(intrinsics, indent=2))
+    with open(out / "lumens.jsonl", "w") as lumens:
+        for frame in tqdm(
+            sim.frames(), total=len(sim), desc=f"sim seed {config.seed}", disable=not progress, unit="frame"
+        ):
+            cv2.imwrite(str(out / "frames" / f"{frame.seq:06d}.png"), frame.image_bgr)
+            cv2.imwrite(str(out / "depth" / f"{frame.seq:06d}.png"), depth_to_png(frame.depth_mm))
+            lumens.write(
+                json.dumps(
+                    {
+                        "seq": frame.seq,
+                        "t": frame.t_s,
+                        "branch": frame.branch,
+                        "lumens": [b.to_json() for b in frame.lumens],
+                    }
+                )
+                + "\n"
+            )
+    write_tum(out / "groundtruth.tum", Trajectory(sim.flight.t_s, sim.truth_poses()))
+    if config.em_jitter_mm > 0 or config.em_dropout > 0:
+        write_tum(out / "em.tum", Trajectory(*sim.em_samples()))
+    f = sim.flight
+    np.savetxt(
+        out / "trajectory.csv",
+        np.column_stack([f.t_s, f.q, f.controls, f.branch]),
+        delimiter=",",
+        header="t_s,x_mm,y_mm,z_mm,phi_rad,theta_rad,v_mm_s,omega_rad_s,gamma_rad_s,branch",
+        comments="",
+        fmt="%.6f",
+    )
+    meta = {
+        "config": config_json(config),
+        "tree": sim.tree.stats(),
+        "targets": list(f.targets),
+        "target_lobes": [sim.tree[t].lobe for t in f.targets],
+        "appearance": dataclasses.asdict(sim.appearance),
+        "containment_corrections": f.containment_corrections,
+    }
+    (out / "meta.json").write_text(json.dumps(meta, indent=2, default=float))
+    return out
+
+
+def yolo_label(frame: SimFrame, width: int, height: int) -> str:
+    rows = []
+    for box in frame.lumens:
+        x1, y1, x2, y2 = box.box_xyxy
+        rows.append(
+            f"0 {(x1 + x2) / 2 / width:.6f} {(y1 + y2) / 2 / height:.6f} "
+            f"{(x2 - x1) / width:.6f} {(y2 - y1) / height:.6f}"
+        )
+    return "\n".join(rows) + ("\n" if rows else "")
+
+
+def write_yolo_dataset(
+    out: str | Path,
+    train_seeds: list[int],
+    val_seeds: list[int],
+    base: SimConfig,
+    every: int = 5,
+    progress: bool = True,
+) -> Path:
+    """An ultralytics dataset (images/, labels/, dataset.yaml) with aligned depth/ PNGs for the depth net.
+
+    Each seed is its own airway tree and fly-through with randomised appearance;
+    ``every``-th frame is kept so that neighbours are not near-duplicates.
+    """
+    out = _prepare(out)
+    counts = {}
+    for split, seeds in (("train", train_seeds), ("val", val_seeds)):
+        for sub in ("images", "labels", "depth"):
+            (out / sub / split).mkdir(parents=True, exist_ok=True)
+        n = 0
+        for seed in tqdm(seeds, desc=f"dataset {split}", disable=not progress, unit="seq"):
+            sim = Simulation(dataclasses.replace(base, seed=seed, randomize=True))
+            for frame in sim.frames(step=every):
+                name = f"s{seed:05d}_{frame.seq:06d}"
+                cv2.imwrite(str(out / "images" / split / f"{name}.png"), frame.image_bgr)
+                (out / "labels" / split / f"{name}.txt").write_text(
+                    yolo_label(frame, base.width, base.height)
+                )
+                cv2.imwrite(str(out / "depth" / split / f"{name}.png"), depth_to_png(frame.depth_mm))
+                n += 1
+        counts[split] = n
+    (out / "dataset.yaml").write_text(
+        f"path: {out.resolve()}\ntrain: images/train\nval: images/val\nnames:\n  0: lumen\n"
+    )
+    (out / "dataset.json").write_text(
+        json.dumps(
+            {
+                "train_seeds": train_seeds,
+                "val_seeds": val_seeds,
+                "every": every,
+                "counts": counts,
+                "depth_scale_mm": DEPTH_PNG_SCALE_MM,
+                "base_config": config_json(base),
+            },
+            indent=2,
+        )
+    )
+    return out
+
+
+def draw_lumens(image: np.ndarray, frame: SimFrame) -> np.ndarray:
+    image = image.copy()
+    for box in frame.lumens:
+        x1, y1, x2, y2 = box.box_xyxy
+        cv2.rectangle(image, (x1, y1), (x2 - 1, y2 - 1), (80, 255, 80), 1)
+        cv2.putText(
+            image, str(box.branch_id), (x1 + 2, y1 + 11), cv2.FONT_HERSHEY_SIMPLEX, 0.35, (80, 255, 80), 1
+        )
+    return image
+
+
+def write_preview(
+    out: str | Path, seeds: list[int], per_seed: int, base: SimConfig, boxes: bool, randomize: bool
+) -> Path:
+    """A contact sheet: one row per seed, frames spread over the fly-through."""
+    rows = []
+    for seed in seeds:
+        sim = Simulation(dataclasses.replace(base, seed=seed, randomize=randomize))
+        step = max(1, len(sim) // per_seed)
+        frames = [draw_lumens(f.image_bgr, f) if boxes else f.image_bgr for f in sim.frames(step=step)][
+            :per_seed
+        ]
+        rows.append(np.hstack(frames))
+    sheet = np.vstack(rows)
+    out = Path(out)
+    if out.parent and not out.parent.exists():
+        raise ConfigError(f"folder does not exist: {out.parent}")
+    cv2.imwrite(str(out), sheet)
+    return out
+
+
+def bench_render(sizes: list[tuple[int, int]], frames: int, seed: int = 0) -> list[dict]:
+    """Render fps per size, pinned to one core, over a real fly-through's poses."""
+    if hasattr(os, "sched_setaffinity"):
+        os.sched_setaffinity(0, {min(os.sched_getaffinity(0))})
+    results = []
+    for width, height in sizes:
+        sim = Simulation(
+            SimConfig(seed=seed, duration_s=max(frames / 10.0, 1.0), fps=10, width=width, height=height)
+        )
+        poses = sim.flight.T_world_cam
+        rng = np.random.default_rng(0)
+        sim.renderer.render(poses[0], rng)  # warm-up
+        t0 = time.perf_counter()
+        for i in range(1, len(poses)):
+            sim.renderer.render(poses[i], rng, poses[i - 1])
+        render_s = (time.perf_counter() - t0) / (len(poses) - 1)
+        t0 = time.perf_counter()
+        n = sum(1 for _ in sim.frames())
+        frame_s = (time.perf_counter() - t0) / n
+        results.append(
+            {
+                "width": width,
+                "height": height,
+                "frames": len(poses),
+                "render_fps": 1 / render_s,
+                "render_ms": render_s * 1e3,
+                "with_labels_fps": 1 / frame_s,
+                "triangles": sim.mesh.n_triangles,
+            }
+        )
+    return results

@@ -1,0 +1,69 @@
+import json
+import subprocess
+import sys
+
+import cv2
+import numpy as np
+
+from shared.trajectory import read_tum
+from sim.outputs import depth_from_png
+from tests.helpers import REPO, service_env
+
+
+def _cli(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run(
+        [sys.executable, "-m", "bronchovo.cli", *args],
+        cwd=REPO,
+        env=service_env(),
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+
+
+def test_sim_sequence_writes_every_output(tmp_path):
+    out = tmp_path / "seq"
+    result = _cli(
+        "sim",
+        "sequence",
+        "--seed",
+        "3",
+        "--duration",
+        "4",
+        "--fps",
+        "10",
+        "--size",
+        "96x80",
+        "--out",
+        str(out),
+        "--em-jitter-mm",
+        "0.7",
+        "--em-dropout",
+        "0.2",
+    )
+    assert result.returncode == 0, result.stderr
+    frames = sorted((out / "frames").glob("*.png"))
+    depths = sorted((out / "depth").glob("*.png"))
+    assert len(frames) == len(depths) == 40
+    assert cv2.imread(str(frames[0])).shape == (80, 96, 3)
+    depth = depth_from_png(cv2.imread(str(depths[0]), cv2.IMREAD_UNCHANGED))
+    assert depth.dtype == np.float32 and 5 < np.median(depth) < 200
+    truth = read_tum(out / "groundtruth.tum")
+    assert len(truth) == 40 and truth.t_s[1] == 0.1
+    em = read_tum(out / "em.tum")
+    assert 20 <= len(em) < 40
+    index = np.searchsorted(truth.t_s, em.t_s)
+    jitter = em.positions_xyz - truth.positions_xyz[index]
+    assert 0.4 < jitter.std() < 1.0  # about 0.7 mm, as asked
+    lumens = [json.loads(line) for line in (out / "lumens.jsonl").read_text().splitlines()]
+    assert [row["seq"] for row in lumens] == list(range(40))
+    assert sum(len(row["lumens"]) for row in lumens) > 10
+    intrinsics = json.loads((out / "intrinsics.json").read_text())
+    assert intrinsics["width"] == 96 and intrinsics["depth_scale_mm"] == 0.01
+    meta = json.loads((out / "meta.json").read_text())
+    assert meta["tree"]["generations"] >= 7
+
+
+def test_bad_sim_arguments_are_one_clear_error(tmp_path):
+    result = _cli("sim", "sequence", "--size", "big", "--out", str(tmp_path))
+    assert result.returncode == 1 and "expected WxH" in result.stderr

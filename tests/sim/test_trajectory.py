@@ -1,0 +1,47 @@
+import numpy as np
+import pytest
+
+from shared.geometry import forward_axis
+from sim.mesh import tree_sdf
+from sim.trajectory import fly_through
+
+
+@pytest.fixture(scope="module")
+def flight(small_tree):
+    return fly_through(small_tree, seed=4, duration_s=90.0, fps=10.0)
+
+
+def test_the_tip_never_leaves_the_lumen(flight, small_tree):
+    sdf = tree_sdf(flight.q[:, :3], list(small_tree.branches), 1.5)
+    assert sdf.max() < 0, f"the tip left the lumen by {sdf.max():.2f} mm"
+
+
+def test_motion_follows_the_kinematic_model(flight):
+    # p-dot = v d(phi, theta): between frames the displacement is along the heading.
+    dp = np.diff(flight.q[:, :3], axis=0)
+    moving = np.linalg.norm(dp, axis=1) > 0.2
+    d = np.array([forward_axis(q[3], q[4]) for q in flight.q[1:]])
+    along = np.abs(np.einsum("ij,ij->i", dp[moving], d[moving])) / np.linalg.norm(dp[moving], axis=1)
+    assert np.median(along) > 0.99
+
+
+def test_the_operator_varies_speed_pauses_retracts_and_twists(flight):
+    v = flight.controls[:, 0]
+    assert (v > 1.0).mean() > 0.4
+    assert (v == 0).any()  # pauses
+    assert (v < 0).any()  # retractions
+    assert np.ptp(v[v > 0]) > 2.0  # variable speed
+    assert np.abs(flight.controls[:, 1]).max() > 0.05  # twist
+    assert len(flight.targets) >= 2  # reaches a leaf, backs out, goes on
+    assert len(set(flight.branch.tolist())) >= 6
+
+
+def test_duration_and_rate_are_as_asked(small_tree):
+    short = fly_through(small_tree, seed=1, duration_s=30.0, fps=15.0)
+    assert len(short.t_s) == 450 and short.t_s[1] == pytest.approx(1 / 15)
+
+
+def test_the_same_seed_gives_the_same_flight(small_tree):
+    a = fly_through(small_tree, seed=9, duration_s=10.0, fps=10.0)
+    b = fly_through(small_tree, seed=9, duration_s=10.0, fps=10.0)
+    assert np.array_equal(a.q, b.q)
