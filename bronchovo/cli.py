@@ -125,6 +125,7 @@ def _add_sim_options(p, duration: float = 30.0) -> None:
     p.add_argument("--size", default="256x256", help="image size WxH")
     p.add_argument("--fx-per-width", type=float, default=None, help="focal length / width (default 0.9375)")
     p.add_argument("--distortion", default="", help="OpenCV k1,k2,p1,p2[,k3] radial-tangential distortion")
+    p.add_argument("--generations", type=int, default=7, help="tree generations, the trachea being 0")
     p.add_argument("--mesh", default=None, help="an external airway surface (STL/OBJ/PLY/OFF/VTK)")
     p.add_argument("--centreline", default=None, help="its centreline JSON (needed for a fly-through)")
     p.add_argument("--randomize", action="store_true", help="domain-randomised appearance from the seed")
@@ -137,7 +138,10 @@ def _add_sim_options(p, duration: float = 30.0) -> None:
 def _sim_config(args):
     from shared.camera import DEFAULT_FX_PER_WIDTH
     from sim.simulation import SimConfig
+    from sim.tree import TreeParams
 
+    if not 1 <= args.generations <= 10:
+        raise BronchovoError(f"--generations {args.generations}: use 1 to 10")
     width, height = parse_size(args.size)
     try:
         distortion = tuple(float(v) for v in args.distortion.split(",") if v.strip())
@@ -160,6 +164,7 @@ def _sim_config(args):
         breathing_period_s=args.breathing_period,
         em_jitter_mm=args.em_jitter_mm,
         em_dropout=args.em_dropout,
+        tree=TreeParams(generations=args.generations),
     )
 
 

@@ -67,3 +67,61 @@ def test_sim_sequence_writes_every_output(tmp_path):
 def test_bad_sim_arguments_are_one_clear_error(tmp_path):
     result = _cli("sim", "sequence", "--size", "big", "--out", str(tmp_path))
     assert result.returncode == 1 and "expected WxH" in result.stderr
+
+
+def test_sim_dataset_is_ultralytics_ready_with_depth_pairs(tmp_path):
+    out = tmp_path / "ds"
+    result = _cli(
+        "sim",
+        "dataset",
+        "--out",
+        str(out),
+        "--train-seeds",
+        "31",
+        "--val-seeds",
+        "32",
+        "--duration",
+        "6",
+        "--every",
+        "3",
+        "--size",
+        "96x96",
+        "--generations",
+        "4",
+    )
+    assert result.returncode == 0, result.stderr
+    assert "train: images/train" in (out / "dataset.yaml").read_text()
+    for split in ("train", "val"):
+        images = sorted((out / "images" / split).glob("*.png"))
+        assert len(images) == 20
+        for image in images:
+            assert (out / "labels" / split / f"{image.stem}.txt").exists()
+            assert (out / "depth" / split / image.name).exists()
+    rows = [
+        line.split() for p in (out / "labels" / "train").glob("*.txt") for line in p.read_text().splitlines()
+    ]
+    assert rows and all(r[0] == "0" and len(r) == 5 for r in rows)
+    values = np.array([[float(v) for v in r[1:]] for r in rows])
+    assert ((values > 0) & (values <= 1)).all()
+
+
+def test_sim_preview_writes_a_contact_sheet(tmp_path):
+    result = _cli(
+        "sim",
+        "preview",
+        "--out",
+        str(tmp_path / "sheet.png"),
+        "--seeds",
+        "31",
+        "--per-seed",
+        "3",
+        "--duration",
+        "6",
+        "--size",
+        "64x64",
+        "--generations",
+        "4",
+        "--boxes",
+    )
+    assert result.returncode == 0, result.stderr
+    assert cv2.imread(str(tmp_path / "sheet.png")).shape == (64, 192, 3)

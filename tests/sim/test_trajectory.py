@@ -45,3 +45,15 @@ def test_the_same_seed_gives_the_same_flight(small_tree):
     a = fly_through(small_tree, seed=9, duration_s=10.0, fps=10.0)
     b = fly_through(small_tree, seed=9, duration_s=10.0, fps=10.0)
     assert np.array_equal(a.q, b.q)
+
+
+def test_breathing_moves_the_truth_periodically_and_more_distally():
+    from sim.simulation import SimConfig, breathing_offset
+
+    config = SimConfig(breathing_mm=20.0, breathing_period_s=4.0)
+    distal, proximal = np.array([150.0, 0, 0]), np.array([15.0, 0, 0])
+    assert np.allclose(breathing_offset(distal, 0.0, config, 150.0), 0)  # exhale
+    assert breathing_offset(distal, 2.0, config, 150.0)[0] == pytest.approx(20.0)  # full inhale
+    assert breathing_offset(proximal, 2.0, config, 150.0)[0] == pytest.approx(2.0)
+    assert np.allclose(breathing_offset(distal, 4.0, config, 150.0), 0, atol=1e-9)  # one period
+    assert np.allclose(breathing_offset(distal, 2.0, SimConfig(), 150.0), 0)  # off by default
