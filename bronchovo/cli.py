@@ -16,7 +16,6 @@ log = logging.getLogger("bronchovo")
 
 # Verbs whose issue has not landed yet. They say so and fail, rather than pretend.
 NOT_BUILT = {
-    "train": "detector and depth training (issue #4)",
     "eval": "ATE/RPE evaluation (issue #6)",
 }
 
@@ -105,9 +104,47 @@ def _add_bench(sub) -> None:
     rec.add_argument("--size", default="640x480", help="frame size WxH")
     rec.add_argument("--compression", choices=("zstd", "lz4", "none"), default="lz4")
     rec.add_argument("--json", default=None, metavar="FILE", help="also write the figures as JSON")
+    per = verbs.add_parser(
+        "perception",
+        help="per-frame latency and memory of detector, SORT, depth, heading",
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    )
+    per.add_argument("--sizes", default="256x256,480x480")
+    per.add_argument("--frames", type=int, default=40)
+    per.add_argument("--seed", type=int, default=0, help="an evaluation seed")
+    per.add_argument("--json", default=None, metavar="FILE")
+    dep = verbs.add_parser(
+        "depth",
+        help="depth U-Net against photometric depth on held-out test seeds",
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    )
+    dep.add_argument("--seeds", default="2500-2503", help="test seeds (never trained on)")
+    dep.add_argument("--duration", type=float, default=36.0)
+    dep.add_argument("--every", type=int, default=6)
+    dep.add_argument("--json", default=None, metavar="FILE")
+    hd = verbs.add_parser(
+        "heading",
+        help="heading error to the true airway direction over fly-throughs",
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    )
+    hd.add_argument("--seeds", default="0-2", help="evaluation seeds")
+    hd.add_argument("--duration", type=float, default=60.0)
+    hd.add_argument("--json", default=None, metavar="FILE")
 
 
 def _cmd_bench(args) -> int:
+    if args.bench_verb == "perception":
+        from evaluation.bench_perception import main as bench
+
+        return bench([parse_size(s) for s in args.sizes.split(",")], args.frames, args.seed, args.json)
+    if args.bench_verb == "depth":
+        from evaluation.bench_accuracy_perception import bench_depth
+
+        return bench_depth(_seed_list(args.seeds), args.duration, args.every, args.json)
+    if args.bench_verb == "heading":
+        from evaluation.bench_accuracy_perception import bench_heading
+
+        return bench_heading(_seed_list(args.seeds), args.duration, args.json)
     if args.bench_verb == "bus":
         from evaluation.bench_bus import main as bench
 
@@ -258,6 +295,103 @@ def _cmd_sim(args) -> int:
     return 0
 
 
+def _add_train(sub) -> None:
+    p = sub.add_parser("train", help="train the lumen detector or the depth network")
+    verbs = p.add_subparsers(dest="train_verb", required=True)
+    fmt = argparse.ArgumentDefaultsHelpFormatter
+    det = verbs.add_parser(
+        "detector", help="YOLOv8n from scratch, then pseudo-label fine-tuning", formatter_class=fmt
+    )
+    det.add_argument(
+        "--data",
+        default=None,
+        help="an ultralytics dataset YAML (e.g. from `sim dataset`); without it, frames are rendered",
+    )
+    det.add_argument("--render-seeds", default="1000-1029", help="without --data: training trees to render")
+    det.add_argument("--render-val-seeds", default="2000-2003", help="without --data: validation trees")
+    det.add_argument(
+        "--render-unlabelled-seeds",
+        default="3000-3009",
+        help="without --unlabelled: trees whose frames are rendered with labels withheld",
+    )
+    det.add_argument("--out", required=True, help="where the final weights go (.pt)")
+    det.add_argument("--runs", default="runs/detector", help="training runs folder")
+    det.add_argument("--epochs", type=int, default=16)
+    det.add_argument("--imgsz", type=int, default=256)
+    det.add_argument("--batch", type=int, default=32)
+    det.add_argument("--threads", type=int, default=2, help="torch threads")
+    det.add_argument(
+        "--unlabelled", default=None, help="a folder of unlabelled frames (sim or your own real ones)"
+    )
+    det.add_argument(
+        "--pseudo-conf", type=float, default=0.5, help="keep pseudo-labels above this confidence"
+    )
+    det.add_argument("--finetune-epochs", type=int, default=4)
+    det.add_argument("--label-weight", type=int, default=2, help="labelled images count this many times")
+    dep = verbs.add_parser("depth", help="the depth U-Net on simulator depth pairs", formatter_class=fmt)
+    dep.add_argument("--data", required=True, help="a `sim dataset` folder (images/ and depth/)")
+    dep.add_argument("--out", required=True, help="where the weights go (.pt); a .json card goes beside")
+    dep.add_argument("--epochs", type=int, default=15)
+    dep.add_argument("--batch", type=int, default=16)
+    dep.add_argument("--threads", type=int, default=2)
+
+
+def _cmd_train(args) -> int:
+    import shutil
+    from pathlib import Path
+
+    if args.train_verb == "depth":
+        from services.depth.network import DepthTrainParams, train_depth
+
+        card = train_depth(
+            args.data, args.out, DepthTrainParams(args.epochs, args.batch, threads=args.threads)
+        )
+        print(json.dumps(card["val_metrics"], indent=2))
+        return 0
+    from services.detector.training import TrainParams, train_two_stage, validate
+    from sim import seeds
+    from sim.outputs import write_yolo_dataset
+    from sim.simulation import SimConfig
+
+    if args.data is None:
+        train_seeds, val_seeds = _seed_list(args.render_seeds), _seed_list(args.render_val_seeds)
+        seeds.check_disjoint(train_seeds, list(seeds.EVALUATION) + list(seeds.TEST) + val_seeds)
+        base = SimConfig(duration_s=36.0, width=args.imgsz, height=args.imgsz)
+        labelled = write_yolo_dataset(Path(args.runs) / "labelled", train_seeds, val_seeds, base, every=6)
+        args.data = str(labelled / "dataset.yaml")
+        if args.unlabelled is None and args.render_unlabelled_seeds:
+            unlabelled = write_yolo_dataset(
+                Path(args.runs) / "unlabelled", _seed_list(args.render_unlabelled_seeds), [], base, every=6
+            )
+            args.unlabelled = str(unlabelled / "images" / "train")  # their labels are never read
+    params = TrainParams(args.epochs, args.imgsz, args.batch, args.threads)
+    result = train_two_stage(
+        args.data,
+        args.runs,
+        params,
+        args.unlabelled,
+        args.pseudo_conf,
+        args.finetune_epochs,
+        args.label_weight,
+    )
+    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+    shutil.copy(result.final, args.out)
+    metrics = {
+        "stage1": validate(result.stage1, args.data, args.imgsz),
+        "final": validate(result.final, args.data, args.imgsz),
+    }
+    card = {
+        "data": str(args.data),
+        "params": vars(args),
+        "pseudo_images": result.pseudo_images,
+        "pseudo_boxes": result.pseudo_boxes,
+        "val_metrics": metrics,
+    }
+    Path(args.out).with_suffix(".json").write_text(json.dumps(card, indent=2, default=str))
+    print(json.dumps(metrics, indent=2))
+    return 0
+
+
 def _cmd_demo(args) -> int:
     """The main job on the built-in simulator, as far as the pipeline is built today."""
     from pathlib import Path
@@ -326,13 +460,21 @@ def build_parser() -> argparse.ArgumentParser:
     _add_record(sub)
     _add_bench(sub)
     _add_sim(sub)
+    _add_train(sub)
     for verb, what in NOT_BUILT.items():
         p = sub.add_parser(verb, help=f"not built yet: {what}")
         p.add_argument("rest", nargs=argparse.REMAINDER)
     return parser
 
 
-COMMANDS = {"demo": _cmd_demo, "up": _cmd_up, "record": _cmd_record, "bench": _cmd_bench, "sim": _cmd_sim}
+COMMANDS = {
+    "demo": _cmd_demo,
+    "up": _cmd_up,
+    "record": _cmd_record,
+    "bench": _cmd_bench,
+    "sim": _cmd_sim,
+    "train": _cmd_train,
+}
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -29,7 +29,7 @@ log = logging.getLogger(__name__)
 
 PIPELINE_ORDER = ("source", "detector", "depth", "vo", "observer", "recorder")
 # Services whose issue has landed; the others are not started, never faked.
-AVAILABLE = ("source", "recorder")
+AVAILABLE = ("source", "detector", "depth", "recorder")
 STOP_TIMEOUT_S = 5.0
 FINISH_GRACE_S = 1.0  # after a finite source ends, for the others to drain
 LOG_TAIL_LINES = 20

@@ -14,15 +14,20 @@ def test_every_child_listens_on_its_own_port_and_connects_to_all_others():
 
 
 def test_default_services_are_those_built_and_the_recorder_only_with_a_file():
-    assert [c.name for c in plan("images:x", None, None, ports=[1])] == ["source"]
-    assert [c.name for c in plan("images:x", None, "r.mcap", ports=[1, 2])] == ["source", "recorder"]
+    assert [c.name for c in plan("images:x", None, None, ports=[1, 2, 3])] == ["source", "detector", "depth"]
+    assert [c.name for c in plan("images:x", None, "r.mcap", ports=[1, 2, 3, 4])] == [
+        "source",
+        "detector",
+        "depth",
+        "recorder",
+    ]
 
 
 @pytest.mark.parametrize(
     "only,record,match",
     [
         (("source", "bogus"), None, "unknown services"),
-        (("source", "detector"), None, "not built yet"),
+        (("source", "vo"), None, "not built yet"),
         (("recorder",), None, "--record"),
     ],
 )

@@ -1,0 +1,54 @@
+"""Estimate depth per frame (a trained U-Net, or photometric), publish `depth`, and join each frame's
+lumens into the paper's vanishing-point heading, published on `heading`."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+from services.depth.core import DepthCore
+from services.depth.service import run
+from shared.messages import DepthEncoding
+from shared.service import serve, service_parser
+
+DEFAULT_WEIGHTS = Path(__file__).resolve().parents[2] / "models" / "depth_unet.pt"
+
+
+def build_parser():
+    parser = service_parser("depth", __doc__)
+    parser.add_argument(
+        "--method",
+        choices=("network", "photometric"),
+        default="network",
+        help="network: the trained U-Net; photometric: weight-free 1/r^2 shading",
+    )
+    parser.add_argument("--weights", default=str(DEFAULT_WEIGHTS), help="depth U-Net weights (.pt)")
+    parser.add_argument("--threads", type=int, default=1, help="torch threads (2 cores are shared)")
+    parser.add_argument(
+        "--encoding",
+        choices=[e.value for e in DepthEncoding],
+        default="float16",
+        help="how depth maps travel",
+    )
+    return parser
+
+
+def make_run(args):
+    if args.method == "network":
+        from services.depth.network import load_depth_net, predict_depth_mm
+
+        model = load_depth_net(args.weights, args.threads)
+        estimate = lambda image: predict_depth_mm(model, image)  # noqa: E731
+    else:
+        from services.depth.photometric import photometric_depth_mm as estimate
+    core = DepthCore(estimate, DepthEncoding(args.encoding))
+    return lambda bus, stop: run(bus, core, stop)
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    return serve("depth", args, lambda: make_run(args))
+
+
+if __name__ == "__main__":
+    sys.exit(main())

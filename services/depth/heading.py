@@ -1,0 +1,96 @@
+"""The vanishing-point heading, exactly as the paper's equations state it.
+
+For each lumen box B_i on the depth map D of the same frame:
+
+1. the depth sub-map D_i inside the box (clipped to the image);
+2. Omega_i: its pixels deeper than the box's 80th percentile of depth;
+3. the refined centre (u_i, v_i): the centroid of Omega_i;
+4. the ray r_i = K^-1 [u_i, v_i, 1] / |K^-1 [u_i, v_i, 1]|;
+5. the weight w_i = 1 / (eps + median(D_i)), which favours closer lumens;
+
+then d = sum w_i r_i / |sum w_i r_i|, theta = atan2(d_x, d_z) and
+phi = atan2(d_y, d_z), all in the camera frame (OpenCV: z forward).
+
+Two notes on reading the paper. Its heading angles are these camera-frame
+tangent angles, not the body-frame (phi, theta) of its kinematic model and
+observer (theta = arccos d_x there, with x forward); the two agree only to
+first order near the optical axis, so the observer is fed the direction
+vector, rotated into the world frame, and never these angles. And eps only
+guards a zero median: the paper says eps << 1, in the depth map's unit (mm).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+
+DEEP_PERCENTILE = 80.0
+EPS_MM = 1e-3
+
+
+@dataclasses.dataclass(frozen=True)
+class LumenRay:
+    track_id: int
+    centre_uv: tuple[float, float]  # refined centre, px
+    ray_cam: np.ndarray  # unit ray, camera frame
+    weight: float  # 1 / (eps + median depth in the box), 1/mm
+
+
+@dataclasses.dataclass(frozen=True)
+class HeadingEstimate:
+    valid: bool
+    d_cam: np.ndarray
+    theta: float
+    phi: float
+    rays: tuple[LumenRay, ...]
+
+
+def lumen_ray(
+    depth_mm: np.ndarray,
+    box_xyxy: np.ndarray,
+    K: np.ndarray,
+    track_id: int = 0,
+    percentile: float = DEEP_PERCENTILE,
+    eps_mm: float = EPS_MM,
+) -> LumenRay | None:
+    """The refined centre, ray and weight of one box; None if the box holds no valid depth."""
+    h, w = depth_mm.shape
+    x1, y1, x2, y2 = np.asarray(box_xyxy, dtype=np.float64)
+    c1, r1 = int(np.clip(np.floor(x1), 0, w)), int(np.clip(np.floor(y1), 0, h))
+    c2, r2 = int(np.clip(np.ceil(x2), 0, w)), int(np.clip(np.ceil(y2), 0, h))
+    if c2 <= c1 or r2 <= r1:
+        return None
+    sub = depth_mm[r1:r2, c1:c2]
+    valid = np.isfinite(sub) & (sub > 0)
+    if not valid.any():
+        return None
+    values = sub[valid]
+    threshold = np.percentile(values, percentile)
+    deep = valid & (sub > threshold)
+    if not deep.any():  # a flat box: every pixel sits at the threshold
+        deep = valid & (sub >= threshold)
+    rows, cols = np.nonzero(deep)
+    u, v = c1 + cols.mean(), r1 + rows.mean()
+    ray = np.linalg.solve(K, np.array([u, v, 1.0]))
+    return LumenRay(
+        track_id, (float(u), float(v)), ray / np.linalg.norm(ray), 1.0 / (eps_mm + float(np.median(values)))
+    )
+
+
+def vanishing_heading(
+    depth_mm: np.ndarray, boxes_xyxy: np.ndarray, K: np.ndarray, track_ids: np.ndarray | None = None
+) -> HeadingEstimate:
+    """The weighted mean of the lumens' rays; invalid (not made up) when no lumen gives a ray."""
+    boxes = np.asarray(boxes_xyxy, dtype=np.float64).reshape(-1, 4)
+    ids = np.arange(len(boxes)) if track_ids is None else np.asarray(track_ids)
+    rays = tuple(
+        r
+        for r in (lumen_ray(depth_mm, b, K, int(i)) for b, i in zip(boxes, ids, strict=True))
+        if r is not None
+    )
+    if not rays:
+        return HeadingEstimate(False, np.zeros(3), 0.0, 0.0, ())
+    total = sum(r.weight * r.ray_cam for r in rays)
+    d = total / np.linalg.norm(total)
+    return HeadingEstimate(True, d, float(np.arctan2(d[0], d[2])), float(np.arctan2(d[1], d[2])), rays)

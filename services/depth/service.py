@@ -1,0 +1,42 @@
+"""The depth service: frames in, depth maps out; lumens of the same frame in, headings out."""
+
+from __future__ import annotations
+
+import logging
+import threading
+
+from services.depth.core import DepthCore
+from shared.bus import Bus
+from shared.errors import MessageError
+from shared.messages import Stream
+
+log = logging.getLogger(__name__)
+
+
+def run(bus: Bus, core: DepthCore, stop: threading.Event) -> None:
+    frames = bus.subscribe(Stream.FRAME)
+    lumens = bus.subscribe(Stream.LUMENS)
+    bus.announce()
+    while not stop.is_set():
+        if not bus.wait(0.1):
+            continue
+        # Lumens first: they are small and may complete a join with a depth already computed.
+        while (item := lumens.pop()) is not None:
+            tracks = bus.decode(Stream.LUMENS, item)
+            if tracks is not None and (heading := core.update_lumens(tracks)) is not None:
+                bus.publish(Stream.HEADING, heading)
+        item = frames.pop()
+        if item is None:
+            continue
+        frame = bus.decode(Stream.FRAME, item)
+        if frame is None:
+            continue
+        try:
+            depth, heading = core.update_frame(frame)
+        except MessageError as exc:
+            bus.stats.decode_error(Stream.FRAME.value)
+            log.warning("depth: dropped frame %d: %s", frame.seq, exc)
+            continue
+        bus.publish(Stream.DEPTH, depth)
+        if heading is not None:
+            bus.publish(Stream.HEADING, heading)

@@ -1,0 +1,75 @@
+import numpy as np
+import pytest
+
+from services.depth.heading import lumen_ray, vanishing_heading
+from shared.camera import Intrinsics
+from shared.geometry import T_world_cam_from_state
+from sim.lumens import lumen_boxes
+from sim.mesh import mesh_from_tree
+from sim.render import Appearance, Renderer
+from tests.sim.conftest import straight_tube
+
+INTR = Intrinsics(128, 128, 120.0, 120.0, 63.5, 63.5)
+
+
+def _blob_depth(centre=(80, 40), size=(128, 128)):
+    v, u = np.mgrid[0 : size[1], 0 : size[0]]
+    return (10.0 + 50.0 * np.exp(-((u - centre[0]) ** 2 + (v - centre[1]) ** 2) / 40.0)).astype(np.float32)
+
+
+def test_the_refined_centre_is_the_centroid_of_the_deepest_fifth():
+    depth = _blob_depth()
+    ray = lumen_ray(depth, np.array([60, 20, 100, 60]), INTR.K, track_id=4)
+    assert ray.track_id == 4
+    assert ray.centre_uv == pytest.approx((80, 40), abs=0.5)
+    expected = np.linalg.solve(INTR.K, [80, 40, 1.0])
+    assert np.allclose(ray.ray_cam, expected / np.linalg.norm(expected), atol=5e-3)
+    assert ray.weight == pytest.approx(1 / (1e-3 + np.median(depth[20:60, 60:100])))
+
+
+def test_closer_lumens_weigh_more_and_the_mean_is_weighted():
+    near = np.full((128, 128), 10.0, np.float32)
+    near[:, 64:] = 40.0
+    boxes = np.array([[10, 50, 30, 70], [90, 50, 110, 70]])
+    heading = vanishing_heading(near, boxes, INTR.K, np.array([1, 2]))
+    w = [r.weight for r in heading.rays]
+    assert w[0] == pytest.approx(4 * w[1], rel=1e-3)
+    expected = w[0] * heading.rays[0].ray_cam + w[1] * heading.rays[1].ray_cam
+    assert np.allclose(heading.d_cam, expected / np.linalg.norm(expected))
+    assert heading.theta == pytest.approx(np.arctan2(heading.d_cam[0], heading.d_cam[2]))
+    assert heading.phi == pytest.approx(np.arctan2(heading.d_cam[1], heading.d_cam[2]))
+
+
+def test_no_lumen_gives_an_invalid_heading_not_a_made_up_one():
+    depth = _blob_depth()
+    assert not vanishing_heading(depth, np.zeros((0, 4)), INTR.K).valid
+    outside = vanishing_heading(depth, np.array([[200, 200, 260, 260]]), INTR.K)
+    assert not outside.valid and outside.rays == ()
+    clipped = vanishing_heading(depth, np.array([[-40, 20, 100, 60]]), INTR.K)
+    assert clipped.valid
+
+
+@pytest.fixture(scope="module")
+def tube():
+    tree = straight_tube()
+    return tree, Renderer(mesh_from_tree(tree, voxel_mm=0.3), INTR, Appearance(noise_sigma=0, blur=0))
+
+
+def _heading(tube, T):
+    tree, renderer = tube
+    render = renderer.render(T)
+    boxes = lumen_boxes(render, tree, 0, tree[0].radius_start_mm)
+    return vanishing_heading(render.depth_mm, np.array([b.box_xyxy for b in boxes]), INTR.K)
+
+
+def test_a_straight_tube_gives_a_heading_along_the_optical_axis(tube):
+    heading = _heading(tube, T_world_cam_from_state(np.array([10.0, 0, 0]), 0.0, 0.0))
+    assert np.degrees(np.arccos(heading.d_cam[2])) < 1.5
+
+
+@pytest.mark.parametrize("yaw_deg", [8.0, 15.0])
+def test_a_yawed_camera_gives_theta_of_about_the_yaw(tube, yaw_deg):
+    # theta (the model's bend) turns the camera toward +x_cam, so the tube axis appears at -yaw.
+    heading = _heading(tube, T_world_cam_from_state(np.array([10.0, 0, 0]), 0.0, np.radians(yaw_deg)))
+    assert np.degrees(heading.theta) == pytest.approx(-yaw_deg, abs=2.0)
+    assert abs(np.degrees(heading.phi)) < 1.5
