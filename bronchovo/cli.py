@@ -324,7 +324,10 @@ def _add_train(sub) -> None:
         "--unlabelled", default=None, help="a folder of unlabelled frames (sim or your own real ones)"
     )
     det.add_argument(
-        "--pseudo-conf", type=float, default=0.5, help="keep pseudo-labels above this confidence"
+        "--pseudo-conf", type=float, default=0.25, help="keep pseudo-labels above this confidence"
+    )
+    det.add_argument(
+        "--stage1", default=None, help="start from these stage-1 weights instead of training them"
     )
     det.add_argument("--finetune-epochs", type=int, default=4)
     det.add_argument("--label-weight", type=int, default=2, help="labelled images count this many times")
@@ -373,67 +376,38 @@ def _cmd_train(args) -> int:
         args.pseudo_conf,
         args.finetune_epochs,
         args.label_weight,
+        args.stage1,
     )
+    metrics = {"stage1": validate(result.stage1, args.data, args.imgsz)}
+    chosen = "stage1"
+    if result.final != result.stage1:
+        metrics["stage2"] = validate(result.final, args.data, args.imgsz)
+        # The pseudo-label stage is kept only if it helps on the validation trees.
+        if metrics["stage2"]["map50_95"] >= metrics["stage1"]["map50_95"]:
+            chosen = "stage2"
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-    shutil.copy(result.final, args.out)
-    metrics = {
-        "stage1": validate(result.stage1, args.data, args.imgsz),
-        "final": validate(result.final, args.data, args.imgsz),
-    }
+    shutil.copy(result.stage1 if chosen == "stage1" else result.final, args.out)
     card = {
         "data": str(args.data),
         "params": vars(args),
         "pseudo_images": result.pseudo_images,
         "pseudo_boxes": result.pseudo_boxes,
         "val_metrics": metrics,
+        "shipped": chosen,
     }
     Path(args.out).with_suffix(".json").write_text(json.dumps(card, indent=2, default=str))
-    print(json.dumps(metrics, indent=2))
+    print(json.dumps(metrics, indent=2), f"\nshipped: {chosen}")
     return 0
 
 
 def _cmd_demo(args) -> int:
-    """The main job on the built-in simulator, as far as the pipeline is built today."""
     from pathlib import Path
 
-    from bronchovo import launcher
-    from services.recorder.info import format_info, recording_info
-    from sim import outputs
-    from sim.simulation import SimConfig
+    from bronchovo.demo import run_demo
 
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-    print("bronchovo demo: a simulated fly-through through the pipeline as it stands today")
-    for name in launcher.PIPELINE_ORDER:
-        print(f"  {name:<9} {'ready' if name in launcher.AVAILABLE else 'not built yet'}")
-    for verb, what in NOT_BUILT.items():
-        print(f"  missing: {what} (`bronchovo {verb}`)")
-    recording = out / "demo.mcap"
-    print(
-        f"\n1. streaming {args.duration:g} s of simulated bronchoscopy (seed {args.seed}) over Zenoh into "
-        f"{recording} ..."
-    )
-    commands = launcher.plan(
-        f"sim:{args.seed}",
-        ("source", "recorder"),
-        str(recording),
-        scope="demo",
-        source_args=("--rate", "max", "--sim-duration", str(args.duration)),
-    )
     stop = threading.Event()
     install_stop_handlers(stop)
-    code = launcher.run(commands, None, str(out / "logs"), stop)
-    if code != 0:
-        return code
-    print(format_info(recording_info(recording)))
-    sheet = out / "demo_sheet.png"
-    print(f"\n2. a contact sheet of the fly-through with its ground-truth lumen boxes: {sheet}")
-    outputs.write_preview(
-        sheet, [args.seed], 6, SimConfig(duration_s=args.duration), boxes=True, randomize=False
-    )
-    print("\nStill to come: lumen detection, depth and heading, VO and looming, and the fused pose")
-    print("(issues #4, #5, #6). Until then the demo stops at the recorded simulation.")
-    return 0
+    return run_demo(Path(args.out), args.seed, args.duration, stop)
 
 
 def _not_built(verb: str):
@@ -455,7 +429,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     demo.add_argument("--out", default="bronchovo-demo", help="folder for the recording, logs and pictures")
     demo.add_argument("--seed", type=int, default=0, help="simulated airway and fly-through")
-    demo.add_argument("--duration", type=float, default=20.0, help="seconds of simulated bronchoscopy")
+    demo.add_argument("--duration", type=float, default=15.0, help="seconds of simulated bronchoscopy")
     _add_up(sub)
     _add_record(sub)
     _add_bench(sub)

@@ -192,6 +192,10 @@ class Renderer:
             ]
         ).astype(np.float32)
         self._vignette = self._vignette_map()
+        # The contrast power and the sRGB curve as one table: a power per pixel costs more than the lookup.
+        self._tone_lut = (
+            np.linspace(0, 1, 4096) ** (appearance.contrast / appearance.gamma) * 255 + 0.5
+        ).astype(np.uint8)
         self._exposure: float | None = None
 
     def _vignette_map(self) -> np.ndarray:
@@ -235,8 +239,9 @@ class Renderer:
             image = image + rng.standard_normal(image.shape, dtype=np.float32) * (
                 shot + app.noise_sigma * 0.3
             )
-        srgb = np.clip(image, 0, 1) ** (app.contrast / app.gamma)
-        bgr = (srgb[..., ::-1] * 255 + 0.5).astype(np.uint8)
+        levels = len(self._tone_lut) - 1
+        index = (np.clip(image, 0, 1) * levels).astype(np.int32)
+        bgr = np.ascontiguousarray(self._tone_lut[index][..., ::-1])
         depth = np.where(ok, t * self.rays_cam[:, 2], 0.0).reshape(h, w).astype(np.float32)
         return RenderResult(
             bgr, depth, t.reshape(h, w).astype(np.float32), branch.reshape(h, w).astype(np.int32)

@@ -40,6 +40,13 @@ class TrainParams:
     threads: int = 2
     seed: int = 0
     patience: int = 100
+    lr0: float = 0.01  # ultralytics' default for training from scratch
+    warmup_epochs: float = 3.0
+
+
+# Fine-tuning from the stage-1 weights: a tenth of the learning rate and no warm-up,
+# whose high bias learning rate would first undo what stage 1 learnt.
+FINETUNE = {"lr0": 0.001, "warmup_epochs": 0.0}
 
 
 def offline_ultralytics(threads: int) -> None:
@@ -74,7 +81,10 @@ def train_yolo(
         exist_ok=True,
         seed=params.seed,
         deterministic=True,
-        pretrained=False,
+        # ultralytics drops a .pt model's weights unless told they are the pretrained ones.
+        pretrained=str(init) if str(init).endswith(".pt") else False,
+        lr0=params.lr0,
+        warmup_epochs=params.warmup_epochs,
         patience=params.patience,
         verbose=True,
         # The simulator already randomises appearance; keep geometric augmentation
@@ -192,12 +202,18 @@ def train_two_stage(
     pseudo_conf: float,
     finetune_epochs: int,
     label_weight: int,
+    stage1: str | Path | None = None,
 ) -> TwoStageResult:
-    """Stage 1 on labels; stage 2 (when an unlabelled folder is given) on labels + pseudo-labels."""
+    """Stage 1 on labels (or given stage-1 weights); stage 2, when an unlabelled folder is given,
+    on labels plus pseudo-labels."""
     runs = Path(runs)
     if unlabelled_dir is not None and not Path(unlabelled_dir).is_dir():
         raise ConfigError(f"unlabelled folder not found: {unlabelled_dir}")
-    stage1 = train_yolo(data_yaml, runs / "stage1", params)
+    if stage1 is None:
+        stage1 = train_yolo(data_yaml, runs / "stage1", params)
+    elif not Path(stage1).is_file():
+        raise ConfigError(f"stage-1 weights not found: {stage1}")
+    stage1 = Path(stage1)
     if unlabelled_dir is None:
         return TwoStageResult(stage1, stage1)
     unlabelled = list_images(unlabelled_dir)  # listed now: the folder may be filled while stage 1 runs
@@ -210,9 +226,8 @@ def train_two_stage(
         label_weight,
         runs / "mixture",
     )
-    stage2 = train_yolo(
-        mixture, runs / "stage2", dataclasses.replace(params, epochs=finetune_epochs), init=str(stage1)
-    )
+    finetune = dataclasses.replace(params, epochs=finetune_epochs, **FINETUNE)
+    stage2 = train_yolo(mixture, runs / "stage2", finetune, init=str(stage1))
     return TwoStageResult(stage1, stage2, n_images, n_boxes)
 
 

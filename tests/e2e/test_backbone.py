@@ -360,4 +360,6 @@ def test_the_demo_runs_with_no_setup(tmp_path):
     )
     assert result.returncode == 0, result.stderr
     assert "bronchovo/demo/frame" in result.stdout and "not built yet" in result.stdout
+    for stream in ("lumens", "depth", "heading"):
+        assert f"bronchovo/demo/{stream}" in result.stdout
     assert (tmp_path / "demo_sheet.png").stat().st_size > 10_000
