@@ -40,13 +40,15 @@ class TrainParams:
     threads: int = 2
     seed: int = 0
     patience: int = 100
-    lr0: float = 0.01  # ultralytics' default for training from scratch
+    # AdamW at 0.002 is what ultralytics' optimizer=auto picks for runs this short; it is named
+    # explicitly because "auto" silently ignores lr0, which fine-tuning needs.
+    lr0: float = 0.002
     warmup_epochs: float = 3.0
 
 
-# Fine-tuning from the stage-1 weights: a tenth of the learning rate and no warm-up,
+# Fine-tuning from the stage-1 weights: a quarter of the learning rate and no warm-up,
 # whose high bias learning rate would first undo what stage 1 learnt.
-FINETUNE = {"lr0": 0.001, "warmup_epochs": 0.0}
+FINETUNE = {"lr0": 0.0005, "warmup_epochs": 0.0}
 
 
 def offline_ultralytics(threads: int) -> None:
@@ -83,6 +85,7 @@ def train_yolo(
         deterministic=True,
         # ultralytics drops a .pt model's weights unless told they are the pretrained ones.
         pretrained=str(init) if str(init).endswith(".pt") else False,
+        optimizer="AdamW",
         lr0=params.lr0,
         warmup_epochs=params.warmup_epochs,
         patience=params.patience,
