@@ -28,7 +28,7 @@ MODELS = Path(__file__).resolve().parents[1] / "models"
 TARGET_MS = {"detector": 25.0, "depth": 25.0}
 
 
-def _time_ms(fn, inputs: list, warmup: int = 3) -> dict[str, float]:
+def _time_ms(fn, inputs: list, warmup: int = 10) -> dict[str, float]:
     for x in inputs[:warmup]:
         fn(x)
     times = []
