@@ -156,3 +156,15 @@ def wait_until(predicate, timeout: float = 10.0, interval: float = 0.05) -> bool
 def wait_alive(bus, services: tuple[str, ...], timeout: float = 15.0) -> None:
     missing = bus.wait_for(services, timeout, threading.Event())
     assert not missing, f"services not alive: {missing}"
+
+
+def run_cli(*args: str, timeout: float = 300) -> subprocess.CompletedProcess:
+    """``bronchovo ARGS`` as a user runs it, from the repository, with its output captured."""
+    return subprocess.run(
+        [sys.executable, "-m", "bronchovo.cli", *args],
+        cwd=REPO,
+        env=service_env(),
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+    )

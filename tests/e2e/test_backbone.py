@@ -20,6 +20,7 @@ from shared.messages import SCHEMA_VERSION, Frame, FrameEncoding, Stream
 from tests.helpers import (
     REPO,
     every_message,
+    run_cli,
     service_env,
     start_service,
     wait_alive,
@@ -32,14 +33,7 @@ N_IMAGES = 12
 
 
 def _up(*args: str, timeout: float = 60) -> subprocess.CompletedProcess:
-    return subprocess.run(
-        [sys.executable, "-m", "bronchovo.cli", "up", *args],
-        cwd=REPO,
-        env=service_env(),
-        capture_output=True,
-        text=True,
-        timeout=timeout,
-    )
+    return run_cli("up", *args, timeout=timeout)
 
 
 def _frames(path) -> list[Frame]:
@@ -81,14 +75,7 @@ def test_replaying_the_recording_through_a_second_recorder_gives_the_same_frames
 
 def test_record_info_reads_the_recording(recorded):
     _paths, out = recorded
-    result = subprocess.run(
-        [sys.executable, "-m", "bronchovo.cli", "record", "info", str(out), "--json"],
-        cwd=REPO,
-        env=service_env(),
-        capture_output=True,
-        text=True,
-        timeout=60,
-    )
+    result = run_cli("record", "info", str(out), "--json", timeout=60)
     info = json.loads(result.stdout)
     assert info["channels"]["bronchovo/default/frame"]["count"] == N_IMAGES
     assert info["channels"]["bronchovo/default/frame"]["rate_hz"] == pytest.approx(30, rel=0.3)
@@ -314,26 +301,7 @@ def test_the_live_sim_source_streams_the_same_truth_as_sim_sequence(tmp_path):
     assert [f.seq for f in frames] == list(range(30)) and [t.seq for t in truths] == list(range(30))
     assert all(f.stamp_ns == t.stamp_ns for f, t in zip(frames, truths, strict=True))
     seq_dir = tmp_path / "seq"
-    cli = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "bronchovo.cli",
-            "sim",
-            "sequence",
-            "--seed",
-            "4",
-            "--duration",
-            "3",
-            "--out",
-            str(seq_dir),
-        ],
-        cwd=REPO,
-        env=service_env(),
-        capture_output=True,
-        text=True,
-        timeout=180,
-    )
+    cli = run_cli("sim", "sequence", "--seed", "4", "--duration", "3", "--out", str(seq_dir), timeout=180)
     assert cli.returncode == 0, cli.stderr
     reference = read_tum(seq_dir / "groundtruth.tum")
     streamed = np.stack([t.T_world_cam for t in truths])
@@ -350,14 +318,7 @@ def json_K(seq_dir):
 
 
 def test_the_demo_runs_with_no_setup(tmp_path):
-    result = subprocess.run(
-        [sys.executable, "-m", "bronchovo.cli", "demo", "--out", str(tmp_path), "--duration", "3"],
-        cwd=REPO,
-        env=service_env(),
-        capture_output=True,
-        text=True,
-        timeout=300,
-    )
+    result = run_cli("demo", "--out", str(tmp_path), "--duration", "3", timeout=300)
     assert result.returncode == 0, result.stderr
     assert "bronchovo/demo/frame" in result.stdout and "not built yet" in result.stdout
     for stream in ("lumens", "depth", "heading"):

@@ -1,42 +1,30 @@
 """The detector and depth services as real processes over Zenoh, on a simulated fly-through."""
 
-import subprocess
-import sys
-
 import pytest
 
 from services.recorder.reading import iter_recorded
 from shared.messages import DepthMap, Frame, Heading, LumenTracks, Stream
-from tests.helpers import REPO, service_env
+from tests.helpers import run_cli
 
 pytestmark = pytest.mark.e2e
 
 
 def test_lumens_depth_and_heading_follow_every_frame_they_come_from(tmp_path):
     out = tmp_path / "perception.mcap"
-    result = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "bronchovo.cli",
-            "up",
-            "--source",
-            "sim:7",
-            "--only",
-            "source,detector,depth,recorder",
-            "--record",
-            str(out),
-            "--rate",
-            "5",
-            "--sim-duration",
-            "4",
-            "--log-dir",
-            str(tmp_path / "logs"),
-        ],
-        cwd=REPO,
-        env=service_env(),
-        capture_output=True,
-        text=True,
+    result = run_cli(
+        "up",
+        "--source",
+        "sim:7",
+        "--only",
+        "source,detector,depth,recorder",
+        "--record",
+        str(out),
+        "--rate",
+        "5",
+        "--sim-duration",
+        "4",
+        "--log-dir",
+        str(tmp_path / "logs"),
         timeout=300,
     )
     assert result.returncode == 0, result.stderr

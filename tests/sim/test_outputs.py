@@ -1,29 +1,16 @@
 import json
-import subprocess
-import sys
 
 import cv2
 import numpy as np
 
 from shared.trajectory import read_tum
 from sim.outputs import depth_from_png
-from tests.helpers import REPO, service_env
-
-
-def _cli(*args: str) -> subprocess.CompletedProcess:
-    return subprocess.run(
-        [sys.executable, "-m", "bronchovo.cli", *args],
-        cwd=REPO,
-        env=service_env(),
-        capture_output=True,
-        text=True,
-        timeout=300,
-    )
+from tests.helpers import run_cli
 
 
 def test_sim_sequence_writes_every_output(tmp_path):
     out = tmp_path / "seq"
-    result = _cli(
+    result = run_cli(
         "sim",
         "sequence",
         "--seed",
@@ -65,13 +52,13 @@ def test_sim_sequence_writes_every_output(tmp_path):
 
 
 def test_bad_sim_arguments_are_one_clear_error(tmp_path):
-    result = _cli("sim", "sequence", "--size", "big", "--out", str(tmp_path))
+    result = run_cli("sim", "sequence", "--size", "big", "--out", str(tmp_path))
     assert result.returncode == 1 and "expected WxH" in result.stderr
 
 
 def test_sim_dataset_is_ultralytics_ready_with_depth_pairs(tmp_path):
     out = tmp_path / "ds"
-    result = _cli(
+    result = run_cli(
         "sim",
         "dataset",
         "--out",
@@ -106,7 +93,7 @@ def test_sim_dataset_is_ultralytics_ready_with_depth_pairs(tmp_path):
 
 
 def test_sim_preview_writes_a_contact_sheet(tmp_path):
-    result = _cli(
+    result = run_cli(
         "sim",
         "preview",
         "--out",
