@@ -24,9 +24,10 @@ from services.depth.network import depth_metrics, load_depth_net, predict_depth_
 from services.depth.photometric import photometric_depth_mm
 from services.detector.model import DetectorParams, LumenDetector
 from services.detector.sort import SortTracker
+from shared.paths import models_dir
 from sim.simulation import SimConfig, Simulation
 
-MODELS = Path(__file__).resolve().parents[1] / "models"
+MODELS = models_dir()
 
 
 def _summary(values: list[float]) -> dict[str, float]:

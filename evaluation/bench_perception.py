@@ -22,9 +22,10 @@ from services.depth.network import load_depth_net, predict_depth_mm
 from services.depth.photometric import photometric_depth_mm
 from services.detector.model import DetectorParams, LumenDetector
 from services.detector.sort import SortTracker
+from shared.paths import models_dir
 from sim.simulation import SimConfig, Simulation
 
-MODELS = Path(__file__).resolve().parents[1] / "models"
+MODELS = models_dir()
 TARGET_MS = {"detector": 25.0, "depth": 25.0}
 
 

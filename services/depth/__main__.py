@@ -4,14 +4,14 @@ lumens into the paper's vanishing-point heading, published on `heading`."""
 from __future__ import annotations
 
 import sys
-from pathlib import Path
 
 from services.depth.core import DepthCore
 from services.depth.service import run
 from shared.messages import DepthEncoding
+from shared.paths import models_dir
 from shared.service import serve, service_parser
 
-DEFAULT_WEIGHTS = Path(__file__).resolve().parents[2] / "models" / "depth_unet.pt"
+DEFAULT_WEIGHTS = models_dir() / "depth_unet.pt"
 
 
 def build_parser():

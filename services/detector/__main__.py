@@ -3,16 +3,15 @@
 from __future__ import annotations
 
 import sys
-from pathlib import Path
 
 from services.detector.core import DetectorCore
 from services.detector.model import DetectorParams, LumenDetector
 from services.detector.service import run
 from services.detector.sort import SortParams
+from shared.paths import models_dir
 from shared.service import serve, service_parser
 
-MODELS = Path(__file__).resolve().parents[2] / "models"
-DEFAULT_WEIGHTS = MODELS / "lumen_yolov8n.onnx"
+DEFAULT_WEIGHTS = models_dir() / "lumen_yolov8n.onnx"
 
 
 def build_parser():
