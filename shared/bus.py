@@ -109,6 +109,20 @@ class BusBase:
         self.stats.received(stream.value, getattr(message, "stamp_ns", None), item.recv_ns)
         return message
 
+    def decode_frame(self, item: Received) -> Message | None:
+        """Decode a frame and its image; a JPEG that does not decode counts as a bad message."""
+        frame = self.decode(Stream.FRAME, item)
+        if frame is None:
+            return None
+        try:
+            frame.image()
+        except MessageError as exc:
+            n = self.stats.decode_error(Stream.FRAME.value)
+            if n <= LOG_FIRST or n % LOG_EVERY == 0:
+                log.warning("%s: dropped frame %d: %s", self.service, frame.seq, exc)
+            return None
+        return frame
+
     def sync_dropped(self) -> None:
         for name, inbox in self._inboxes.items():
             self.stats.set_dropped(name, inbox.dropped)

@@ -192,12 +192,20 @@ class Frame(Message):
         return cls(seq, stamp_ns, width, height, encoding, data, np.asarray(K, dtype=np.float64))
 
     def image(self) -> np.ndarray:
-        """The image as HxWx3 uint8 BGR; raises MessageError if a JPEG does not decode."""
+        """The image as HxWx3 uint8 BGR; raises MessageError if a JPEG does not decode.
+
+        A JPEG is decoded once per message and kept (a consumer may ask more than once).
+        """
+        cached = self.__dict__.get("_image")
+        if cached is not None:
+            return cached
         if self.encoding is FrameEncoding.BGR8:
-            return np.frombuffer(self.data, np.uint8).reshape(self.height, self.width, 3)
-        image = cv2.imdecode(np.frombuffer(self.data, np.uint8), cv2.IMREAD_COLOR)
-        if image is None or image.shape[:2] != (self.height, self.width):
-            raise MessageError(self.STREAM.value, "data", "JPEG does not decode to the stated size")
+            image = np.frombuffer(self.data, np.uint8).reshape(self.height, self.width, 3)
+        else:
+            image = cv2.imdecode(np.frombuffer(self.data, np.uint8), cv2.IMREAD_COLOR)
+            if image is None or image.shape[:2] != (self.height, self.width):
+                raise MessageError(self.STREAM.value, "data", "JPEG does not decode to the stated size")
+        self.__dict__["_image"] = image  # a cache, not a field: frozen still holds for the message
         return image
 
 

@@ -2,15 +2,11 @@
 
 from __future__ import annotations
 
-import logging
 import threading
 
 from services.depth.core import DepthCore
 from shared.bus import Bus
-from shared.errors import MessageError
 from shared.messages import Stream
-
-log = logging.getLogger(__name__)
 
 
 def run(bus: Bus, core: DepthCore, stop: threading.Event) -> None:
@@ -28,15 +24,10 @@ def run(bus: Bus, core: DepthCore, stop: threading.Event) -> None:
         item = frames.pop()
         if item is None:
             continue
-        frame = bus.decode(Stream.FRAME, item)
+        frame = bus.decode_frame(item)
         if frame is None:
             continue
-        try:
-            depth, heading = core.update_frame(frame)
-        except MessageError as exc:
-            bus.stats.decode_error(Stream.FRAME.value)
-            log.warning("depth: dropped frame %d: %s", frame.seq, exc)
-            continue
+        depth, heading = core.update_frame(frame)
         bus.publish(Stream.DEPTH, depth)
         if heading is not None:
             bus.publish(Stream.HEADING, heading)

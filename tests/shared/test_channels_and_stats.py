@@ -45,3 +45,19 @@ def test_fake_bus_counts_bad_messages_and_keeps_going():
     counters = bus.snapshot()["streams"]["truth"]
     assert counters["decode_errors"] == 2 and counters["received"] == 1 and counters["published"] == 1
     assert "latency_ms" in counters
+
+
+def test_a_frame_whose_jpeg_does_not_decode_is_a_counted_bad_message():
+    from shared.messages import Frame, FrameEncoding
+
+    bus = FakeBus("svc")
+    inbox = bus.subscribe(Stream.FRAME)
+    good = every_message()[1]
+    bus.publish(
+        Stream.FRAME, Frame(0, 1, good.width, good.height, FrameEncoding.JPEG, b"\xff\xd8 not a jpeg", good.K)
+    )
+    bus.publish(Stream.FRAME, good)
+    assert bus.decode_frame(inbox.pop()) is None
+    frame = bus.decode_frame(inbox.pop())
+    assert frame is not None and frame.image() is frame.image()  # decoded once, kept
+    assert bus.stats.counters("frame").decode_errors == 1
