@@ -20,10 +20,9 @@ import queue
 import time
 
 import numpy as np
-import zenoh
 
 from evaluation.loopback import session_pair
-from shared.bus import QOS, ZenohBus
+from shared.bus import ZenohBus, publisher_options
 from shared.keys import KeySpace
 from shared.messages import Frame, FrameEncoding, Stream
 
@@ -45,16 +44,8 @@ def _percentiles(values_ns: list[int]) -> dict[str, float]:
 
 def measure(size: int, n: int, burst: int, a, b) -> dict:
     keys = KeySpace(scope=f"bench{os.getpid()}")
-    qos = QOS[Stream.FRAME]
     raw_key = f"{keys.base}/raw"
-    raw_pub = a.declare_publisher(
-        raw_key,
-        congestion_control=zenoh.CongestionControl.DROP
-        if qos.drop_when_congested
-        else zenoh.CongestionControl.BLOCK,
-        priority=getattr(zenoh.Priority, qos.priority),
-        express=qos.express,
-    )
+    raw_pub = a.declare_publisher(raw_key, **publisher_options(Stream.FRAME))
     raw_q: queue.SimpleQueue = queue.SimpleQueue()
     raw_sub = b.declare_subscriber(raw_key, lambda s: raw_q.put(s.payload.to_bytes()))
     pub_bus, sub_bus = ZenohBus(a, keys, "bench-pub"), ZenohBus(b, keys, "bench-sub")

@@ -59,6 +59,19 @@ QOS: dict[Stream, StreamQos] = {
 }
 
 
+def publisher_options(stream: Stream, lossless: bool = False) -> dict:
+    """The zenoh ``declare_publisher`` keyword arguments for a stream's QoS."""
+    import zenoh
+
+    qos = QOS[stream]
+    drop = qos.drop_when_congested and not lossless
+    return {
+        "congestion_control": zenoh.CongestionControl.DROP if drop else zenoh.CongestionControl.BLOCK,
+        "priority": getattr(zenoh.Priority, qos.priority),
+        "express": qos.express,
+    }
+
+
 class Bus(Protocol):
     """What a service's adapter may use; ZenohBus and FakeBus both provide it."""
 
@@ -148,10 +161,7 @@ class ZenohBus(BusBase):
     """The bus over a zenoh.Session. Declares the service's liveliness token and stats queryable."""
 
     def __init__(self, session, keys: KeySpace, service: str) -> None:
-        import zenoh
-
         super().__init__(keys, service)
-        self._zenoh = zenoh
         self.session = session
         self._publishers = {}
         self._lossless: set[Stream] = set()
@@ -192,15 +202,8 @@ class ZenohBus(BusBase):
     def _publisher(self, stream: Stream):
         publisher = self._publishers.get(stream)
         if publisher is None:
-            z, qos = self._zenoh, QOS[stream]
-            drop = qos.drop_when_congested and stream not in self._lossless
-            congestion = z.CongestionControl.DROP if drop else z.CongestionControl.BLOCK
-            publisher = self.session.declare_publisher(
-                self.keys.stream(stream),
-                congestion_control=congestion,
-                priority=getattr(z.Priority, qos.priority),
-                express=qos.express,
-            )
+            options = publisher_options(stream, lossless=stream in self._lossless)
+            publisher = self.session.declare_publisher(self.keys.stream(stream), **options)
             self._publishers[stream] = publisher
         return publisher
 
