@@ -366,32 +366,12 @@ def load_centreline(path: str | Path) -> AirwayTree:
 
 
 def _tree_from_segments(segments: dict[int, dict]) -> AirwayTree:
-    # Renumber densely (AirwayTree indexes branches by id) and link children.
+    # Renumber densely in id order: AirwayTree indexes branches by id.
     order = sorted(segments)
     new_id = {old: i for i, old in enumerate(order)}
-    children: dict[int, list[int]] = {i: [] for i in range(len(order))}
-    generation: dict[int, int] = {}
+    rows = []
     for old in order:
-        p = segments[old]["parent"]
-        if p is not None:
-            children[new_id[p]].append(new_id[old])
-    for old in order:  # parents come first in id order only if the file says so; walk up instead
-        g, p = 0, segments[old]["parent"]
-        while p is not None:
-            g, p = g + 1, segments[p]["parent"]
-        generation[new_id[old]] = g
-    branches = tuple(
-        Branch(
-            id=new_id[old],
-            parent=None if segments[old]["parent"] is None else new_id[segments[old]["parent"]],
-            generation=generation[new_id[old]],
-            start=segments[old]["start"],
-            end=segments[old]["end"],
-            radius_start_mm=segments[old]["radius"],
-            radius_end_mm=segments[old]["radius"],
-            lobe="unknown",
-            children=tuple(children[new_id[old]]),
-        )
-        for old in order
-    )
-    return AirwayTree(branches)
+        seg = segments[old]
+        parent = None if seg["parent"] is None else new_id[seg["parent"]]
+        rows.append((seg["start"], seg["end"], seg["radius"], seg["radius"], parent))
+    return AirwayTree.from_segments(rows)

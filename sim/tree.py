@@ -103,19 +103,21 @@ class AirwayTree:
     def from_segments(
         cls, segments: list[tuple[np.ndarray, np.ndarray, float, float, int | None]]
     ) -> AirwayTree:
-        """A tree from (start, end, radius_start, radius_end, parent index) rows, parents first."""
+        """A tree from (start, end, radius_start, radius_end, parent index) rows, in any order."""
         children: dict[int, list[int]] = {i: [] for i in range(len(segments))}
         for i, (*_, parent) in enumerate(segments):
             if parent is not None:
                 children[parent].append(i)
-        branches, generation = [], {}
+        branches = []
         for i, (start, end, r0, r1, parent) in enumerate(segments):
-            generation[i] = 0 if parent is None else generation[parent] + 1
+            generation, up = 0, parent
+            while up is not None:  # a parent may come after its child, so walk up
+                generation, up = generation + 1, segments[up][4]
             branches.append(
                 Branch(
                     i,
                     parent,
-                    generation[i],
+                    generation,
                     np.asarray(start, float),
                     np.asarray(end, float),
                     float(r0),

@@ -75,3 +75,22 @@ def test_bad_mesh_inputs_name_the_path(tmp_path):
     (tmp_path / "c.json").write_text("{}")
     with pytest.raises(ConfigError, match="c.json"):
         load_centreline(tmp_path / "c.json")
+
+
+def test_a_centreline_polyline_becomes_chained_segments_whatever_the_id_order(tmp_path):
+    # Branch 0 has two segments; the second gets a fresh id (2), after its child branch 1.
+    (tmp_path / "c.json").write_text(
+        json.dumps(
+            {
+                "branches": [
+                    {"id": 0, "parent": None, "points": [[0, 0, 0], [40, 0, 0], [80, 0, 0]], "radius": 8},
+                    {"id": 1, "parent": 0, "points": [[80, 0, 0], [120, 10, 0]], "radius": 5},
+                ]
+            }
+        )
+    )
+    tree = load_centreline(tmp_path / "c.json")
+    assert [b.parent for b in tree.branches] == [None, 2, 0]
+    assert [b.generation for b in tree.branches] == [0, 2, 1]
+    assert tree[0].children == (2,) and tree[2].children == (1,)
+    assert tree.path_to(1) == [0, 2, 1]
