@@ -27,6 +27,7 @@ import functools
 import cv2
 import numpy as np
 
+from sim.mesh import round_cone_distance
 from sim.render import RenderResult
 from sim.tree import AirwayTree
 
@@ -59,15 +60,10 @@ class LumenBox:
 
 
 def branch_at(tree: AirwayTree, p: np.ndarray) -> int:
-    """The branch a point is in: the one whose tube it is deepest inside (largest r - distance)."""
-    best, best_id = -np.inf, 0
-    for b in tree.branches:
-        ab = b.end - b.start
-        t = float(np.clip(np.dot(p - b.start, ab) / np.dot(ab, ab), 0, 1))
-        inside = b.radius_at(t) - float(np.linalg.norm(p - (b.start + t * ab)))
-        if inside > best:
-            best, best_id = inside, b.id
-    return best_id
+    """The branch a point is in: the one whose tube it is deepest inside (most negative distance)."""
+    point = np.asarray(p, dtype=np.float64)[None]
+    distances = [round_cone_distance(point, b)[0][0] for b in tree.branches]
+    return tree.branches[int(np.argmin(distances))].id
 
 
 @functools.lru_cache(maxsize=256)

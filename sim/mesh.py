@@ -71,7 +71,7 @@ class AirwayMesh:
             return cls(**{k: data[k] for k in data.files}, tree=tree)
 
 
-def _round_cone_distance(points: np.ndarray, branch: Branch) -> tuple[np.ndarray, np.ndarray]:
+def round_cone_distance(points: np.ndarray, branch: Branch) -> tuple[np.ndarray, np.ndarray]:
     """Distance to the tube surface (negative inside) and the axial parameter t in [0, 1]."""
     a, ab = branch.start, branch.end - branch.start
     t = np.clip(((points - a) @ ab) / float(ab @ ab), 0.0, 1.0)
@@ -88,7 +88,7 @@ def tree_sdf(points: np.ndarray, branches: list[Branch], blend_mm: float) -> np.
     """Signed distance to the lumen wall, negative inside the airway."""
     out = np.full(len(points), np.inf)
     for b in branches:
-        d, _ = _round_cone_distance(points, b)
+        d, _ = round_cone_distance(points, b)
         out = d if not np.isfinite(out).any() else _smooth_min(out, d, blend_mm)
     return out
 
@@ -177,7 +177,7 @@ def airway_coordinates(vertices: np.ndarray, tree: AirwayTree, chunk: int = 8192
     for lo in range(0, n, chunk):
         p = vertices[lo : lo + chunk]
         for b in tree.branches:
-            d, t = _round_cone_distance(p, b)
+            d, t = round_cone_distance(p, b)
             d = np.abs(d)
             better = d < best[lo : lo + chunk]
             best[lo : lo + chunk][better] = d[better]
