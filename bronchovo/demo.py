@@ -18,6 +18,7 @@ from bronchovo import launcher
 from services.recorder.info import format_info, recording_info
 from services.recorder.reading import iter_recorded
 from shared.messages import Frame, Heading, LumenTracks, Stream
+from sim.outputs import draw_box
 
 STILL_TO_COME = "VO and looming, the observer's fused pose (issue #5) and the evaluation (issue #6)"
 SHEET_FRAMES = 6
@@ -27,11 +28,7 @@ def _draw(frame: Frame, tracks: LumenTracks | None, heading: Heading | None) -> 
     image = frame.image().copy()
     if tracks is not None:
         for t in tracks.tracks:
-            x1, y1, x2, y2 = (int(round(v)) for v in t.box_xyxy)
-            cv2.rectangle(image, (x1, y1), (x2, y2), (60, 230, 60), 1)
-            cv2.putText(
-                image, str(t.track_id), (x1 + 2, y1 + 11), cv2.FONT_HERSHEY_SIMPLEX, 0.35, (60, 230, 60), 1
-            )
+            draw_box(image, tuple(int(round(v)) for v in t.box_xyxy), str(t.track_id), (60, 230, 60))
     if heading is not None and heading.valid and heading.d_cam[2] > 0.05:
         u, v, w = frame.K @ heading.d_cam
         point = (int(round(u / w)), int(round(v / w)))

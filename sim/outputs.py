@@ -151,14 +151,18 @@ def write_yolo_dataset(
     return out
 
 
+def draw_box(image: np.ndarray, corners: tuple[int, int, int, int], label: str, colour_bgr) -> None:
+    """A labelled rectangle with inclusive pixel corners (x1, y1, x2, y2), drawn in place."""
+    x1, y1, x2, y2 = corners
+    cv2.rectangle(image, (x1, y1), (x2, y2), colour_bgr, 1)
+    cv2.putText(image, label, (x1 + 2, y1 + 11), cv2.FONT_HERSHEY_SIMPLEX, 0.35, colour_bgr, 1)
+
+
 def draw_lumens(image: np.ndarray, frame: SimFrame) -> np.ndarray:
     image = image.copy()
     for box in frame.lumens:
-        x1, y1, x2, y2 = box.box_xyxy
-        cv2.rectangle(image, (x1, y1), (x2 - 1, y2 - 1), (80, 255, 80), 1)
-        cv2.putText(
-            image, str(box.branch_id), (x1 + 2, y1 + 11), cv2.FONT_HERSHEY_SIMPLEX, 0.35, (80, 255, 80), 1
-        )
+        x1, y1, x2, y2 = box.box_xyxy  # x2, y2 exclusive
+        draw_box(image, (x1, y1, x2 - 1, y2 - 1), str(box.branch_id), (80, 255, 80))
     return image
 
 
