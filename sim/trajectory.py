@@ -139,6 +139,7 @@ class _Operator:
         self.speed = rng.uniform(*params.speed_mm_s)
         self.speed_goal = self.speed
         self.episode, self.episode_left = "cruise", 0.0
+        self.retract_speed = 0.0  # drawn when a retraction starts
         self.wobble = [(rng.uniform(*params.wobble_hz), rng.uniform(0, 2 * math.pi)) for _ in range(4)]
         self.offset = np.zeros(2)
         self.offset_goal = np.zeros(2)
@@ -158,7 +159,7 @@ class _Operator:
             elif draw < (p.pause_rate_hz + p.retract_rate_hz) * dt:
                 self.episode, self.episode_left = "retract", rng.uniform(*p.retract_s)
                 self.retract_speed = rng.uniform(*p.retract_speed_mm_s)
-        v = {"cruise": self.speed, "pause": 0.0}.get(self.episode, -getattr(self, "retract_speed", 0.0))
+        v = {"cruise": self.speed, "pause": 0.0, "retract": -self.retract_speed}[self.episode]
         wob = [p.wobble_rad_s * math.sin(2 * math.pi * f * t + ph) for f, ph in self.wobble]
         # Wall drift: a slowly wandering lateral goal, with occasional close approaches.
         self.approach_left -= dt
