@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import itertools
 import json
 import logging
 import os
@@ -170,19 +171,16 @@ def write_preview(
     out: str | Path, seeds: list[int], per_seed: int, base: SimConfig, boxes: bool, randomize: bool
 ) -> Path:
     """A contact sheet: one row per seed, frames spread over the fly-through."""
+    out = Path(out)
+    if not out.parent.is_dir():  # before the rendering, not after it
+        raise ConfigError(f"folder does not exist: {out.parent}")
     rows = []
     for seed in seeds:
         sim = Simulation(dataclasses.replace(base, seed=seed, randomize=randomize))
         step = max(1, len(sim) // per_seed)
-        frames = [draw_lumens(f.image_bgr, f) if boxes else f.image_bgr for f in sim.frames(step=step)][
-            :per_seed
-        ]
-        rows.append(np.hstack(frames))
-    sheet = np.vstack(rows)
-    out = Path(out)
-    if out.parent and not out.parent.exists():
-        raise ConfigError(f"folder does not exist: {out.parent}")
-    cv2.imwrite(str(out), sheet)
+        frames = itertools.islice(sim.frames(step=step), per_seed)  # render only what the sheet shows
+        rows.append(np.hstack([draw_lumens(f.image_bgr, f) if boxes else f.image_bgr for f in frames]))
+    cv2.imwrite(str(out), np.vstack(rows))
     return out
 
 
