@@ -130,6 +130,14 @@ def _add_bench(sub) -> None:
     hd.add_argument("--seeds", default="0-2", help="evaluation seeds")
     hd.add_argument("--duration", type=float, default=60.0)
     hd.add_argument("--json", default=None, metavar="FILE")
+    ob = verbs.add_parser(
+        "observer",
+        help="the paper's observer simulation study, the tuned variant and the update cost",
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    )
+    ob.add_argument("--png", default="observer_study.png", help="where the three panels go ('' for none)")
+    ob.add_argument("--tune", action="store_true", help="also re-run the grid search behind the tuned preset")
+    ob.add_argument("--json", default=None, metavar="FILE")
 
 
 def _cmd_bench(args) -> int:
@@ -145,6 +153,10 @@ def _cmd_bench(args) -> int:
         from evaluation.bench_accuracy_perception import bench_heading
 
         return bench_heading(_seed_list(args.seeds), args.duration, args.json)
+    if args.bench_verb == "observer":
+        from evaluation.bench_observer import main as bench
+
+        return bench(args.png or None, args.tune, args.json)
     if args.bench_verb == "bus":
         from evaluation.bench_bus import main as bench
 
