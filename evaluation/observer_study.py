@@ -31,6 +31,7 @@ import time
 from typing import Literal
 
 import numpy as np
+from scipy.spatial.transform import Rotation
 
 from services.observer.estimator import HighGainObserver, ObserverGains
 from shared.geometry import orthonormal_frame, unit
@@ -72,13 +73,6 @@ class StudyTrajectory:
     turn_deg: float
 
 
-def _rotate_about(v: np.ndarray, axis: np.ndarray, angle: float) -> np.ndarray:
-    """Rodrigues' rotation of ``v`` about the unit ``axis``."""
-    return (
-        v * math.cos(angle) + np.cross(axis, v) * math.sin(angle) + axis * (axis @ v) * (1 - math.cos(angle))
-    )
-
-
 def make_trajectory(config: StudyConfig, rng: np.random.Generator) -> StudyTrajectory:
     """A straight segment along world x from the origin, then a tangent arc in a random plane."""
     straight = rng.uniform(*config.straight_mm)
@@ -111,7 +105,7 @@ def make_trajectory(config: StudyConfig, rng: np.random.Generator) -> StudyTraje
             err = math.radians(rng.uniform(*config.heading_rotation_deg))
         else:
             err = abs(rng.normal(0.0, math.radians(config.heading_sigma_deg)))
-        d_m[i] = unit(_rotate_about(d[i], axis, err))
+        d_m[i] = unit(Rotation.from_rotvec(axis * err).apply(d[i]))
     kappa = rng.uniform(*config.kappa)
     v_tilde = kappa * config.speed_mm_s + rng.normal(0.0, config.sigma_v, n)
     return StudyTrajectory(s / config.speed_mm_s, p, d, p_m, d_m, v_tilde, kappa, radius, math.degrees(turn))
