@@ -130,6 +130,15 @@ def _add_bench(sub) -> None:
     hd.add_argument("--seeds", default="0-2", help="evaluation seeds")
     hd.add_argument("--duration", type=float, default=60.0)
     hd.add_argument("--json", default=None, metavar="FILE")
+    vo = verbs.add_parser(
+        "vo",
+        help="VO backends' fps and ATE, and the looming cues' correlation with the true speed",
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    )
+    vo.add_argument("--seeds", default="0-2", help="evaluation seeds")
+    vo.add_argument("--duration", type=float, default=30.0)
+    vo.add_argument("--fps", type=float, default=10.0)
+    vo.add_argument("--json", default=None, metavar="FILE")
     ob = verbs.add_parser(
         "observer",
         help="the paper's observer simulation study, the tuned variant and the update cost",
@@ -153,6 +162,10 @@ def _cmd_bench(args) -> int:
         from evaluation.bench_accuracy_perception import bench_heading
 
         return bench_heading(_seed_list(args.seeds), args.duration, args.json)
+    if args.bench_verb == "vo":
+        from evaluation.bench_vo import main as bench
+
+        return bench(_seed_list(args.seeds), args.duration, args.fps, args.json)
     if args.bench_verb == "observer":
         from evaluation.bench_observer import main as bench
 

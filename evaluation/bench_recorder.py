@@ -70,7 +70,7 @@ def main(seconds: float, fps: float, width: int, height: int, compression: str, 
                 image = np.roll(base, seq, axis=1)
                 bus.publish(Stream.FRAME, Frame.from_image(image, seq=seq, stamp_ns=stamp, K=K))
                 bus.publish(Stream.TRUTH, TruthPose(seq, stamp, np.eye(4), TruthSource.SIM))
-                bus.publish(Stream.LOOMING, Looming(seq, stamp, 1.0, 100, True))
+                bus.publish(Stream.LOOMING, Looming(seq, stamp, 1.0, 0.1, 3.0, 100, True))
                 for s in sent:
                     sent[s] += 1
             achieved_fps = n / (time.monotonic() - t0)

@@ -317,7 +317,11 @@ class Looming(Message):
 
     seq: int = spec(_SEQ, "seq of the later frame of the pair")
     stamp_ns: int = spec(_STAMP, "stamp_ns of that frame")
-    rho_dot_median: float = spec(Float(), "median radial image speed, px/s; > 0 on insertion")
+    rho_dot_median: float = spec(Float(), "the paper's cue: median radial speed, px/s; > 0 on insertion")
+    rho_rate_median: float = spec(Float(), "median rho_dot / rho, 1/s (= v_z / Z)")
+    speed_mm_s: float | None = spec(
+        Optional(Float()), "depth-aware cue: v_z from the motion field and the depth map, mm/s"
+    )
     n_features: int = spec(Int(0, 10**7), "tracked features the median is over")
     valid: bool = spec(Bool(), "False when too few features were tracked")
 

@@ -96,7 +96,7 @@ def every_message(seed: int = 0) -> list:
             np.zeros(0, dtype=np.int64),
         ),
         VoPose(6, 60, random_pose(rng), TrackingState.TRACKING, 120, "orb"),
-        Looming(7, 70, 3.5, 80, True),
+        Looming(7, 70, 3.5, 0.2, 4.0, 80, True),
         FusedState(
             8,
             80,

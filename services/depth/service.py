@@ -14,8 +14,6 @@ def run(bus: Bus, core: DepthCore, stop: threading.Event) -> None:
     lumens = bus.subscribe(Stream.LUMENS)
     bus.announce()
     while not stop.is_set():
-        if not bus.wait(0.1):
-            continue
         # Lumens first: they are small and may complete a join with a depth already computed.
         while (item := lumens.pop()) is not None:
             tracks = bus.decode(Stream.LUMENS, item)
@@ -23,6 +21,7 @@ def run(bus: Bus, core: DepthCore, stop: threading.Event) -> None:
                 bus.publish(Stream.HEADING, heading)
         item = frames.pop()
         if item is None:
+            bus.wait(0.1)  # sleep only when there is nothing left to do
             continue
         frame = bus.decode_frame(item)
         if frame is None:

@@ -1,1 +1,1 @@
-"""Frame-to-frame visual odometry and looming service (publishes `vo`, `looming`); lands with issue #5."""
+"""Frame-to-frame visual odometry and the looming speed cue (publishes `vo`, `looming`)."""

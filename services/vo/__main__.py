@@ -1,0 +1,50 @@
+"""Monocular frame-to-frame VO (orb, sift or KLT flow; essential matrix, then PnP against a triangulated
+map) on `vo`, and the looming insertion-speed cue on `looming`. Depth maps, when the depth service
+runs, put the VO in millimetres and give the depth-aware speed cue."""
+
+from __future__ import annotations
+
+import sys
+
+from services.vo.core import VoCore
+from services.vo.features import BACKENDS
+from services.vo.looming import LoomingConfig
+from services.vo.odometry import VoConfig
+from services.vo.service import run
+from shared.service import serve, service_parser
+
+
+def build_parser():
+    parser = service_parser("vo", __doc__)
+    parser.add_argument("--backend", choices=BACKENDS, default=VoConfig.backend, help="feature backend")
+    parser.add_argument(
+        "--looming-rotation",
+        choices=("depth", "vo", "none"),
+        default=LoomingConfig.rotation,
+        help="how the rotation between frames is removed from the looming flow",
+    )
+    parser.add_argument(
+        "--depth-scale-gain",
+        type=float,
+        default=VoConfig.depth_scale_gain,
+        help="how far each keyframe pulls the map's scale to the depth map's (0: triangulation only)",
+    )
+    return parser
+
+
+def make_run(args):
+    import cv2
+
+    cv2.setNumThreads(1)  # two cores are shared by every service
+    config = VoConfig(backend=args.backend, depth_scale_gain=args.depth_scale_gain)
+    core = VoCore(config, LoomingConfig(rotation=args.looming_rotation))
+    return lambda bus, stop: run(bus, core, stop)
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    return serve("vo", args, lambda: make_run(args))
+
+
+if __name__ == "__main__":
+    sys.exit(main())

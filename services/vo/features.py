@@ -1,0 +1,198 @@
+"""Feature backends of the VO: find a keyframe's features again in a later frame.
+
+Every backend has the same two calls. ``match(gray)`` finds the current
+reference (keyframe) features in ``gray`` and returns which reference feature
+went where; ``promote()`` makes the frame of the last ``match`` the new
+reference, with the matched features first and in match order, so a caller can
+carry per-feature state (3D points) across keyframes by position.
+
+- ``orb``: ORB (FAST + rBRIEF), Hamming brute force with Lowe's ratio test, as
+  ORB-SLAM2 matches;
+- ``sift``: SIFT with L2 brute force and the ratio test;
+- ``flow``: Shi-Tomasi corners tracked frame to frame by pyramidal KLT, with a
+  forward-backward check; each promotion tops the set up with new corners.
+
+A learned matcher (LoFTR, as the paper's VO uses) is not offered: its weights
+cannot be downloaded here, and a matcher without trained weights would be a fake.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import cv2
+import numpy as np
+
+BACKENDS = ("orb", "sift", "flow")
+
+
+@dataclasses.dataclass(frozen=True)
+class Matches:
+    ref_idx: np.ndarray  # (M,) indices into the reference's features
+    ref_pts: np.ndarray  # (M, 2) float32 px, in the reference frame
+    cur_pts: np.ndarray  # (M, 2) float32 px, in the matched frame
+
+    def __len__(self) -> int:
+        return len(self.ref_idx)
+
+    def parallax_px(self) -> float:
+        """Median image displacement of the matches."""
+        if not len(self):
+            return 0.0
+        return float(np.median(np.linalg.norm(self.cur_pts - self.ref_pts, axis=1)))
+
+
+# Pyramidal KLT as both the flow backend and the looming cue use it.
+KLT_PARAMS = dict(
+    winSize=(21, 21), maxLevel=3, criteria=(cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 30, 0.01)
+)
+
+
+def sample_depth(depth_mm: np.ndarray, pts: np.ndarray) -> np.ndarray:
+    """The depth map at each (u, v) point, nearest pixel, clamped to the image."""
+    h, w = depth_mm.shape
+    u = np.clip(np.round(pts[:, 0]).astype(int), 0, w - 1)
+    v = np.clip(np.round(pts[:, 1]).astype(int), 0, h - 1)
+    return depth_mm[v, u].astype(np.float64)
+
+
+_EMPTY = Matches(np.zeros(0, np.int64), np.zeros((0, 2), np.float32), np.zeros((0, 2), np.float32))
+
+
+class DescriptorMatcher:
+    """ORB or SIFT keypoints, matched by descriptor with the ratio test.
+
+    Each reference feature is matched by its most recent appearance (the
+    descriptor and position it had when last matched), not its keyframe one,
+    so a feature is followed while the view changes gradually, as ORB-SLAM2
+    tracks its map from frame to frame; a match may move at most
+    ``max_step_px`` from where the feature was last seen.
+    """
+
+    def __init__(self, kind: str, n_features: int = 1500, ratio: float = 0.8, max_step_px: float = 40.0):
+        if kind == "orb":
+            self.detector = cv2.ORB_create(
+                nfeatures=n_features, fastThreshold=5, edgeThreshold=15, patchSize=15
+            )
+            self.matcher = cv2.BFMatcher(cv2.NORM_HAMMING)
+        elif kind == "sift":
+            self.detector = cv2.SIFT_create(nfeatures=n_features, contrastThreshold=0.01)
+            self.matcher = cv2.BFMatcher(cv2.NORM_L2)
+        else:
+            raise ValueError(f"descriptor backend {kind!r}: orb or sift")
+        self.ratio = ratio
+        self.max_step_px = max_step_px
+        self._ref_pts: np.ndarray | None = None  # where each reference feature was in the keyframe
+        self._seen_pts: np.ndarray | None = None  # and where it was last matched
+        self._seen_desc: np.ndarray | None = None  # with the descriptor it had then
+        self._last: tuple[np.ndarray, np.ndarray | None, np.ndarray] | None = None  # pts, desc, cur_idx
+
+    def _detect(self, gray: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
+        keypoints, descriptors = self.detector.detectAndCompute(gray, None)
+        pts = np.array([k.pt for k in keypoints], np.float32).reshape(-1, 2)
+        return pts, descriptors
+
+    def match(self, gray: np.ndarray) -> Matches:
+        pts, desc = self._detect(gray)
+        if self._ref_pts is None:
+            self._last = (pts, desc, np.arange(len(pts)))
+            self._adopt(pts, desc)
+            return Matches(np.arange(len(pts)), pts, pts.copy())
+        ref_desc = self._seen_desc
+        if desc is None or ref_desc is None or len(desc) < 2 or len(ref_desc) < 2:
+            self._last = (pts, desc, np.zeros(0, np.int64))
+            return _EMPTY
+        cur_idx, ref_idx = [], []
+        taken = set()
+        for pair in self.matcher.knnMatch(desc, ref_desc, k=2):
+            if len(pair) < 2 or pair[0].distance >= self.ratio * pair[1].distance:
+                continue
+            q, r = pair[0].queryIdx, pair[0].trainIdx
+            if r in taken or np.hypot(*(pts[q] - self._seen_pts[r])) > self.max_step_px:
+                continue
+            taken.add(r)
+            cur_idx.append(q)
+            ref_idx.append(r)
+        cur_idx, ref_idx = np.array(cur_idx, np.int64), np.array(ref_idx, np.int64)
+        self._seen_pts[ref_idx] = pts[cur_idx]
+        self._seen_desc[ref_idx] = desc[cur_idx]
+        self._last = (pts, desc, cur_idx)
+        return Matches(ref_idx, self._ref_pts[ref_idx], pts[cur_idx])
+
+    def _adopt(self, pts: np.ndarray, desc: np.ndarray | None) -> None:
+        self._ref_pts, self._seen_pts = pts, pts.copy()
+        self._seen_desc = None if desc is None else desc.copy()
+
+    def promote(self) -> None:
+        pts, desc, cur_idx = self._last
+        # Matched features first, in match order; then the rest of that frame's features.
+        order = np.concatenate([cur_idx, np.setdiff1d(np.arange(len(pts)), cur_idx)]).astype(np.int64)
+        self._adopt(pts[order], desc[order] if desc is not None else None)
+
+    def n_reference(self) -> int:
+        return 0 if self._ref_pts is None else len(self._ref_pts)
+
+    def reset(self) -> None:
+        self._ref_pts = self._seen_pts = self._seen_desc = self._last = None
+
+
+class FlowMatcher:
+    """Shi-Tomasi corners of the reference, tracked frame to frame with pyramidal KLT."""
+
+    def __init__(self, n_features: int = 600, min_distance: int = 7, fb_max_px: float = 1.0) -> None:
+        self.n_features = n_features
+        self.min_distance = min_distance
+        self.fb_max_px = fb_max_px
+        self._ref_pts: np.ndarray | None = None
+        self._prev: np.ndarray | None = None  # previous gray frame
+        self._alive_idx = np.zeros(0, np.int64)  # reference indices still tracked
+        self._alive_pts = np.zeros((0, 2), np.float32)  # where they are in the previous frame
+
+    def _corners(self, gray: np.ndarray, avoid: np.ndarray, n: int) -> np.ndarray:
+        mask = np.full(gray.shape, 255, np.uint8)
+        for x, y in avoid.astype(int):
+            cv2.circle(mask, (int(x), int(y)), self.min_distance, 0, -1)
+        found = cv2.goodFeaturesToTrack(gray, n, 0.01, self.min_distance, mask=mask, blockSize=7)
+        return np.zeros((0, 2), np.float32) if found is None else found.reshape(-1, 2).astype(np.float32)
+
+    def match(self, gray: np.ndarray) -> Matches:
+        if self._ref_pts is None:
+            self._ref_pts = self._corners(gray, np.zeros((0, 2)), self.n_features)
+            self._alive_idx = np.arange(len(self._ref_pts))
+            self._alive_pts = self._ref_pts.copy()
+            self._prev = gray
+            return Matches(self._alive_idx, self._ref_pts, self._ref_pts.copy())
+        if len(self._alive_pts):
+            p0 = self._alive_pts.reshape(-1, 1, 2)
+            p1, st1, _ = cv2.calcOpticalFlowPyrLK(self._prev, gray, p0, None, **KLT_PARAMS)
+            back, st2, _ = cv2.calcOpticalFlowPyrLK(gray, self._prev, p1, None, **KLT_PARAMS)
+            fb = np.linalg.norm(back.reshape(-1, 2) - self._alive_pts, axis=1)
+            h, w = gray.shape
+            p1 = p1.reshape(-1, 2)
+            inside = (p1[:, 0] >= 0) & (p1[:, 0] < w) & (p1[:, 1] >= 0) & (p1[:, 1] < h)
+            ok = (st1.ravel() == 1) & (st2.ravel() == 1) & (fb < self.fb_max_px) & inside
+            self._alive_idx, self._alive_pts = self._alive_idx[ok], p1[ok].astype(np.float32)
+        self._prev = gray
+        return Matches(self._alive_idx, self._ref_pts[self._alive_idx], self._alive_pts.copy())
+
+    def promote(self) -> None:
+        fresh = self._corners(self._prev, self._alive_pts, max(0, self.n_features - len(self._alive_pts)))
+        self._ref_pts = np.concatenate([self._alive_pts, fresh]).astype(np.float32)
+        self._alive_idx = np.arange(len(self._ref_pts))
+        self._alive_pts = self._ref_pts.copy()
+
+    def n_reference(self) -> int:
+        return 0 if self._ref_pts is None else len(self._ref_pts)
+
+    def reset(self) -> None:
+        self._ref_pts = self._prev = None
+        self._alive_idx = np.zeros(0, np.int64)
+        self._alive_pts = np.zeros((0, 2), np.float32)
+
+
+def make_matcher(backend: str) -> DescriptorMatcher | FlowMatcher:
+    if backend == "flow":
+        return FlowMatcher()
+    if backend in ("orb", "sift"):
+        return DescriptorMatcher(backend)
+    raise ValueError(f"VO backend {backend!r}: one of {', '.join(BACKENDS)}")

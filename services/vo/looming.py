@@ -1,0 +1,150 @@
+"""Looming: the insertion-speed cue from the radial expansion of features (the paper's orientation section).
+
+A feature at radial distance ``rho`` from the principal point, on a camera
+that translates along its optical axis at ``v_z``, moves outward at
+``rho_dot = rho * v_z / Z`` (Z its depth). The paper writes ``rho_dot ~ v_z / Z``
+and takes the median ``rho_dot`` over tracked features as its scaled speed
+cue; that is :attr:`LoomingCue.rho_dot_median` (px/s, > 0 on insertion). The
+factor ``rho`` it drops depends on where the features happen to lie, so two
+better-normalised cues are kept beside it:
+
+- ``rho_rate_median``: median of ``rho_dot / rho`` = ``v_z / Z`` (1/s), free of
+  the feature layout but still scaled by the unknown depth;
+- ``speed_mm_s``: median of ``rho_dot * Z / rho`` = ``v_z`` (mm/s), the
+  depth-aware cue, with Z read from the depth service's map of the earlier
+  frame; None without one. (A least-squares fit of the full motion field with
+  known depth was tried as well and tracked speed far worse, r 0.25 against
+  0.89 on seed 0: the median shrugs off the features whose depth is wrong.)
+
+All three come out better when the camera's rotation between the frames is
+removed first: rotation adds flow with a radial part that has nothing to do
+with insertion, and the operator's tremor makes plenty. With a depth map the
+rotation comes from PnP on the back-projected features (see
+``_rotation_from_depth``); without one, from the VO's poses if the caller
+passes them; otherwise the flow is used as it is.
+
+``bronchovo bench vo`` measures how well each tracks the true insertion speed.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Literal
+
+import cv2
+import numpy as np
+
+from services.vo.features import KLT_PARAMS, sample_depth
+
+
+@dataclasses.dataclass(frozen=True)
+class LoomingCue:
+    rho_dot_median: float  # px/s
+    rho_rate_median: float  # 1/s
+    speed_mm_s: float | None
+    n_features: int
+    valid: bool
+
+
+RotationSource = Literal["depth", "vo", "none"]
+
+
+@dataclasses.dataclass(frozen=True)
+class LoomingConfig:
+    # How the camera's rotation between the two frames is found and removed: "depth" (PnP on
+    # depth-back-projected features, falling back to the VO's rotation without a depth map), "vo"
+    # (the VO's rotation only) or "none".
+    rotation: RotationSource = "depth"
+    n_features: int = 300
+    min_features: int = 20
+    min_radius_frac: float = 0.1  # features closer to the principal point than this (of the width) are
+    # left out of the ratio cues, where rho -> 0 divides noise by nothing
+    fb_max_px: float = 1.0
+    # PnP inliers (1 px) for the rotation from depth; few pass with a network's depth, yet the
+    # rotation they give is sharp (demanding min_features of them: r 0.52 instead of 0.69 on seed 0)
+    min_rotation_inliers: int = 8
+
+
+class LoomingEstimator:
+    """``update(gray, t_s, depth_mm=None) -> LoomingCue | None``: the cue between this frame and the last.
+
+    ``depth_mm`` is the depth map of the *previous* frame (where the features were found), if known.
+    """
+
+    def __init__(self, K: np.ndarray, config: LoomingConfig | None = None) -> None:
+        self.K = np.asarray(K, dtype=np.float64)
+        self.config = config or LoomingConfig()
+        self._prev: tuple[np.ndarray, float] | None = None
+
+    def update(
+        self,
+        gray: np.ndarray,
+        t_s: float,
+        depth_mm: np.ndarray | None = None,
+        R_cur_prev: np.ndarray | None = None,
+    ) -> LoomingCue | None:
+        prev, self._prev = self._prev, (gray, t_s)
+        if prev is None or t_s <= prev[1]:
+            return None
+        return self._cue(prev[0], gray, t_s - prev[1], depth_mm, R_cur_prev)
+
+    def _cue(self, prev, gray, dt: float, depth_mm, R_cur_prev) -> LoomingCue:
+        c = self.config
+        found = cv2.goodFeaturesToTrack(prev, c.n_features, 0.01, 5, blockSize=7)
+        if found is None:
+            return LoomingCue(0.0, 0.0, None, 0, False)
+        p0 = found.reshape(-1, 1, 2).astype(np.float32)
+        p1, st1, _ = cv2.calcOpticalFlowPyrLK(prev, gray, p0, None, **KLT_PARAMS)
+        back, st2, _ = cv2.calcOpticalFlowPyrLK(gray, prev, p1, None, **KLT_PARAMS)
+        fb = np.linalg.norm((back - p0).reshape(-1, 2), axis=1)
+        ok = (st1.ravel() == 1) & (st2.ravel() == 1) & (fb < c.fb_max_px)
+        p0, p1 = p0.reshape(-1, 2)[ok].astype(np.float64), p1.reshape(-1, 2)[ok].astype(np.float64)
+        if len(p0) < c.min_features:
+            return LoomingCue(0.0, 0.0, None, len(p0), False)
+        z = sample_depth(depth_mm, p0) if depth_mm is not None else None
+        has_z = None if z is None else np.isfinite(z) & (z > 0)
+        R = R_cur_prev if c.rotation != "none" else None
+        if c.rotation == "depth" and has_z is not None and has_z.sum() >= c.min_features:
+            from_depth = self._rotation_from_depth(p0[has_z], z[has_z], p1[has_z])
+            R = from_depth if from_depth is not None else R
+        p0_derotated = p0 if R is None else self._derotate(p0, R)
+        centre = self.K[:2, 2]
+        rho0 = np.linalg.norm(p0_derotated - centre, axis=1)
+        rho1 = np.linalg.norm(p1 - centre, axis=1)
+        rho_dot = (rho1 - rho0) / dt
+        away = rho0 >= c.min_radius_frac * 2 * centre[0]
+        rate = rho_dot[away] / rho0[away]
+        speed = None
+        if has_z is not None and (has_z & away).sum() >= c.min_features:
+            # Z along the optical axis, of the feature in the earlier frame: rho_dot Z / rho = v_z.
+            speed = float(np.median(rate[has_z[away]] * z[away & has_z]))
+        return LoomingCue(
+            float(np.median(rho_dot)),
+            float(np.median(rate)) if rate.size else 0.0,
+            speed,
+            len(p0),
+            True,
+        )
+
+    def _derotate(self, pts: np.ndarray, R_cur_prev: np.ndarray) -> np.ndarray:
+        """Where each point would be after the rotation alone (the infinite homography K R K^-1):
+        there its radial motion starts."""
+        H = self.K @ R_cur_prev @ np.linalg.inv(self.K)
+        q = np.c_[pts, np.ones(len(pts))] @ H.T
+        return q[:, :2] / q[:, 2:3]
+
+    def _rotation_from_depth(self, p0: np.ndarray, z: np.ndarray, p1: np.ndarray) -> np.ndarray | None:
+        """R_cur_prev from PnP: the earlier frame's features back-projected with their depth, seen again.
+
+        Its translation is left alone (it is poorly separated from the depth
+        errors), but its rotation is sharp: 0.04 deg median error on seed 0
+        against 0.2-0.3 deg for the VO's frame-to-frame rotation, which matters
+        when insertion moves features by a pixel or two per frame.
+        """
+        X = np.c_[p0, np.ones(len(p0))] @ np.linalg.inv(self.K).T * z[:, None]
+        ok, rvec, _, inliers = cv2.solvePnPRansac(
+            X, p1, self.K, None, iterationsCount=100, reprojectionError=1.0, flags=cv2.SOLVEPNP_ITERATIVE
+        )
+        if not ok or inliers is None or len(inliers) < self.config.min_rotation_inliers:
+            return None
+        return cv2.Rodrigues(rvec)[0]

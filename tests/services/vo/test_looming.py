@@ -1,0 +1,66 @@
+import numpy as np
+from scipy.stats import pearsonr
+
+from services.vo.looming import LoomingConfig, LoomingEstimator
+
+
+def _true_vz(sim_run, order):
+    T = sim_run.T_world_cam[order]
+    t = sim_run.t_s
+    step = T[1:, :3, 3] - T[:-1, :3, 3]
+    return np.einsum("ij,ij->i", step, T[:-1, :3, 2]) / np.diff(t)
+
+
+def _cues(sim_run, order, config=None, with_depth=True):
+    est = LoomingEstimator(sim_run.frames[0].K, config)
+    out = []
+    for k, i in enumerate(order):
+        depth = sim_run.depth_mm[order[k - 1]] if with_depth and k else None
+        cue = est.update(sim_run.gray(i), sim_run.t_s[k], depth)
+        if cue is not None:
+            out.append(cue)
+    return out
+
+
+def test_the_depth_aware_cue_tracks_the_true_speed_in_mm_per_s(sim_run):
+    order = np.arange(len(sim_run.frames))
+    cues = _cues(sim_run, order)
+    v = _true_vz(sim_run, order)
+    speed = np.array([c.speed_mm_s for c in cues])
+    assert all(c.valid for c in cues)
+    assert pearsonr(v, speed)[0] > 0.5
+    slope = np.polyfit(v, speed, 1)[0]
+    assert 0.6 < slope < 1.4  # metric: kappa about 1
+    assert pearsonr(v, [c.rho_dot_median for c in cues])[0] > 0.4
+
+
+def test_retraction_turns_the_cue_negative(sim_run):
+    forward = np.arange(len(sim_run.frames))
+    backward = forward[::-1]
+    v_fwd, v_back = _true_vz(sim_run, forward), _true_vz(sim_run, backward)
+    assert v_fwd.mean() > 0 > v_back.mean()
+    for order in (forward, backward):
+        cues = _cues(sim_run, order)
+        sign = np.sign(_true_vz(sim_run, order).mean())
+        assert np.sign(np.median([c.rho_dot_median for c in cues])) == sign
+        assert np.sign(np.median([c.speed_mm_s for c in cues])) == sign
+
+
+def test_removing_rotation_helps(sim_run):
+    order = np.arange(len(sim_run.frames))
+    v = _true_vz(sim_run, order)
+    with_rotation = _cues(sim_run, order, LoomingConfig(rotation="depth"))
+    without = _cues(sim_run, order, LoomingConfig(rotation="none"))
+    r_with = pearsonr(v, [c.rho_dot_median for c in with_rotation])[0]
+    r_without = pearsonr(v, [c.rho_dot_median for c in without])[0]
+    assert r_with > r_without
+
+
+def test_no_depth_means_no_metric_cue_and_a_blank_frame_is_invalid(sim_run):
+    cues = _cues(sim_run, np.arange(5), with_depth=False)
+    assert all(c.speed_mm_s is None for c in cues)
+    est = LoomingEstimator(sim_run.frames[0].K)
+    blank = np.zeros_like(sim_run.gray(0))
+    assert est.update(blank, 0.0) is None
+    cue = est.update(blank, 0.1)
+    assert not cue.valid and cue.n_features == 0
