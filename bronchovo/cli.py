@@ -39,6 +39,8 @@ def _add_up(sub) -> None:
     p.add_argument("--prefix", default="bronchovo", help="key prefix")
     p.add_argument("--rate", default=None, help="source rate: orig, max or fps")
     p.add_argument("--max-frames", type=int, default=None, help="source stops after this many frames")
+    p.add_argument("--http-port", type=int, default=8080, help="the observer's REST port (on 127.0.0.1)")
+    p.add_argument("--vo-backend", default=None, help="the VO service's feature backend: orb, sift or flow")
     p.add_argument("--log-dir", default=None, help="where each child's log goes (default: a temp folder)")
     p.add_argument("--dry-run", action="store_true", help="print the exact commands and exit")
 
@@ -54,8 +56,17 @@ def _cmd_up(args) -> int:
     if args.sim_duration is not None:
         source_args += ["--sim-duration", str(args.sim_duration)]
     only = tuple(s.strip() for s in args.only.split(",") if s.strip()) if args.only else None
+    service_args = {"observer": ("--http-port", str(args.http_port))}
+    if args.vo_backend:
+        service_args["vo"] = ("--backend", args.vo_backend)
     commands = launcher.plan(
-        args.source, only, args.record, scope=args.scope, prefix=args.prefix, source_args=tuple(source_args)
+        args.source,
+        only,
+        args.record,
+        scope=args.scope,
+        prefix=args.prefix,
+        source_args=tuple(source_args),
+        service_args=service_args,
     )
     if args.dry_run:
         for command in commands:

@@ -1,13 +1,15 @@
-"""``bronchovo demo``: a simulated bronchoscopy through the pipeline as far as it is built.
+"""``bronchovo demo``: a simulated bronchoscopy through the whole pipeline.
 
-The simulator streams a fly-through over Zenoh; the detector, depth and
-recorder services run as their own processes; then the recording is read back
-and a contact sheet shows what the pipeline saw: the tracked lumens (green,
-with their SORT ids) and the vanishing-point heading (red cross).
+The simulator streams a fly-through over Zenoh; the detector, depth, VO,
+observer and recorder services run as their own processes, the observer
+serving REST; then the recording is read back: a contact sheet shows what the
+pipeline saw, the tracked lumens (green, with their SORT ids) and the
+vanishing-point heading (red cross), and a summary says what the observer fused.
 """
 
 from __future__ import annotations
 
+import collections
 import threading
 from pathlib import Path
 
@@ -17,10 +19,10 @@ import numpy as np
 from bronchovo import launcher
 from services.recorder.info import format_info, recording_info
 from services.recorder.reading import iter_recorded
-from shared.messages import Frame, Heading, LumenTracks, Stream
+from shared.messages import Frame, FusedState, Heading, LumenTracks, Stream
 from sim.outputs import draw_box
 
-STILL_TO_COME = "VO and looming, the observer's fused pose (issue #5) and the evaluation (issue #6)"
+STILL_TO_COME = "scoring the fused trajectory against the truth, ATE and RPE (issue #6)"
 SHEET_FRAMES = 6
 
 
@@ -59,13 +61,28 @@ def contact_sheet(recording: Path, out: Path) -> int:
     return len(chosen)
 
 
+def fused_summary(recording: Path) -> str:
+    """How many frames the observer fused, with what status, and where it ended."""
+    states = [
+        FusedState.from_msgpack(p) for _k, s, p, _l, _pub in iter_recorded(recording) if s is Stream.STATE
+    ]
+    if not states:
+        return "\n3. the observer published no fused state (see logs/observer.log)"
+    statuses = collections.Counter(s.status.value for s in states)
+    last = states[-1]
+    counts = ", ".join(f"{k} {v}" for k, v in statuses.items())
+    return (
+        f"\n3. the observer fused {len(states)} frames ({counts}); "
+        f"last tip position {np.round(last.p_hat, 1).tolist()} mm, insertion speed {last.v_hat:.1f} mm/s"
+    )
+
+
 def run_demo(out: Path, seed: int, duration_s: float, stop: threading.Event) -> int:
     out.mkdir(parents=True, exist_ok=True)
-    print("bronchovo demo: a simulated bronchoscopy through the pipeline as it stands today")
-    for name in launcher.PIPELINE_ORDER:
-        print(f"  {name:<9} {'ready' if name in launcher.AVAILABLE else 'not built yet'}")
+    print("bronchovo demo: a simulated bronchoscopy through the whole pipeline")
     recording = out / "demo.mcap"
-    services = tuple(s for s in launcher.PIPELINE_ORDER if s in launcher.AVAILABLE)
+    services = launcher.PIPELINE_ORDER
+    http_port = launcher.free_ports(1)[0]
     print(
         f"\n1. {duration_s:g} s of simulated bronchoscopy (seed {seed}) at 10 fps through "
         f"{', '.join(services)}, each its own process over Zenoh, into {recording} ..."
@@ -76,7 +93,9 @@ def run_demo(out: Path, seed: int, duration_s: float, stop: threading.Event) -> 
         str(recording),
         scope="demo",
         source_args=("--rate", "10", "--sim-duration", str(duration_s)),
+        service_args={"observer": ("--http-port", str(http_port))},
     )
+    print(f"   while it runs, the fused pose is at http://127.0.0.1:{http_port}/pose")
     code = launcher.run(commands, None, str(out / "logs"), stop)
     if code != 0:
         return code
@@ -87,5 +106,6 @@ def run_demo(out: Path, seed: int, duration_s: float, stop: threading.Event) -> 
         f"\n2. {shown} frames with the tracked lumens (green, SORT ids) and the vanishing-point heading "
         f"(red cross): {sheet}"
     )
+    print(fused_summary(recording))
     print(f"\nStill to come: {STILL_TO_COME}.")
     return 0

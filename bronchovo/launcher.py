@@ -28,8 +28,6 @@ from shared.errors import ConfigError
 log = logging.getLogger(__name__)
 
 PIPELINE_ORDER = ("source", "detector", "depth", "vo", "observer", "recorder")
-# Services whose issue has landed; the others are not started, never faked.
-AVAILABLE = ("source", "detector", "depth", "recorder")
 STOP_TIMEOUT_S = 5.0
 FINISH_GRACE_S = 1.0  # after a finite source ends, for the others to drain
 LOG_TAIL_LINES = 20
@@ -65,16 +63,14 @@ def plan(
     prefix: str = "bronchovo",
     ports: list[int] | None = None,
     source_args: tuple[str, ...] = (),
+    service_args: dict[str, tuple[str, ...]] | None = None,
     python: str = sys.executable,
 ) -> list[ServiceCommand]:
-    """The exact commands ``up`` runs."""
-    wanted = only or tuple(s for s in AVAILABLE if s != "recorder" or record)
+    """The exact commands ``up`` runs. ``service_args`` adds flags to named services."""
+    wanted = only or tuple(s for s in PIPELINE_ORDER if s != "recorder" or record)
     unknown = [s for s in wanted if s not in PIPELINE_ORDER]
     if unknown:
         raise ConfigError(f"--only: unknown services {unknown}; services are {list(PIPELINE_ORDER)}")
-    missing = [s for s in wanted if s not in AVAILABLE]
-    if missing:
-        raise ConfigError(f"--only: {missing} not built yet; available now: {list(AVAILABLE)}")
     if "recorder" in wanted and not record:
         raise ConfigError("the recorder needs --record FILE")
     names = [s for s in PIPELINE_ORDER if s in wanted]
@@ -105,6 +101,7 @@ def plan(
                 argv += ["--wait-for", ",".join(others)]
         elif name == "recorder":
             argv += ["--out", record]
+        argv += (service_args or {}).get(name, ())
         commands.append(ServiceCommand(name, tuple(argv), endpoints[name]))
     return commands
 

@@ -12,6 +12,7 @@ import json
 import logging
 import threading
 import time
+from collections.abc import Callable
 from typing import Protocol
 
 from shared.channels import Inbox, Received
@@ -100,6 +101,8 @@ class Bus(Protocol):
 
     def wait_for(self, services: tuple[str, ...], timeout: float, stop: threading.Event) -> list[str]: ...
 
+    def serve_latest(self, stream: Stream, latest: Callable[[], Message | None]) -> None: ...
+
 
 class BusBase:
     """Decoding and counting shared by the real and the fake bus."""
@@ -184,6 +187,38 @@ class ZenohBus(BusBase):
             if not missing or stop.is_set() or time.monotonic() >= deadline:
                 return missing
             stop.wait(0.05)
+
+    def serve_latest(self, stream: Stream, latest: Callable[[], Message | None]) -> None:
+        """Answer queries on ``keys.latest(stream)`` with ``latest()``, for clients that ask, not subscribe.
+
+        Before there is anything to answer, the reply is an error saying so.
+        """
+        key = self.keys.latest(stream)
+
+        def on_query(query) -> None:
+            message = latest()
+            if message is None:
+                query.reply_err(f"no {stream.value} yet".encode())
+            else:
+                query.reply(key, message.to_msgpack())
+
+        self._declared.append(self.session.declare_queryable(key, on_query))
+
+    def cluster_health(self, timeout: float = 0.5) -> dict[str, dict]:
+        """Every service of the scope: alive (its liveliness token) and its counters (its stats query)."""
+        alive = self.alive_services()
+        stats = {}
+        for reply in self.session.get(self.keys.stats("*"), timeout=timeout):
+            if reply.ok is None:
+                continue
+            name = str(reply.ok.key_expr).rsplit("/", 1)[-1]
+            try:
+                stats[name] = json.loads(reply.ok.payload.to_bytes())
+            except ValueError:
+                stats[name] = {"error": "unreadable stats reply"}
+        return {
+            name: {"alive": name in alive, "stats": stats.get(name)} for name in sorted(alive | set(stats))
+        }
 
     def _on_stats_query(self, query) -> None:
         query.reply(self.keys.stats(self.service), json.dumps(self.snapshot()).encode())

@@ -55,6 +55,12 @@ class FakeBus(BusBase):
     def wait_for(self, services, timeout, stop) -> list[str]:
         return []
 
+    def cluster_health(self, timeout: float = 0.5) -> dict[str, dict]:
+        return {self.service: {"alive": True, "stats": self.snapshot()}}
+
+    def serve_latest(self, stream: Stream, latest) -> None:
+        self.latest_providers = getattr(self, "latest_providers", {}) | {stream: latest}
+
     def sent_messages(self, stream: Stream) -> list[Message]:
         from shared.messages import decode
 

@@ -41,6 +41,10 @@ class KeySpace:
     def stats(self, service: str) -> str:
         return f"{self.base}/stats/{service}"
 
+    def latest(self, stream: Stream) -> str:
+        """Where a queryable answers with the newest message of ``stream`` (the observer's state)."""
+        return f"{self.base}/latest/{stream.value}"
+
     def everything(self) -> str:
         return f"{self.base}/**"
 

@@ -11,6 +11,8 @@ from typing import Any
 import numpy as np
 
 LATENCY_WINDOW = 2048
+RATE_WINDOW = 64
+RATE_IDLE_S = 2.0
 
 
 @dataclasses.dataclass
@@ -22,6 +24,17 @@ class StreamCounters:
     latencies_ms: collections.deque = dataclasses.field(
         default_factory=lambda: collections.deque(maxlen=LATENCY_WINDOW)
     )
+    # monotonic times of the last messages in or out, for a current rate
+    recent_s: collections.deque = dataclasses.field(
+        default_factory=lambda: collections.deque(maxlen=RATE_WINDOW)
+    )
+
+    def rate_hz(self, now_s: float) -> float:
+        """Messages per second over the recent window; 0 once the stream has been quiet for RATE_IDLE_S."""
+        if len(self.recent_s) < 2 or now_s - self.recent_s[-1] > RATE_IDLE_S:
+            return 0.0
+        span = self.recent_s[-1] - self.recent_s[0]
+        return (len(self.recent_s) - 1) / span if span > 0 else 0.0
 
     def snapshot(self) -> dict[str, Any]:
         lat = np.asarray(self.latencies_ms, dtype=np.float64)
@@ -30,6 +43,7 @@ class StreamCounters:
             "published": self.published,
             "dropped": self.dropped,
             "decode_errors": self.decode_errors,
+            "rate_hz": self.rate_hz(time.monotonic()),
         }
         if lat.size:
             p50, p95, p99 = np.percentile(lat, [50, 95, 99])
@@ -50,13 +64,16 @@ class ServiceStats:
         with self._lock:
             c = self._streams[stream]
             c.received += 1
+            c.recent_s.append(time.monotonic())
             if stamp_ns is not None:
                 now_ns = time.time_ns() if now_ns is None else now_ns
                 c.latencies_ms.append((now_ns - stamp_ns) / 1e6)
 
     def published(self, stream: str) -> None:
         with self._lock:
-            self._streams[stream].published += 1
+            c = self._streams[stream]
+            c.published += 1
+            c.recent_s.append(time.monotonic())
 
     def decode_error(self, stream: str) -> int:
         with self._lock:

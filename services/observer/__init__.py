@@ -1,1 +1,1 @@
-"""The high-gain observer and REST service (publishes `state`); lands with issue #5."""
+"""The high-gain observer and its REST API (publishes `state`)."""

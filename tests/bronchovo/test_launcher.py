@@ -13,21 +13,26 @@ def test_every_child_listens_on_its_own_port_and_connects_to_all_others():
     assert "--wait-for" in source.argv and "recorder" in source.argv
 
 
-def test_default_services_are_those_built_and_the_recorder_only_with_a_file():
-    assert [c.name for c in plan("images:x", None, None, ports=[1, 2, 3])] == ["source", "detector", "depth"]
-    assert [c.name for c in plan("images:x", None, "r.mcap", ports=[1, 2, 3, 4])] == [
-        "source",
-        "detector",
-        "depth",
-        "recorder",
+def test_default_services_are_the_whole_pipeline_and_the_recorder_only_with_a_file():
+    pipeline = ["source", "detector", "depth", "vo", "observer"]
+    assert [c.name for c in plan("images:x", None, None, ports=[1, 2, 3, 4, 5])] == pipeline
+    assert [c.name for c in plan("images:x", None, "r.mcap", ports=[1, 2, 3, 4, 5, 6])] == pipeline + [
+        "recorder"
     ]
+
+
+def test_service_args_reach_only_their_service():
+    commands = plan(
+        "images:x", ("source", "observer"), None, ports=[1, 2], service_args={"observer": ("--x", "1")}
+    )
+    source, observer = commands
+    assert observer.argv[-2:] == ("--x", "1") and "--x" not in source.argv
 
 
 @pytest.mark.parametrize(
     "only,record,match",
     [
         (("source", "bogus"), None, "unknown services"),
-        (("source", "vo"), None, "not built yet"),
         (("recorder",), None, "--record"),
     ],
 )

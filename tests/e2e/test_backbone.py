@@ -320,7 +320,7 @@ def json_K(seq_dir):
 def test_the_demo_runs_with_no_setup(tmp_path):
     result = run_cli("demo", "--out", str(tmp_path), "--duration", "3", timeout=300)
     assert result.returncode == 0, result.stderr
-    assert "bronchovo/demo/frame" in result.stdout and "not built yet" in result.stdout
-    for stream in ("lumens", "depth", "heading"):
+    assert "bronchovo/demo/frame" in result.stdout and "the observer fused" in result.stdout
+    for stream in ("lumens", "depth", "heading", "vo", "looming", "state"):
         assert f"bronchovo/demo/{stream}" in result.stdout
     assert (tmp_path / "demo_sheet.png").stat().st_size > 10_000

@@ -1,0 +1,110 @@
+"""The observer's REST API: the live fused pose, the trajectory so far, and the pipeline's health.
+
+``create_app`` knows nothing of Zenoh: it reads the fused states from a
+:class:`~services.observer.core.TrajectoryLog` and the pipeline's health from
+a callable, so tests can serve it from memory and the service from the bus.
+
+Orientation: the fused state is the paper's roll-free model (psi = 0), so the
+camera orientation served is ``R_world_body(phi, theta) R_BODY_CAM``: its
+optical axis is the fused forward axis ``d_hat``, and its roll about that
+axis is the one the kinematic model implies, not a measured one.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+
+from fastapi import FastAPI, HTTPException, Query
+from pydantic import BaseModel, Field
+from scipy.spatial.transform import Rotation
+
+from services.observer.core import TrajectoryLog
+from shared.geometry import R_BODY_CAM, R_world_body
+from shared.messages import FusedState
+
+NO_STATE = "no fused state yet: the observer has not received a frame's measurements"
+
+
+class Pose(BaseModel):
+    seq: int = Field(description="seq of the newest frame that contributed")
+    stamp_ns: int = Field(description="capture stamp of that frame, ns since the epoch")
+    status: str = Field(description="initializing, ok, degraded or lost")
+    position_mm: list[float] = Field(description="tip position, mm, world frame (x forward at the entry)")
+    direction: list[float] = Field(description="unit forward axis d_hat, world frame")
+    phi: float = Field(description="twist angle of d_hat, rad")
+    theta: float = Field(description="bend angle of d_hat, rad")
+    orientation_quat_xyzw: list[float] = Field(description="camera-to-world rotation, roll-free model")
+    speed_mm_s: float = Field(description="insertion speed v_hat, mm/s")
+    kappa: float = Field(description="scale of the looming cue, v_tilde = kappa v")
+
+
+class LivePose(Pose):
+    age_ms: float = Field(description="now minus stamp_ns: how old the frame behind this pose is")
+
+
+class Trajectory(BaseModel):
+    poses: list[Pose]
+    next_since: int = Field(description="pass as ?since= to get only what came after this answer")
+    total: int = Field(description="fused states kept in memory")
+
+
+class Health(BaseModel):
+    observer: dict = Field(description="this process's own counters and join statistics")
+    services: dict = Field(description="each service of the scope: alive (liveliness) and its counters")
+
+
+def pose_of(state: FusedState) -> dict:
+    R_world_cam = R_world_body(state.phi, state.theta) @ R_BODY_CAM
+    return {
+        "seq": state.seq,
+        "stamp_ns": state.stamp_ns,
+        "status": state.status.value,
+        "position_mm": state.p_hat.tolist(),
+        "direction": state.d_hat.tolist(),
+        "phi": state.phi,
+        "theta": state.theta,
+        "orientation_quat_xyzw": Rotation.from_matrix(R_world_cam).as_quat().tolist(),
+        "speed_mm_s": state.v_hat,
+        "kappa": state.kappa_hat,
+    }
+
+
+def create_app(
+    trajectory: TrajectoryLog,
+    health: Callable[[], dict],
+    clock_ns: Callable[[], int] = time.time_ns,
+) -> FastAPI:
+    app = FastAPI(
+        title="bronchovo observer",
+        version="1",
+        description="The fused bronchoscope tip pose from the high-gain observer.",
+    )
+
+    @app.get("/pose", response_model=LivePose, responses={503: {"description": NO_STATE}})
+    def get_pose() -> dict:
+        """The latest fused state. 503 until the observer has stepped once."""
+        state = trajectory.latest()
+        if state is None:
+            raise HTTPException(status_code=503, detail=NO_STATE)
+        return {**pose_of(state), "age_ms": (clock_ns() - state.stamp_ns) / 1e6}
+
+    @app.get("/trajectory", response_model=Trajectory)
+    def get_trajectory(
+        since: int | None = Query(None, ge=0, description="only states with stamp_ns greater than this"),
+        limit: int = Query(10_000, ge=1, le=100_000, description="at most this many states"),
+    ) -> dict:
+        """The fused trajectory, oldest first."""
+        states = trajectory.since(-1 if since is None else since, limit)
+        return {
+            "poses": [pose_of(s) for s in states],
+            "next_since": states[-1].stamp_ns if states else (since or 0),
+            "total": len(trajectory),
+        }
+
+    @app.get("/health", response_model=Health)
+    def get_health() -> dict:
+        """Liveliness, rates and error counters of every service on the scope."""
+        return health()
+
+    return app

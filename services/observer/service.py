@@ -1,0 +1,78 @@
+"""The observer service: `vo`, `heading` and `looming` in, fused `state` out, served over REST and Zenoh."""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+
+from services.observer.core import ObserverCore, TrajectoryLog
+from shared.bus import Bus
+from shared.errors import ConfigError
+from shared.messages import Stream
+
+log = logging.getLogger(__name__)
+
+INPUT_STREAMS = (Stream.VO, Stream.HEADING, Stream.LOOMING)
+POLL_S = 0.02  # how often join timeouts are checked when nothing arrives
+REST_START_TIMEOUT_S = 10.0
+
+
+def health_report(bus: Bus, core: ObserverCore) -> dict:
+    latest = core.latest
+    return {
+        "observer": {
+            "status": core.status_at(latest.stamp_ns / 1e9).value if latest else "initializing",
+            "join": vars(core.counters).copy(),
+        },
+        "services": bus.cluster_health(),
+    }
+
+
+def run(bus: Bus, core: ObserverCore, trajectory: TrajectoryLog, stop: threading.Event) -> None:
+    inboxes = {stream: bus.subscribe(stream) for stream in INPUT_STREAMS}
+    bus.serve_latest(Stream.STATE, trajectory.latest)
+    bus.announce()
+    while not stop.is_set():
+        busy = False
+        for stream, inbox in inboxes.items():
+            while (item := inbox.pop()) is not None:
+                busy = True
+                message = bus.decode(stream, item)
+                if message is not None:
+                    _publish(bus, trajectory, core.update(message))
+        _publish(bus, trajectory, core.poll())
+        if not busy:
+            bus.wait(POLL_S)
+
+
+def _publish(bus: Bus, trajectory: TrajectoryLog, states) -> None:
+    for state in states:
+        trajectory.append(state)
+        bus.publish(Stream.STATE, state)
+
+
+class RestServer:
+    """uvicorn in a thread of the observer process, stopped with the service."""
+
+    def __init__(self, app, host: str, port: int) -> None:
+        import uvicorn
+
+        config = uvicorn.Config(app, host=host, port=port, log_level="warning", access_log=False)
+        self.server = uvicorn.Server(config)
+        self.address = f"http://{host}:{port}"
+        self.thread = threading.Thread(target=self.server.run, name="rest", daemon=True)
+
+    def __enter__(self) -> RestServer:
+        self.thread.start()
+        deadline = time.monotonic() + REST_START_TIMEOUT_S
+        while not self.server.started:
+            if not self.thread.is_alive() or time.monotonic() > deadline:
+                raise ConfigError(f"REST server could not listen on {self.address} (port in use?)")
+            time.sleep(0.02)
+        log.info("observer REST on %s (OpenAPI at %s/openapi.json)", self.address, self.address)
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.server.should_exit = True
+        self.thread.join(5.0)

@@ -1,0 +1,60 @@
+"""The REST app served by real uvicorn on 127.0.0.1, queried over real HTTP (httpx)."""
+
+import contextlib
+
+import httpx
+import numpy as np
+
+from bronchovo.launcher import free_ports
+from services.observer.api import create_app
+from services.observer.core import ObserverCore, TrajectoryLog
+from services.observer.service import RestServer
+from tests.services.observer.test_observer_core import Clock, _heading, _looming, _vo
+
+
+@contextlib.contextmanager
+def _client(trajectory, now_ns=0):
+    health = lambda: {"observer": {"status": "ok"}, "services": {"vo": {"alive": True, "stats": None}}}  # noqa: E731
+    app = create_app(trajectory, health, clock_ns=lambda: now_ns)
+    with (
+        RestServer(app, "127.0.0.1", free_ports(1)[0]) as server,
+        httpx.Client(base_url=server.address) as client,
+    ):
+        yield client
+
+
+def test_pose_is_503_before_the_first_state_then_the_latest_with_its_age():
+    trajectory = TrajectoryLog()
+    with _client(trajectory, now_ns=250_000_000) as client:
+        _pose_and_trajectory(client, trajectory)
+
+
+def _pose_and_trajectory(client, trajectory):
+    assert client.get("/pose").status_code == 503
+    core = ObserverCore(clock=Clock())
+    for seq in range(3):
+        for m in (_vo(seq, p=(seq * 1.0, 0, 0)), _heading(seq), _looming(seq)):
+            for s in core.update(m):
+                trajectory.append(s)
+    body = client.get("/pose").json()
+    assert body["seq"] == 2 and body["status"] == "ok"
+    assert body["age_ms"] == 50.0  # 250 ms now, frame 2 stamped at 200 ms
+    assert np.allclose(body["position_mm"], trajectory.latest().p_hat)
+    assert len(body["orientation_quat_xyzw"]) == 4
+
+    everything = client.get("/trajectory").json()
+    assert [p["seq"] for p in everything["poses"]] == [0, 1, 2] and everything["total"] == 3
+    newer = client.get("/trajectory", params={"since": everything["poses"][0]["stamp_ns"]}).json()
+    assert [p["seq"] for p in newer["poses"]] == [1, 2]
+    assert client.get("/trajectory", params={"since": -1}).status_code == 422
+
+
+def test_health_and_openapi():
+    with _client(TrajectoryLog()) as client:
+        _health_and_openapi(client)
+
+
+def _health_and_openapi(client):
+    assert client.get("/health").json()["services"]["vo"]["alive"] is True
+    spec = client.get("/openapi.json").json()
+    assert {"/pose", "/trajectory", "/health"} <= set(spec["paths"])

@@ -1,0 +1,115 @@
+import numpy as np
+import pytest
+
+from services.observer.core import ObserverConfig, ObserverCore
+from shared.geometry import angles_from_axis, rot_z
+from shared.messages import Heading, Looming, ObserverStatus, TrackingState, VoPose
+
+DT_NS = 100_000_000  # 10 fps
+
+
+def _vo(seq, p=(0.0, 0.0, 0.0), R=None, state=TrackingState.TRACKING):
+    T = np.eye(4)
+    T[:3, :3] = R if R is not None else np.array([[0.0, 0, 1], [1, 0, 0], [0, 1, 0]])  # R_BODY_CAM
+    T[:3, 3] = p
+    return VoPose(seq, seq * DT_NS, T, state, 50, "flow")
+
+
+def _heading(seq, d_cam=(0.0, 0.0, 1.0), valid=True):
+    d = np.asarray(d_cam, float) / np.linalg.norm(d_cam)
+    return Heading(
+        seq, seq * DT_NS, valid, d, None, 0.0, 0.0, np.zeros((0, 3)), np.zeros(0), np.zeros(0, np.int64)
+    )
+
+
+def _looming(seq, speed=5.0, valid=True):
+    return Looming(seq, seq * DT_NS, 20.0, 0.2, speed, 100, valid)
+
+
+class Clock:
+    def __init__(self):
+        self.now = 0.0
+
+    def __call__(self):
+        return self.now
+
+
+def test_a_frame_is_stepped_once_all_three_inputs_are_in():
+    core = ObserverCore(clock=Clock())
+    assert core.update(_vo(0)) == []
+    assert core.update(_heading(0)) == []
+    (state,) = core.update(_looming(0))
+    assert state.seq == 0 and state.status is ObserverStatus.OK
+    assert core.counters.complete == 1
+
+
+def test_a_missing_input_times_out_and_never_stalls_the_others():
+    clock = Clock()
+    core = ObserverCore(ObserverConfig(join_timeout_s=0.2), clock=clock)
+    core.update(_vo(0))
+    core.update(_heading(0))
+    assert core.poll() == []
+    clock.now = 0.25
+    (state,) = core.poll()
+    assert state.seq == 0 and core.counters.timed_out == 1
+    assert state.innovations.r_v == 0.0  # no looming, no speed innovation
+    # The looming message arrives late: counted and dropped, nothing goes back in time.
+    assert core.update(_looming(0)) == []
+    assert core.counters.late == 1
+
+
+def test_a_complete_newer_frame_flushes_older_incomplete_ones_in_order():
+    core = ObserverCore(clock=Clock())
+    core.update(_vo(0))
+    for m in (_vo(1), _heading(1), _looming(1)):
+        out = core.update(m)
+    assert [s.seq for s in out] == [0, 1]
+
+
+def test_the_heading_is_rotated_into_the_world_with_the_vos_orientation():
+    # A camera yawed by 30 degrees about world z sees the airway straight ahead: d_world is its axis.
+    R_world_cam = rot_z(np.radians(30)) @ np.array([[0.0, 0, 1], [1, 0, 0], [0, 1, 0]])
+    core = ObserverCore(clock=Clock())
+    core.update(_vo(0, R=R_world_cam))
+    core.update(_looming(0))
+    (state,) = core.update(_heading(0, d_cam=(0, 0, 1)))
+    assert np.allclose(state.d_hat, R_world_cam[:, 2], atol=1e-6)
+    assert (state.phi, state.theta) == pytest.approx(angles_from_axis(R_world_cam[:, 2]))
+
+
+def test_without_vo_tracking_there_is_no_position_measurement():
+    core = ObserverCore(clock=Clock())
+    core.update(_vo(0, p=(50.0, 0, 0), state=TrackingState.LOST))
+    core.update(_looming(0))
+    (state,) = core.update(_heading(0))
+    assert np.allclose(state.innovations.e_p, 0.0)  # p_m absent: skipped
+    assert np.allclose(state.p_hat, 0.0, atol=1.0)
+
+
+def test_status_goes_degraded_then_lost_as_inputs_go_stale():
+    clock = Clock()
+    core = ObserverCore(clock=clock)
+    assert core.status_at(0.0) is ObserverStatus.INITIALIZING
+    states = []
+    for seq in range(40):
+        clock.now = seq * 0.1
+        messages = [_heading(seq), _looming(seq)] if seq < 10 else [_looming(seq)]
+        messages.append(_vo(seq, p=(seq * 0.5, 0, 0)) if seq < 5 else _vo(seq, state=TrackingState.LOST))
+        for m in messages:
+            states += core.update(m)
+    clock.now = 100.0
+    states += core.poll()
+    assert [s.seq for s in states] == list(range(40))
+    statuses = [s.status for s in states]
+    assert statuses[3] is ObserverStatus.OK
+    assert statuses[12] is ObserverStatus.DEGRADED  # VO lost since seq 5: > 0.5 s
+    assert statuses[-1] is ObserverStatus.LOST  # neither VO nor heading for > 2 s
+
+
+@pytest.mark.parametrize("cue, expected", [("speed_mm_s", 5.0), ("rho_dot_median", 20.0)])
+def test_the_chosen_speed_cue_feeds_the_observer(cue, expected):
+    core = ObserverCore(ObserverConfig(speed_cue=cue), clock=Clock())
+    core.update(_vo(0))
+    core.update(_heading(0))
+    (state,) = core.update(_looming(0))
+    assert state.innovations.r_v == pytest.approx(expected)  # v_hat starts at 0
