@@ -133,3 +133,21 @@ def test_estimator_imports_no_zenoh_torch_or_fastapi():
         "bad = {'zenoh', 'torch', 'fastapi', 'uvicorn'} & set(sys.modules); assert not bad, bad"
     )
     subprocess.run([sys.executable, "-c", code], check=True)
+
+
+def test_the_observer_and_recorder_processes_never_import_torch():
+    # The cart PC installs the core only: build both services' runs and see what got imported.
+    code = (
+        "import sys\n"
+        "from services.observer.__main__ import build_parser as ob, make_run as mo\n"
+        "from services.recorder.__main__ import build_parser as rb, make_run as mr\n"
+        "import services.observer.api\n"
+        "mo(ob().parse_args([]))\n"
+        "mr(rb().parse_args(['--out', sys.argv[1]]))\n"
+        "bad = {'torch', 'ultralytics', 'torchvision'} & set(sys.modules)\n"
+        "assert not bad, bad\n"
+    )
+    import tempfile
+
+    with tempfile.TemporaryDirectory() as tmp:
+        subprocess.run([sys.executable, "-c", code, f"{tmp}/x.mcap"], check=True)
