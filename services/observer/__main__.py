@@ -43,7 +43,12 @@ def make_run(args):
             return run(bus, core, trajectory, stop)
         from services.observer.api import create_app
 
-        app = create_app(trajectory, lambda: health_report(bus, core))
+        app = create_app(
+            trajectory,
+            lambda: health_report(bus, core),
+            stale_after_s=config.stale_after_s,
+            lost_after_s=config.lost_after_s,
+        )
         with RestServer(app, args.http_host, args.http_port):
             run(bus, core, trajectory, stop)
 

@@ -41,6 +41,10 @@ class Pose(BaseModel):
 
 class LivePose(Pose):
     age_ms: float = Field(description="now minus stamp_ns: how old the frame behind this pose is")
+    since_update_ms: float = Field(
+        description="wall time since the observer last stepped; when its inputs stop altogether, "
+        "status turns degraded after stale_after_s and lost after lost_after_s of this"
+    )
 
 
 class Trajectory(BaseModel):
@@ -74,6 +78,8 @@ def create_app(
     trajectory: TrajectoryLog,
     health: Callable[[], dict],
     clock_ns: Callable[[], int] = time.time_ns,
+    stale_after_s: float = 0.5,
+    lost_after_s: float = 2.0,
 ) -> FastAPI:
     app = FastAPI(
         title="bronchovo observer",
@@ -87,7 +93,18 @@ def create_app(
         state = trajectory.latest()
         if state is None:
             raise HTTPException(status_code=503, detail=NO_STATE)
-        return {**pose_of(state), "age_ms": (clock_ns() - state.stamp_ns) / 1e6}
+        quiet_s = trajectory.seconds_since_update() or 0.0
+        pose = {
+            **pose_of(state),
+            "age_ms": (clock_ns() - state.stamp_ns) / 1e6,
+            "since_update_ms": quiet_s * 1e3,
+        }
+        # The stepped status judges the inputs the observer got; this judges the ones it stopped getting.
+        if quiet_s > lost_after_s:
+            pose["status"] = "lost"
+        elif quiet_s > stale_after_s and pose["status"] == "ok":
+            pose["status"] = "degraded"
+        return pose
 
     @app.get("/trajectory", response_model=Trajectory)
     def get_trajectory(

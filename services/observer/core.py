@@ -189,13 +189,21 @@ class ObserverCore:
 class TrajectoryLog:
     """The fused states so far (bounded), written by the service loop, read by the REST threads."""
 
-    def __init__(self, maxlen: int = 200_000) -> None:
+    def __init__(self, maxlen: int = 200_000, clock=time.monotonic) -> None:
         self._states: collections.deque[FusedState] = collections.deque(maxlen=maxlen)
         self._lock = threading.Lock()
+        self._clock = clock
+        self._appended_s: float | None = None
 
     def append(self, state: FusedState) -> None:
         with self._lock:
             self._states.append(state)
+            self._appended_s = self._clock()
+
+    def seconds_since_update(self) -> float | None:
+        """Wall time since the observer last stepped; None before the first step."""
+        with self._lock:
+            return None if self._appended_s is None else self._clock() - self._appended_s
 
     def latest(self) -> FusedState | None:
         with self._lock:

@@ -49,6 +49,22 @@ def _pose_and_trajectory(client, trajectory):
     assert client.get("/trajectory", params={"since": -1}).status_code == 422
 
 
+def test_pose_status_turns_degraded_then_lost_when_the_observer_stops_stepping():
+    clock = Clock()
+    trajectory = TrajectoryLog(clock=clock)
+    core = ObserverCore(clock=Clock())
+    for m in (_vo(0), _heading(0), _looming(0)):
+        for s in core.update(m):
+            trajectory.append(s)
+    with _client(trajectory) as client:
+        assert client.get("/pose").json()["status"] == "ok"
+        clock.now = 1.0
+        body = client.get("/pose").json()
+        assert body["status"] == "degraded" and body["since_update_ms"] == 1000.0
+        clock.now = 3.0
+        assert client.get("/pose").json()["status"] == "lost"
+
+
 def test_health_and_openapi():
     with _client(TrajectoryLog()) as client:
         _health_and_openapi(client)
