@@ -14,11 +14,6 @@ from shared.service import install_stop_handlers, setup_logging
 
 log = logging.getLogger("bronchovo")
 
-# Verbs whose issue has not landed yet. They say so and fail, rather than pretend.
-NOT_BUILT = {
-    "eval": "ATE/RPE evaluation (issue #6)",
-}
-
 
 def _add_up(sub) -> None:
     from bronchovo.launcher import PIPELINE_ORDER
@@ -446,12 +441,29 @@ def _cmd_demo(args) -> int:
     return run_demo(Path(args.out), args.seed, args.duration, stop)
 
 
-def _not_built(verb: str):
-    def command(_args) -> int:
-        log.error("`bronchovo %s` is not built yet: it lands with %s", verb, NOT_BUILT[verb])
-        return 2
+def _add_eval(sub) -> None:
+    p = sub.add_parser(
+        "eval",
+        help="ATE (after Sim(3)) and RPE of an estimate against a reference: TUM files or an MCAP recording",
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    )
+    p.add_argument("--est", default=None, metavar="TUM", help="estimated trajectory (TUM file)")
+    p.add_argument("--ref", default=None, metavar="TUM", help="reference trajectory (TUM file)")
+    p.add_argument(
+        "--mcap", default=None, metavar="FILE", help="a recording: estimate and truth from its streams"
+    )
+    p.add_argument("--estimate", choices=("state", "vo"), default="state", help="with --mcap: which stream")
+    p.add_argument("--max-diff", type=float, default=0.02, metavar="S", help="TUM association tolerance")
+    p.add_argument("--delta", type=int, default=10, help="RPE delta in frames")
+    p.add_argument("--delta-s", type=float, default=None, metavar="S", help="RPE delta in seconds instead")
+    p.add_argument("--json", default=None, metavar="FILE", help="write every figure as JSON")
+    p.add_argument("--plot", default=None, metavar="PNG", help="trajectory views and error over time")
 
-    return command
+
+def _cmd_eval(args) -> int:
+    from evaluation.trajectory_eval import main as evaluate
+
+    return evaluate(args)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -471,9 +483,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_bench(sub)
     _add_sim(sub)
     _add_train(sub)
-    for verb, what in NOT_BUILT.items():
-        p = sub.add_parser(verb, help=f"not built yet: {what}")
-        p.add_argument("rest", nargs=argparse.REMAINDER)
+    _add_eval(sub)
     return parser
 
 
@@ -484,13 +494,14 @@ COMMANDS = {
     "bench": _cmd_bench,
     "sim": _cmd_sim,
     "train": _cmd_train,
+    "eval": _cmd_eval,
 }
 
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     setup_logging(args.log_level)
-    command = COMMANDS.get(args.verb) or _not_built(args.verb)
+    command = COMMANDS[args.verb]
     try:
         return command(args)
     except BronchovoError as exc:

@@ -138,11 +138,14 @@ def _check_K(K: np.ndarray) -> None:
     check(K[0, 0] > 0 and K[1, 1] > 0, "K", "focal lengths must be positive")
 
 
-def _check_rigid(T: np.ndarray, name: str) -> None:
-    R = T[:3, :3]
-    check(np.allclose(T[3], [0, 0, 0, 1]), name, "last row must be [0, 0, 0, 1]")
+def _check_rotation(R: np.ndarray, name: str) -> None:
     check(np.allclose(R.T @ R, np.eye(3), atol=1e-6), name, "rotation block is not orthonormal")
     check(np.linalg.det(R) > 0, name, "rotation block is a reflection")
+
+
+def _check_rigid(T: np.ndarray, name: str) -> None:
+    check(np.allclose(T[3], [0, 0, 0, 1]), name, "last row must be [0, 0, 0, 1]")
+    _check_rotation(T[:3, :3], name)
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -349,10 +352,23 @@ class FusedState(Message):
     phi: float = spec(Float(), "twist angle of d_hat, rad")
     theta: float = spec(Float(), "bend angle of d_hat, rad")
     d_hat: np.ndarray = spec(_VEC3, "unit forward axis, world frame")
+    R_world_cam: np.ndarray = spec(
+        _MAT3, "camera orientation: optical axis d_hat, roll about it carried from VO (see the observer)"
+    )
     v_hat: float = spec(Float(), "insertion speed, mm/s")
     kappa_hat: float = spec(Float(), "scale of the looming cue, v_tilde = kappa v")
     innovations: Innovations = spec(Nested(Innovations), "error terms of this step")
     status: ObserverStatus = spec(Enum(ObserverStatus), "health of the estimate")
+
+    def __post_init__(self) -> None:
+        _check_rotation(self.R_world_cam, "R_world_cam")
+        check(abs(np.linalg.norm(self.d_hat) - 1) < 1e-6, "d_hat", "must be a unit vector")
+
+    def T_world_cam(self) -> np.ndarray:
+        """The fused camera pose: position p_hat, orientation R_world_cam."""
+        T = np.eye(4)
+        T[:3, :3], T[:3, 3] = self.R_world_cam, self.p_hat
+        return T
 
 
 @dataclasses.dataclass(frozen=True, eq=False)

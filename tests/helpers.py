@@ -104,6 +104,7 @@ def every_message(seed: int = 0) -> list:
             0.1,
             0.2,
             unit(rng),
+            random_pose(rng)[:3, :3],
             4.0,
             0.8,
             Innovations(rng.normal(size=3), 0.5, rng.normal(size=3), rng.normal(size=3), -0.1),

@@ -4,10 +4,9 @@
 :class:`~services.observer.core.TrajectoryLog` and the pipeline's health from
 a callable, so tests can serve it from memory and the service from the bus.
 
-Orientation: the fused state is the paper's roll-free model (psi = 0), so the
-camera orientation served is ``R_world_body(phi, theta) R_BODY_CAM``: its
-optical axis is the fused forward axis ``d_hat``, and its roll about that
-axis is the one the kinematic model implies, not a measured one.
+Orientation: the fused state's ``R_world_cam``, whose optical axis is the
+fused forward axis ``d_hat`` and whose roll about it comes from the VO (see
+``services/observer/core.py``).
 """
 
 from __future__ import annotations
@@ -20,7 +19,6 @@ from pydantic import BaseModel, Field
 from scipy.spatial.transform import Rotation
 
 from services.observer.core import TrajectoryLog
-from shared.geometry import R_BODY_CAM, R_world_body
 from shared.messages import FusedState
 
 NO_STATE = "no fused state yet: the observer has not received a frame's measurements"
@@ -34,7 +32,7 @@ class Pose(BaseModel):
     direction: list[float] = Field(description="unit forward axis d_hat, world frame")
     phi: float = Field(description="twist angle of d_hat, rad")
     theta: float = Field(description="bend angle of d_hat, rad")
-    orientation_quat_xyzw: list[float] = Field(description="camera-to-world rotation, roll-free model")
+    orientation_quat_xyzw: list[float] = Field(description="camera-to-world rotation; optical axis d_hat")
     speed_mm_s: float = Field(description="insertion speed v_hat, mm/s")
     kappa: float = Field(description="scale of the looming cue, v_tilde = kappa v")
 
@@ -59,7 +57,6 @@ class Health(BaseModel):
 
 
 def pose_of(state: FusedState) -> dict:
-    R_world_cam = R_world_body(state.phi, state.theta) @ R_BODY_CAM
     return {
         "seq": state.seq,
         "stamp_ns": state.stamp_ns,
@@ -68,7 +65,7 @@ def pose_of(state: FusedState) -> dict:
         "direction": state.d_hat.tolist(),
         "phi": state.phi,
         "theta": state.theta,
-        "orientation_quat_xyzw": Rotation.from_matrix(R_world_cam).as_quat().tolist(),
+        "orientation_quat_xyzw": Rotation.from_matrix(state.R_world_cam).as_quat().tolist(),
         "speed_mm_s": state.v_hat,
         "kappa": state.kappa_hat,
     }

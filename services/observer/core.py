@@ -13,10 +13,17 @@ Measurements (the paper's ``p_m``, ``d_m``, ``v_tilde``):
 - ``p_m``: the VO position, only while the VO says it is tracking;
 - ``d_m``: the heading's camera-frame direction, rotated into the world with
   the VO's orientation of the same frame, ``d_world = R_world_cam(VO) d_cam``;
-  while the VO is not tracking, with the observer's own orientation instead
-  (its ``R_world_body(phi, theta) R_BODY_CAM``, roll-free as the paper's model);
+  while the VO is not tracking, with the fused orientation of the previous step;
 - ``v_tilde``: one looming cue, chosen by ``speed_cue`` (the depth-aware
   ``speed_mm_s`` by default, the paper's ``rho_dot_median`` if asked).
+
+Orientation: the estimator has the paper's roll-free axis ``d_hat(phi, theta)``
+only, but a camera pose needs a roll about that axis, and near ``theta = 0``
+(the trachea's direction) the model's roll, set by ``phi``, is noise. So the
+published ``R_world_cam`` takes its roll from the VO: it is the VO's rotation
+turned (by the smallest rotation) until its optical axis is ``d_hat``; while the
+VO is not tracking, the previous fused rotation turned the same way, so the
+roll is carried, not invented.
 
 Status: ``initializing`` until the first heading; ``lost`` when neither a VO
 position nor a heading has been usable for ``lost_after_s``; ``degraded`` when
@@ -34,6 +41,7 @@ import time
 from typing import Literal
 
 import numpy as np
+from scipy.spatial.transform import Rotation
 
 from services.observer.estimator import HighGainObserver, ObserverGains, ObserverState
 from shared.geometry import R_BODY_CAM, R_world_body
@@ -95,6 +103,7 @@ class ObserverCore:
         self._last_usable_s: dict[str, float] = {}  # input -> frame time it last gave a measurement
         self.counters = JoinCounters()
         self.latest: FusedState | None = None
+        self._R_world_cam = R_world_body(self.observer.phi, self.observer.theta) @ R_BODY_CAM
 
     def update(self, message: Message, now_s: float | None = None) -> list[FusedState]:
         now_s = self.clock() if now_s is None else now_s
@@ -140,9 +149,8 @@ class ObserverCore:
             R_world_cam = p.vo.T_world_cam[:3, :3]
         d_m = None
         if p.heading is not None and p.heading.valid:
-            if R_world_cam is None:  # no VO orientation for this frame: the observer's own
-                R_world_cam = R_world_body(self.observer.phi, self.observer.theta) @ R_BODY_CAM
-            d_m = R_world_cam @ p.heading.d_cam
+            # Without a VO orientation for this frame: the fused one of the previous step.
+            d_m = (R_world_cam if R_world_cam is not None else self._R_world_cam) @ p.heading.d_cam
         v_tilde = None
         if p.looming is not None and p.looming.valid:
             v_tilde = getattr(p.looming, self.config.speed_cue)
@@ -152,6 +160,8 @@ class ObserverCore:
         except ValueError:
             c.invalid += 1
             state = self.observer.update(t_s)
+        base = R_world_cam if R_world_cam is not None else self._R_world_cam
+        self._R_world_cam = turn_axis_to(base, state.direction)
         for name, usable in zip(INPUTS, state.measured, strict=True):
             if usable:
                 self._last_usable_s[name] = t_s
@@ -179,11 +189,20 @@ class ObserverCore:
             s.phi,
             s.theta,
             s.direction,
+            self._R_world_cam,
             s.speed,
             s.kappa,
             Innovations(np.array(i.e_p), i.e_par, np.array(i.e_perp), np.array(i.e_d), i.r_v),
             self.status_at(stamp_ns / 1e9),
         )
+
+
+def turn_axis_to(R_world_cam: np.ndarray, axis_world: np.ndarray) -> np.ndarray:
+    """``R_world_cam`` turned by the smallest rotation that puts its optical axis (z) on ``axis_world``."""
+    turn, _ = Rotation.align_vectors([axis_world], [R_world_cam[:, 2]])
+    R = turn.as_matrix() @ R_world_cam
+    u, _, vt = np.linalg.svd(R)  # keep it exactly orthonormal over many steps
+    return u @ vt
 
 
 class TrajectoryLog:
