@@ -13,7 +13,9 @@ Measurements (the paper's ``p_m``, ``d_m``, ``v_tilde``):
 - ``p_m``: the VO position, only while the VO says it is tracking;
 - ``d_m``: the heading's camera-frame direction, rotated into the world with
   the VO's orientation of the same frame, ``d_world = R_world_cam(VO) d_cam``;
-  while the VO is not tracking, with the fused orientation of the previous step;
+  while the VO is not tracking, with the last orientation it gave (the camera
+  is taken not to have turned since: using the observer's own orientation
+  instead would feed its turn back into the next d_m and chase itself);
 - ``v_tilde``: one looming cue, chosen by ``speed_cue`` (the depth-aware
   ``speed_mm_s`` by default, the paper's ``rho_dot_median`` if asked).
 
@@ -104,6 +106,7 @@ class ObserverCore:
         self.counters = JoinCounters()
         self.latest: FusedState | None = None
         self._R_world_cam = R_world_body(self.observer.phi, self.observer.theta) @ R_BODY_CAM
+        self._R_last_vo = self._R_world_cam  # the VO's world starts at the first camera, so do we
 
     def update(self, message: Message, now_s: float | None = None) -> list[FusedState]:
         now_s = self.clock() if now_s is None else now_s
@@ -146,11 +149,10 @@ class ObserverCore:
         p_m = R_world_cam = None
         if p.vo is not None and p.vo.state is TrackingState.TRACKING:
             p_m = p.vo.T_world_cam[:3, 3]
-            R_world_cam = p.vo.T_world_cam[:3, :3]
+            R_world_cam = self._R_last_vo = p.vo.T_world_cam[:3, :3]
         d_m = None
         if p.heading is not None and p.heading.valid:
-            # Without a VO orientation for this frame: the fused one of the previous step.
-            d_m = (R_world_cam if R_world_cam is not None else self._R_world_cam) @ p.heading.d_cam
+            d_m = (R_world_cam if R_world_cam is not None else self._R_last_vo) @ p.heading.d_cam
         v_tilde = None
         if p.looming is not None and p.looming.valid:
             v_tilde = getattr(p.looming, self.config.speed_cue)
