@@ -145,6 +145,19 @@ def _add_bench(sub) -> None:
     vo.add_argument("--duration", type=float, default=30.0)
     vo.add_argument("--fps", type=float, default=10.0)
     vo.add_argument("--json", default=None, metavar="FILE")
+    acc = verbs.add_parser(
+        "accuracy",
+        help="the paper's Table I on simulated airways: ATE/RPE of each VO backend and of ours",
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    )
+    acc.add_argument(
+        "--seeds", default="200-207", help="evaluation seeds, one per sequence (never trained or tuned on)"
+    )
+    acc.add_argument(
+        "--durations", default="30,45,60,90,120,150,180,300", help="seconds per sequence (one value: all)"
+    )
+    acc.add_argument("--out", default="bench-accuracy", help="folder for the table, JSON and plots")
+    acc.add_argument("--json", default=None, metavar="FILE")
     ob = verbs.add_parser(
         "observer",
         help="the paper's observer simulation study, the tuned variant and the update cost",
@@ -172,6 +185,11 @@ def _cmd_bench(args) -> int:
         from evaluation.bench_vo import main as bench
 
         return bench(_seed_list(args.seeds), args.duration, args.fps, args.json)
+    if args.bench_verb == "accuracy":
+        from evaluation.bench_accuracy import main as bench
+
+        durations = [float(d) for d in args.durations.split(",")]
+        return bench(_seed_list(args.seeds), durations, args.out, args.json)
     if args.bench_verb == "observer":
         from evaluation.bench_observer import main as bench
 

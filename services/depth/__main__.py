@@ -33,7 +33,8 @@ def build_parser():
     return parser
 
 
-def make_run(args):
+def build_core(args) -> DepthCore:
+    """The service's pure core from its flags (the offline pipeline builds it the same way)."""
     if args.method == "network":
         from services.depth.network import load_depth_net, predict_depth_mm
 
@@ -41,7 +42,11 @@ def make_run(args):
         estimate = lambda image: predict_depth_mm(model, image)  # noqa: E731
     else:
         from services.depth.photometric import photometric_depth_mm as estimate
-    core = DepthCore(estimate, DepthEncoding(args.encoding))
+    return DepthCore(estimate, DepthEncoding(args.encoding))
+
+
+def make_run(args):
+    core = build_core(args)
     return lambda bus, stop: run(bus, core, stop)
 
 

@@ -32,11 +32,16 @@ def build_parser():
     return parser
 
 
-def make_run(args):
+def build_core(args) -> DetectorCore:
+    """The service's pure core from its flags (the offline pipeline builds it the same way)."""
     detector = LumenDetector(
         args.weights, args.backend, DetectorParams(args.imgsz, args.conf, args.iou, threads=args.threads)
     )
-    core = DetectorCore(detector, SortParams(args.max_age, args.min_hits, args.iou_threshold))
+    return DetectorCore(detector, SortParams(args.max_age, args.min_hits, args.iou_threshold))
+
+
+def make_run(args):
+    core = build_core(args)
     return lambda bus, stop: run(bus, core, stop)
 
 

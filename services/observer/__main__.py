@@ -28,14 +28,20 @@ def build_parser():
     return parser
 
 
-def make_run(args):
+def build_core(args, clock=None) -> ObserverCore:
+    """The service's pure core from its flags (the offline pipeline builds it the same way)."""
     config = ObserverConfig(
         gains=ObserverGains.preset(args.gains),
         speed_cue=args.speed_cue,
         join_timeout_s=args.join_timeout,
         stale_after_s=args.stale_after,
     )
-    core = ObserverCore(config)
+    return ObserverCore(config) if clock is None else ObserverCore(config, clock=clock)
+
+
+def make_run(args):
+    core = build_core(args)
+    config = core.config
     trajectory = TrajectoryLog()
 
     def run_with_rest(bus, stop):

@@ -19,13 +19,16 @@ Measurements (the paper's ``p_m``, ``d_m``, ``v_tilde``):
 - ``v_tilde``: one looming cue, chosen by ``speed_cue`` (the depth-aware
   ``speed_mm_s`` by default, the paper's ``rho_dot_median`` if asked).
 
-Orientation: the estimator has the paper's roll-free axis ``d_hat(phi, theta)``
-only, but a camera pose needs a roll about that axis, and near ``theta = 0``
-(the trachea's direction) the model's roll, set by ``phi``, is noise. So the
-published ``R_world_cam`` takes its roll from the VO: it is the VO's rotation
-turned (by the smallest rotation) until its optical axis is ``d_hat``; while the
-VO is not tracking, the previous fused rotation turned the same way, so the
-roll is carried, not invented.
+Orientation: the estimator has the paper's roll-free forward axis
+``d_hat(phi, theta)`` only, the direction the tip travels along the airway.
+The camera is not pointed exactly along it (the tip bends, wobbles, nears a
+wall), and near ``theta = 0`` the model's roll, set by ``phi``, is noise. So
+the published camera orientation ``R_world_cam`` is the VO's while it tracks;
+while it does not, the last one turned with the fused axis (by the smallest
+rotation taking the previous ``d_hat`` to the new one), so the roll and the
+camera's offset from the airway are carried, not invented. Turning the VO's
+camera axis onto ``d_hat`` instead was tried: RPE rose from 4.8 to 7.4 deg on
+seed 102, because the heading is the airway's direction, not the camera's.
 
 Status: ``initializing`` until the first heading; ``lost`` when neither a VO
 position nor a heading has been usable for ``lost_after_s``; ``degraded`` when
@@ -107,6 +110,7 @@ class ObserverCore:
         self.latest: FusedState | None = None
         self._R_world_cam = R_world_body(self.observer.phi, self.observer.theta) @ R_BODY_CAM
         self._R_last_vo = self._R_world_cam  # the VO's world starts at the first camera, so do we
+        self._d_hat = self._R_world_cam[:, 2]
 
     def update(self, message: Message, now_s: float | None = None) -> list[FusedState]:
         now_s = self.clock() if now_s is None else now_s
@@ -162,8 +166,11 @@ class ObserverCore:
         except ValueError:
             c.invalid += 1
             state = self.observer.update(t_s)
-        base = R_world_cam if R_world_cam is not None else self._R_world_cam
-        self._R_world_cam = turn_axis_to(base, state.direction)
+        if R_world_cam is not None:
+            self._R_world_cam = R_world_cam
+        else:  # the camera turns with the fused forward axis while the VO cannot say
+            self._R_world_cam = turned_with(self._R_world_cam, self._d_hat, state.direction)
+        self._d_hat = state.direction
         for name, usable in zip(INPUTS, state.measured, strict=True):
             if usable:
                 self._last_usable_s[name] = t_s
@@ -199,11 +206,10 @@ class ObserverCore:
         )
 
 
-def turn_axis_to(R_world_cam: np.ndarray, axis_world: np.ndarray) -> np.ndarray:
-    """``R_world_cam`` turned by the smallest rotation that puts its optical axis (z) on ``axis_world``."""
-    turn, _ = Rotation.align_vectors([axis_world], [R_world_cam[:, 2]])
-    R = turn.as_matrix() @ R_world_cam
-    u, _, vt = np.linalg.svd(R)  # keep it exactly orthonormal over many steps
+def turned_with(R_world_cam: np.ndarray, d_from: np.ndarray, d_to: np.ndarray) -> np.ndarray:
+    """``R_world_cam`` turned by the smallest rotation that takes ``d_from`` to ``d_to``."""
+    turn, _ = Rotation.align_vectors([d_to], [d_from])
+    u, _, vt = np.linalg.svd(turn.as_matrix() @ R_world_cam)  # exactly orthonormal over many steps
     return u @ vt
 
 

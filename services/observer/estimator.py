@@ -79,7 +79,7 @@ class ObserverGains:
 
     @classmethod
     def preset(cls, name: str) -> ObserverGains:
-        """``paper`` (the defaults) or ``tuned`` (the study's best causal variant)."""
+        """``paper`` (the defaults), ``tuned`` (the study's best causal variant) or ``drift`` (live VO)."""
         try:
             return PRESETS[name]
         except KeyError:
@@ -299,7 +299,17 @@ class HighGainObserver:
 # channels; with white position noise that is the right trade, but against a
 # VO trace whose error is slow drift it gives up less than it seems, since the
 # observer's own dead reckoning also drifts. Both stay selectable.
+#
+# "drift": for the live pipeline, where the VO's error is not white noise but
+# scale drift, and the looming cue is the metric, depth-aware speed (so kappa
+# is 1 and is not adapted, l_kappa = 0). Along-track motion comes from that
+# speed alone (alpha_v = 0, k_par small), direction from the heading, and the VO
+# only trims slowly (alpha_p 0.02). Chosen from a grid on the fly-throughs of
+# evaluation seeds 100 and 101, which `bronchovo bench accuracy` does not use.
 PRESETS: dict[str, ObserverGains] = {
     "paper": ObserverGains(),
     "tuned": ObserverGains(alpha_p=0.25, k_par=2.0, alpha_v=1.0, orientation_law="geodesic"),
+    "drift": ObserverGains(
+        alpha_o=5.0, alpha_p=0.02, k_par=0.05, alpha_v=0.0, l_kappa=0.0, orientation_law="geodesic"
+    ),
 }

@@ -32,12 +32,17 @@ def build_parser():
     return parser
 
 
+def build_core(args) -> VoCore:
+    """The service's pure core from its flags (the offline pipeline builds it the same way)."""
+    config = VoConfig(backend=args.backend, depth_scale_gain=args.depth_scale_gain)
+    return VoCore(config, LoomingConfig(rotation=args.looming_rotation))
+
+
 def make_run(args):
     import cv2
 
     cv2.setNumThreads(1)  # two cores are shared by every service
-    config = VoConfig(backend=args.backend, depth_scale_gain=args.depth_scale_gain)
-    core = VoCore(config, LoomingConfig(rotation=args.looming_rotation))
+    core = build_core(args)
     return lambda bus, stop: run(bus, core, stop)
 
 

@@ -115,7 +115,7 @@ def test_the_chosen_speed_cue_feeds_the_observer(cue, expected):
     assert state.innovations.r_v == pytest.approx(expected)  # v_hat starts at 0
 
 
-def test_the_fused_orientation_takes_its_axis_from_d_hat_and_its_roll_from_the_vo():
+def test_the_fused_orientation_is_the_vos_and_turns_with_d_hat_while_the_vo_is_lost():
     from scipy.spatial.transform import Rotation
 
     R_vo = Rotation.from_euler("zyx", [20, -10, 35], degrees=True).as_matrix()
@@ -125,10 +125,14 @@ def test_the_fused_orientation_takes_its_axis_from_d_hat_and_its_roll_from_the_v
         states += core.update(_vo(seq, R=R_vo)) + core.update(_looming(seq))
         states += core.update(_heading(seq, d_cam=(0.1, 0.0, 1.0)))
     last = states[-1]
-    assert np.allclose(last.R_world_cam[:, 2], last.d_hat, atol=1e-9)
-    # The turn from the VO's axis to d_hat is the smallest one: the camera x axis stays nearly put.
-    assert last.R_world_cam[:, 0] @ R_vo[:, 0] > 0.99
-    # While the VO is lost the roll is carried over, not reset to the model's.
-    carried = core.update(_vo(30, state=TrackingState.LOST)) + core.update(_looming(30))
-    carried += core.update(_heading(30, d_cam=(0.1, 0.0, 1.0)))
-    assert carried[-1].R_world_cam[:, 0] @ last.R_world_cam[:, 0] > 0.999
+    assert np.allclose(last.R_world_cam, R_vo)
+    # VO lost: the heading keeps turning d_hat, and the camera turns with it, keeping its offset.
+    lost = []
+    for seq in range(30, 40):
+        lost += core.update(_vo(seq, state=TrackingState.LOST)) + core.update(_looming(seq))
+        lost += core.update(_heading(seq, d_cam=(0.3, 0.0, 1.0)))
+    turned = lost[-1]
+    offset_before = np.degrees(np.arccos(last.R_world_cam[:, 2] @ last.d_hat))
+    offset_after = np.degrees(np.arccos(turned.R_world_cam[:, 2] @ turned.d_hat))
+    assert abs(offset_after - offset_before) < 0.5
+    assert np.degrees(np.arccos(turned.d_hat @ last.d_hat)) > 5.0  # it did turn

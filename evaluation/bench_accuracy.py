@@ -1,0 +1,190 @@
+"""``bronchovo bench accuracy``: the paper's Table I on simulated airways.
+
+K simulated fly-throughs (evaluation seeds, never trained on; randomised
+appearance; the operator visits leaves of several lobes, with pauses,
+retractions, tremor and wall approaches) go through the pipeline offline: the
+services' own pure cores, built from their default flags (see
+``evaluation/offline.py``), fed in the order a live run produces. Rows: each
+VO backend alone (default parameters; its own reset on a loss, as the paper
+gives its baselines), and ours: the observer on the flow VO with the heading
+and the looming cue, with the paper's gains, the observer study's tuned preset
+and the drift preset (tuned on seeds 100 and 101, which are not used here).
+Scores: ATE after Sim(3) (mm) and RPE over 10 frames (deg), per sequence and
+on average. The truth is read only to score.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+
+from evaluation.offline import Branch, Perception
+from evaluation.trajectory_eval import associate_by_seq, plot, score
+from shared.messages import Frame, FrameEncoding, FusedState, VoPose
+
+FPS = 10.0  # the paper's rate
+
+# Row name -> (VO flags, observer flags or None for the VO alone).
+ROWS: dict[str, tuple[tuple[str, ...], tuple[str, ...] | None]] = {
+    "orb": (("--backend", "orb"), None),
+    "sift": (("--backend", "sift"), None),
+    "flow": (("--backend", "flow"), None),
+    "ours (paper gains)": (("--backend", "flow"), ("--gains", "paper")),
+    "ours (tuned gains)": (("--backend", "flow"), ("--gains", "tuned")),
+    "ours (drift gains)": (("--backend", "flow"), ("--gains", "drift")),
+}
+BASELINES = ("orb", "sift", "flow")
+
+
+@dataclasses.dataclass
+class SequenceRun:
+    seed: int
+    duration_s: float
+    lobes: list[str]
+    bifurcations: int
+    estimates: dict[str, dict[int, tuple[float, np.ndarray]]]
+    truth: dict[int, tuple[float, np.ndarray]]
+    seconds: float
+
+
+def run_sequence(seed: int, duration_s: float, rows: dict = ROWS) -> SequenceRun:
+    from sim.simulation import SimConfig, Simulation
+
+    start = time.monotonic()
+    sim = Simulation(SimConfig(seed=seed, duration_s=duration_s, fps=FPS, randomize=True))
+    perception = Perception()
+    # Rows that share a VO configuration share one VO instance (the same poses), as live they would.
+    branches: dict[tuple[str, ...], Branch] = {}
+    for name, (vo_flags, observer_flags) in rows.items():
+        if vo_flags not in branches:
+            branches[vo_flags] = Branch(vo_flags, {})
+        if observer_flags is not None:
+            branches[vo_flags].observers[name] = Branch.make_observer(observer_flags)
+    vo_rows = {vo_flags: name for name, (vo_flags, observer_flags) in rows.items() if observer_flags is None}
+    estimates: dict[str, dict] = {name: {} for name in rows}
+    truth, branch_ids = {}, []
+
+    def collect(vo_flags, tagged):
+        for tag, m in tagged:
+            if isinstance(m, FusedState):
+                estimates[tag][m.seq] = (m.stamp_ns / 1e9, m.T_world_cam())
+            elif isinstance(m, VoPose) and vo_flags in vo_rows:
+                estimates[vo_rows[vo_flags]][m.seq] = (m.stamp_ns / 1e9, m.T_world_cam)
+
+    for f in sim.frames():
+        stamp_ns = int(round(f.t_s * 1e9))
+        frame = Frame.from_image(
+            f.image_bgr, seq=f.seq, stamp_ns=stamp_ns, K=sim.intrinsics.K, encoding=FrameEncoding.BGR8
+        )
+        truth[f.seq] = (f.t_s, f.T_world_cam)
+        branch_ids.append(f.branch)
+        _lumens, depth, heading = perception.process(frame)
+        for vo_flags, branch in branches.items():
+            collect(vo_flags, branch.process_tagged(frame, depth, heading))
+    for vo_flags, branch in branches.items():
+        collect(vo_flags, branch.finish())
+
+    tree = sim.tree
+    lobes = sorted({tree.branches[b].lobe for b in branch_ids if b >= 0} & set(tree.lobes()))
+    deeper = sum(
+        1
+        for a, b in zip(branch_ids, branch_ids[1:], strict=False)
+        if a >= 0 and b >= 0 and tree.branches[b].generation > tree.branches[a].generation
+    )
+    return SequenceRun(seed, duration_s, lobes, deeper, estimates, truth, time.monotonic() - start)
+
+
+def _table(per_sequence: list[dict], names: list[str]) -> str:
+    head = (
+        "| seq (seed, s, lobes, bifurcations) | " + " | ".join(f"{n} ATE mm / RPE deg" for n in names) + " |"
+    )
+    lines = [head, "|" + " --- |" * (len(names) + 1)]
+    for s in per_sequence:
+        cells = [
+            f"{s['scores'][n]['ate_mm']['rmse']:.1f} / {s['scores'][n]['rpe']['rotation_deg_rmse']:.1f}"
+            for n in names
+        ]
+        lobes = f"{len(s['lobes'])} ({','.join(s['lobes'])})"
+        label = f"{s['seed']}, {s['duration_s']:.0f} s, {lobes}, {s['bifurcations']}"
+        lines.append(f"| {label} | " + " | ".join(cells) + " |")
+    means = [
+        f"**{np.mean([s['scores'][n]['ate_mm']['rmse'] for s in per_sequence]):.1f} / "
+        f"{np.mean([s['scores'][n]['rpe']['rotation_deg_rmse'] for s in per_sequence]):.1f}**"
+        for n in names
+    ]
+    lines.append("| **mean** | " + " | ".join(means) + " |")
+    return "\n".join(lines)
+
+
+def main(seeds: list[int], durations: list[float], out_dir: str, json_path: str | None) -> int:
+    if len(durations) == 1:
+        durations = durations * len(seeds)
+    if len(durations) != len(seeds):
+        raise ValueError(f"{len(seeds)} seeds but {len(durations)} durations")
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    names = list(ROWS)
+    per_sequence = []
+    for seed, duration in zip(seeds, durations, strict=True):
+        run = run_sequence(seed, duration)
+        scores = {n: score(associate_by_seq(run.estimates[n], run.truth)) for n in names}
+        per_sequence.append(
+            {
+                "seed": seed,
+                "duration_s": duration,
+                "lobes": run.lobes,
+                "bifurcations": run.bifurcations,
+                "seconds_to_run": run.seconds,
+                "scores": scores,
+            }
+        )
+        ours = associate_by_seq(run.estimates["ours (drift gains)"], run.truth)
+        plot(out / f"seq{seed}_ours_drift.png", ours, f"seed {seed}: ours (drift gains) against the truth")
+        plot(
+            out / f"seq{seed}_flow.png",
+            associate_by_seq(run.estimates["flow"], run.truth),
+            f"seed {seed}: flow VO",
+        )
+        print(
+            f"seed {seed} ({duration:g} s, lobes {run.lobes}, {run.bifurcations} bifurcations, "
+            f"{run.seconds:.0f} s to run): "
+            + ", ".join(
+                f"{n} {scores[n]['ate_mm']['rmse']:.1f} mm / {scores[n]['rpe']['rotation_deg_rmse']:.1f} deg"
+                for n in names
+            ),
+            flush=True,
+        )
+    table = _table(per_sequence, names)
+    means = {n: float(np.mean([s["scores"][n]["ate_mm"]["rmse"] for s in per_sequence])) for n in names}
+    best_baseline = min(BASELINES, key=lambda n: means[n])
+    rpe_means = {
+        n: float(np.mean([s["scores"][n]["rpe"]["rotation_deg_rmse"] for s in per_sequence])) for n in names
+    }
+    lowest_rpe = min(names, key=lambda n: rpe_means[n])
+    verdict = [
+        f"{n}: ATE {means[n] / means[best_baseline] - 1:+.0%} against the best baseline ({best_baseline}); "
+        "the paper claims better than -50 %"
+        for n in names
+        if n not in BASELINES
+    ]
+    verdict.append(f"lowest RPE: {lowest_rpe} ({rpe_means[lowest_rpe]:.1f} deg); the paper claims ours")
+    text = f"# bench accuracy: the paper's Table I on simulated airways\n\n{table}\n\n" + "\n".join(
+        f"- {v}" for v in verdict
+    )
+    (out / "table.md").write_text(text + "\n")
+    print("\n" + text)
+    result = {
+        "rows": names,
+        "per_sequence": per_sequence,
+        "mean_ate_mm": means,
+        "best_baseline": best_baseline,
+    }
+    (out / "accuracy.json").write_text(json.dumps(result, indent=1))
+    if json_path:
+        Path(json_path).write_text(json.dumps(result, indent=1))
+    print(f"\ntable: {out / 'table.md'}, figures: {out / 'accuracy.json'}, plots: {out}/seq*.png")
+    return 0
