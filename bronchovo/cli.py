@@ -158,6 +158,16 @@ def _add_bench(sub) -> None:
     )
     acc.add_argument("--out", default="bench-accuracy", help="folder for the table, JSON and plots")
     acc.add_argument("--json", default=None, metavar="FILE")
+    sp = verbs.add_parser(
+        "speed",
+        help="the live pipeline, each service its own process: fps, latency per stage, CPU, memory, drops",
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    )
+    sp.add_argument("--rates", default="10,15,20,30", help="source rates to try, in order, until one fails")
+    sp.add_argument("--duration", type=float, default=20.0, help="seconds of simulated video per rate")
+    sp.add_argument("--size", default="256x256", help="frame size WxH")
+    sp.add_argument("--p95-ms", type=float, default=150.0, help="end-to-end p95 latency target")
+    sp.add_argument("--json", default=None, metavar="FILE")
     ob = verbs.add_parser(
         "observer",
         help="the paper's observer simulation study, the tuned variant and the update cost",
@@ -190,6 +200,11 @@ def _cmd_bench(args) -> int:
 
         durations = [float(d) for d in args.durations.split(",")]
         return bench(_seed_list(args.seeds), durations, args.out, args.json)
+    if args.bench_verb == "speed":
+        from evaluation.bench_speed import main as bench
+
+        rates = [float(r) for r in args.rates.split(",")]
+        return bench(rates, args.duration, args.size, args.p95_ms, args.json)
     if args.bench_verb == "observer":
         from evaluation.bench_observer import main as bench
 

@@ -21,6 +21,7 @@ import sys
 import tempfile
 import threading
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 from shared.errors import ConfigError
@@ -149,13 +150,19 @@ def run(
     duration_s: float | None = None,
     log_dir: str | None = None,
     stop: threading.Event | None = None,
+    started: Callable[[dict[str, int]], None] | None = None,
 ) -> int:
-    """Start, supervise and stop the children; 0 if every child ended cleanly."""
+    """Start, supervise and stop the children; 0 if every child ended cleanly.
+
+    ``started`` is called once with each child's pid, for a caller that watches them.
+    """
     stop = stop or threading.Event()
     folder = Path(log_dir) if log_dir else Path(tempfile.mkdtemp(prefix="bronchovo-up-"))
     folder.mkdir(parents=True, exist_ok=True)
     children = [Child(c, folder) for c in commands]
     log.info("started %s; logs in %s", ", ".join(f"{c.name} (pid {c.process.pid})" for c in children), folder)
+    if started is not None:
+        started({c.name: c.process.pid for c in children})
     deadline = time.monotonic() + duration_s if duration_s else None
     failed = False
     try:
