@@ -510,7 +510,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     demo.add_argument("--out", default="bronchovo-demo", help="folder for the recording, logs and pictures")
     demo.add_argument("--seed", type=int, default=0, help="simulated airway and fly-through")
-    demo.add_argument("--duration", type=float, default=15.0, help="seconds of simulated bronchoscopy")
+    demo.add_argument("--duration", type=float, default=60.0, help="seconds of simulated bronchoscopy")
     _add_up(sub)
     _add_record(sub)
     _add_bench(sub)

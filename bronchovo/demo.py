@@ -10,7 +10,9 @@ vanishing-point heading (red cross), and a summary says what the observer fused.
 from __future__ import annotations
 
 import collections
+import json
 import threading
+import time
 from pathlib import Path
 
 import cv2
@@ -22,7 +24,7 @@ from services.recorder.reading import iter_recorded
 from shared.messages import Frame, FusedState, Heading, LumenTracks, Stream
 from sim.outputs import draw_box
 
-STILL_TO_COME = "scoring the fused trajectory against the truth, ATE and RPE (issue #6)"
+DEMO_GAINS = "drift"  # the observer preset for live VO (services/observer/estimator.py)
 SHEET_FRAMES = 6
 
 
@@ -67,14 +69,88 @@ def fused_summary(recording: Path) -> str:
         FusedState.from_msgpack(p) for _k, s, p, _l, _pub in iter_recorded(recording) if s is Stream.STATE
     ]
     if not states:
-        return "\n3. the observer published no fused state (see logs/observer.log)"
+        return "the observer published no fused state (see logs/observer.log)"
     statuses = collections.Counter(s.status.value for s in states)
     last = states[-1]
     counts = ", ".join(f"{k} {v}" for k, v in statuses.items())
     return (
-        f"\n3. the observer fused {len(states)} frames ({counts}); "
+        f"the observer fused {len(states)} frames ({counts}); "
         f"last tip position {np.round(last.p_hat, 1).tolist()} mm, insertion speed {last.v_hat:.1f} mm/s"
     )
+
+
+class RestWatcher:
+    """Polls the observer's REST API while the demo runs: prints progress, keeps the last answers."""
+
+    def __init__(self, port: int, every_s: float = 3.0) -> None:
+        self.base = f"http://127.0.0.1:{port}"
+        self.every_s = every_s
+        self.answers: dict[str, object] = {}
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+
+    def start(self, _pids=None) -> None:
+        self._thread.start()
+
+    def _run(self) -> None:
+        import httpx
+
+        started = time.monotonic()
+        while not self._stop.wait(self.every_s):
+            try:
+                pose = httpx.get(f"{self.base}/pose", timeout=2.0)
+                health = httpx.get(f"{self.base}/health", timeout=2.0).json()
+            except (httpx.HTTPError, ValueError):
+                continue
+            self.answers.update({"pose_status_code": pose.status_code, "health": health})
+            elapsed = time.monotonic() - started
+            if pose.status_code != 200:
+                print(f"   {elapsed:5.0f} s: no fused pose yet ({pose.status_code})", flush=True)
+                continue
+            p = pose.json()
+            self.answers["pose"] = p
+            alive = sum(1 for entry in health["services"].values() if entry["alive"])
+            print(
+                f"   {elapsed:5.0f} s: frame {p['seq']}, {p['status']}, tip at "
+                f"{np.round(p['position_mm'], 1).tolist()} mm, {p['speed_mm_s']:.1f} mm/s, "
+                f"{p['age_ms']:.0f} ms old; {alive} services alive",
+                flush=True,
+            )
+
+    def stop(self) -> dict:
+        self._stop.set()
+        self._thread.join(5.0)
+        return self.answers
+
+
+def score_recording(recording: Path, out: Path) -> list[str]:
+    """ATE/RPE of the VO alone and of the fused state against the truth; TUM files, plots, JSON."""
+    from evaluation.trajectory_eval import (
+        associate_by_seq,
+        format_scores,
+        plot,
+        score,
+        trajectories_from_mcap,
+    )
+    from shared.trajectory import Trajectory, write_tum
+
+    lines, scores = [], {}
+    truth = None
+    for name in ("vo", "state"):
+        est, truth = trajectories_from_mcap(recording, name)
+        associated = associate_by_seq(est, truth)
+        scores[name] = score(associated)
+        label = "VO alone" if name == "vo" else "fused (ours)"
+        lines.append(format_scores(label, scores[name]))
+        plot(out / f"{name}.png", associated, f"{label} against the simulator's truth")
+        write_tum(out / f"{name}.tum", Trajectory(associated.t_s, associated.T_est))
+    seqs = sorted(truth)
+    write_tum(
+        out / "truth.tum",
+        Trajectory(np.array([truth[s][0] for s in seqs]), np.stack([truth[s][1] for s in seqs])),
+    )
+    (out / "scores.json").write_text(json.dumps(scores, indent=1))
+    return lines
 
 
 def run_demo(out: Path, seed: int, duration_s: float, stop: threading.Event) -> int:
@@ -85,7 +161,8 @@ def run_demo(out: Path, seed: int, duration_s: float, stop: threading.Event) -> 
     http_port = launcher.free_ports(1)[0]
     print(
         f"\n1. {duration_s:g} s of simulated bronchoscopy (seed {seed}) at 10 fps through "
-        f"{', '.join(services)}, each its own process over Zenoh, into {recording} ..."
+        f"{', '.join(services)}, each its own process over Zenoh, into {recording}; the observer uses "
+        f"its '{DEMO_GAINS}' gains"
     )
     commands = launcher.plan(
         f"sim:{seed}",
@@ -93,10 +170,13 @@ def run_demo(out: Path, seed: int, duration_s: float, stop: threading.Event) -> 
         str(recording),
         scope="demo",
         source_args=("--rate", "10", "--sim-duration", str(duration_s)),
-        service_args={"observer": ("--http-port", str(http_port))},
+        service_args={"observer": ("--http-port", str(http_port), "--gains", DEMO_GAINS)},
     )
-    print(f"   while it runs, the fused pose is at http://127.0.0.1:{http_port}/pose")
-    code = launcher.run(commands, None, str(out / "logs"), stop)
+    print(f"   while it runs, the fused pose is at http://127.0.0.1:{http_port}/pose (API: /docs)")
+    watcher = RestWatcher(http_port)
+    code = launcher.run(commands, None, str(out / "logs"), stop, started=watcher.start)
+    answers = watcher.stop()
+    (out / "rest_answers.json").write_text(json.dumps(answers, indent=1))
     if code != 0:
         return code
     print(format_info(recording_info(recording)))
@@ -106,6 +186,13 @@ def run_demo(out: Path, seed: int, duration_s: float, stop: threading.Event) -> 
         f"\n2. {shown} frames with the tracked lumens (green, SORT ids) and the vanishing-point heading "
         f"(red cross): {sheet}"
     )
-    print(fused_summary(recording))
-    print(f"\nStill to come: {STILL_TO_COME}.")
+    print(f"\n3. {fused_summary(recording)}")
+    print("\n4. against the simulator's truth (ATE after Sim(3); RPE over 10 frames):")
+    for line in score_recording(recording, out):
+        print(f"   {line}")
+    print(
+        f"\nrecording {recording}; plots {out / 'vo.png'}, {out / 'state.png'}; TUM files for evo "
+        f"{out / 'vo.tum'}, {out / 'state.tum'}, {out / 'truth.tum'}; figures {out / 'scores.json'}; "
+        f"logs {out / 'logs'}"
+    )
     return 0

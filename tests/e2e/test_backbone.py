@@ -318,9 +318,21 @@ def json_K(seq_dir):
 
 
 def test_the_demo_runs_with_no_setup(tmp_path):
-    result = run_cli("demo", "--out", str(tmp_path), "--duration", "3", timeout=300)
+    import json
+
+    result = run_cli("demo", "--out", str(tmp_path), "--duration", "8", timeout=300)
     assert result.returncode == 0, result.stderr
-    assert "bronchovo/demo/frame" in result.stdout and "the observer fused" in result.stdout
-    for stream in ("lumens", "depth", "heading", "vo", "looming", "state"):
-        assert f"bronchovo/demo/{stream}" in result.stdout
+    out = result.stdout
+    assert "bronchovo/demo/frame" in out and "the observer fused" in out
+    for stream in ("lumens", "depth", "heading", "vo", "looming", "state", "truth"):
+        assert f"bronchovo/demo/{stream}" in out
+    assert "VO alone:" in out and "fused (ours):" in out and "ATE rmse" in out
     assert (tmp_path / "demo_sheet.png").stat().st_size > 10_000
+    # The REST answers it saw while running: a live pose, every service alive.
+    answers = json.loads((tmp_path / "rest_answers.json").read_text())
+    assert answers["pose_status_code"] == 200 and answers["pose"]["status"] in ("ok", "degraded")
+    alive = {name for name, entry in answers["health"]["services"].items() if entry["alive"]}
+    assert {"source", "detector", "depth", "vo", "observer", "recorder"} <= alive
+    scores = json.loads((tmp_path / "scores.json").read_text())
+    assert scores["state"]["poses"]["associated"] >= 70 and scores["vo"]["ate_mm"]["rmse"] > 0
+    assert (tmp_path / "state.tum").read_text().count("\n") >= 70
