@@ -474,6 +474,32 @@ def _cmd_demo(args) -> int:
     return run_demo(Path(args.out), args.seed, args.duration, stop)
 
 
+def _add_replay(sub) -> None:
+    p = sub.add_parser(
+        "replay",
+        help="re-run perception, VO and the observer on a recording's frames into a new recording",
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    )
+    p.add_argument("file", help="an MCAP recording with frames")
+    p.add_argument("--out", required=True, help="the new recording")
+    p.add_argument("--vo-backend", default=None, help="orb, sift or flow (default: the VO service's)")
+    p.add_argument("--gains", default=None, help="observer gain preset (default: the observer service's)")
+    p.add_argument("--speed-cue", default=None, help="observer speed cue (default: the observer service's)")
+
+
+def _cmd_replay(args) -> int:
+    from evaluation.offline import PipelineFlags
+    from evaluation.replay import replay
+
+    vo = ("--backend", args.vo_backend) if args.vo_backend else ()
+    observer = (("--gains", args.gains) if args.gains else ()) + (
+        ("--speed-cue", args.speed_cue) if args.speed_cue else ()
+    )
+    counts = replay(args.file, args.out, PipelineFlags(vo=vo, observer=observer))
+    print(f"replayed {counts.get('frame', 0)} frames of {args.file} into {args.out}: {counts}")
+    return 0
+
+
 def _add_eval(sub) -> None:
     p = sub.add_parser(
         "eval",
@@ -517,6 +543,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_sim(sub)
     _add_train(sub)
     _add_eval(sub)
+    _add_replay(sub)
     return parser
 
 
@@ -528,6 +555,7 @@ COMMANDS = {
     "sim": _cmd_sim,
     "train": _cmd_train,
     "eval": _cmd_eval,
+    "replay": _cmd_replay,
 }
 
 

@@ -1,8 +1,8 @@
 """``bronchovo up``: every chosen service as its own OS process, all Zenoh peers on 127.0.0.1.
 
-Each child listens on its own loopback port and connects to every other
-child's port (explicit endpoints, multicast scouting off), so the mesh needs
-no router and no discovery. The run ends when a finite source finishes, when
+Each child listens on its own loopback port and connects to the port of
+every child before it (explicit endpoints, multicast scouting off), one link
+per pair, so the mesh needs no router and no discovery. The run ends when a finite source finishes, when
 ``--duration`` has passed, on Ctrl-C, or when every child has exited; the
 children are then stopped in pipeline order so the recorder gets the last
 messages.
@@ -92,9 +92,11 @@ def plan(
             "--listen",
             endpoints[name],
         ]
-        for other in names:
-            if other != name:
-                argv += ["--connect", endpoints[other]]
+        # One link per pair: each child dials only the ones started before it. When both ends of a
+        # pair dial, Zenoh keeps one of the two links and messages already on the other can be lost
+        # (seen: a frame 0 that one subscriber never got).
+        for other in names[: names.index(name)]:
+            argv += ["--connect", endpoints[other]]
         if name == "source":
             argv += ["--source", source, *source_args]
             others = [n for n in names if n != "source"]

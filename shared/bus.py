@@ -103,6 +103,8 @@ class Bus(Protocol):
 
     def serve_latest(self, stream: Stream, latest: Callable[[], Message | None]) -> None: ...
 
+    def prepare(self, streams: tuple[Stream, ...]) -> None: ...
+
 
 class BusBase:
     """Decoding and counting shared by the real and the fake bus."""
@@ -233,6 +235,11 @@ class ZenohBus(BusBase):
         if stream in self._publishers:
             raise RuntimeError(f"{stream.value} already has a publisher")
         self._lossless.add(stream)
+
+    def prepare(self, streams: tuple[Stream, ...]) -> None:
+        """Declare these streams' publishers now, so routes to subscribers exist by the first put."""
+        for stream in streams:
+            self._publisher(stream)
 
     def _publisher(self, stream: Stream):
         publisher = self._publishers.get(stream)

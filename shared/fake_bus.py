@@ -55,6 +55,9 @@ class FakeBus(BusBase):
     def wait_for(self, services, timeout, stop) -> list[str]:
         return []
 
+    def prepare(self, streams) -> None:
+        pass
+
     def cluster_health(self, timeout: float = 0.5) -> dict[str, dict]:
         return {self.service: {"alive": True, "stats": self.snapshot()}}
 

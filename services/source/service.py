@@ -75,17 +75,24 @@ def _media_time(item) -> float:
     return item.media_time_s
 
 
+SUBSCRIBER_SETTLE_S = 0.5
+
+
 def run(bus: Bus, config: SourceConfig, stop: threading.Event) -> None:
     # Open first, so that a bad path fails before we wait on anyone.
     reader = open_reader(config.spec, config.rate, config.replay_streams, config.sim)
     if config.rate.mode == "max":
         for stream in (Stream.FRAME, Stream.TRUTH):
             bus.make_lossless(stream)
+    bus.prepare((Stream.FRAME, Stream.TRUTH))
     bus.announce()
     if config.wait_for:
         missing = bus.wait_for(config.wait_for, config.wait_timeout_s, stop)
         if missing:
             log.warning("source: starting without %s (not seen in %.0f s)", missing, config.wait_timeout_s)
+        # A liveliness token says a peer is up, not that every route to its subscribers is: half a
+        # second, once, for them to settle before frame 0.
+        stop.wait(SUBSCRIBER_SETTLE_S)
     core = FrameSource(config.frame_source)
     pacer = Pacer(config.rate, stop)
     frames = 0

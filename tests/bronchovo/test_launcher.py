@@ -4,13 +4,17 @@ from bronchovo.launcher import plan
 from shared.errors import ConfigError
 
 
-def test_every_child_listens_on_its_own_port_and_connects_to_all_others():
-    commands = plan("images:x", ("source", "recorder"), "r.mcap", ports=[7001, 7002], python="py")
-    source, recorder = commands
+def test_every_child_listens_on_its_own_port_and_each_pair_has_one_link():
+    commands = plan(
+        "images:x", ("source", "depth", "recorder"), "r.mcap", ports=[7001, 7002, 7003], python="py"
+    )
+    source, depth, recorder = commands
     assert source.argv[:3] == ("py", "-m", "services.source")
-    assert source.listen == "tcp/127.0.0.1:7001" and "tcp/127.0.0.1:7002" in source.argv
-    assert recorder.listen == "tcp/127.0.0.1:7002" and "tcp/127.0.0.1:7001" in recorder.argv
-    assert "--wait-for" in source.argv and "recorder" in source.argv
+    assert source.listen == "tcp/127.0.0.1:7001" and "--connect" not in source.argv
+    assert depth.argv.count("--connect") == 1 and "tcp/127.0.0.1:7001" in depth.argv
+    assert recorder.argv.count("--connect") == 2
+    assert {"tcp/127.0.0.1:7001", "tcp/127.0.0.1:7002"} <= set(recorder.argv)
+    assert "--wait-for" in source.argv and "depth,recorder" in source.argv
 
 
 def test_default_services_are_the_whole_pipeline_and_the_recorder_only_with_a_file():

@@ -1,0 +1,59 @@
+"""Offline is the same code as live: a live run and its replay give the same messages, and a replay
+is deterministic."""
+
+import numpy as np
+import pytest
+
+from services.recorder.reading import iter_recorded
+from shared.messages import Stream, decode
+from tests.helpers import run_cli
+
+pytestmark = pytest.mark.e2e
+
+
+def _messages(path, stream):
+    return {m.seq: m for m in (decode(s, p) for _k, s, p, _l, _pub in iter_recorded(path) if s is stream)}
+
+
+def test_a_live_run_and_its_replay_agree_and_replays_repeat(tmp_path):
+    live = tmp_path / "live.mcap"
+    # 3 fps: slow enough that no stage drops or times out on this machine, so live order is offline order.
+    result = run_cli(
+        "up",
+        "--source",
+        "sim:7",
+        "--sim-duration",
+        "4",
+        "--rate",
+        "3",
+        "--record",
+        str(live),
+        "--log-dir",
+        str(tmp_path / "logs"),
+        timeout=240,
+    )
+    assert result.returncode == 0, result.stderr
+    replays = []
+    for name in ("a.mcap", "b.mcap"):
+        out = tmp_path / name
+        r = run_cli("replay", str(live), "--out", str(out), timeout=240)
+        assert r.returncode == 0, r.stderr
+        replays.append(out)
+
+    live_states = _messages(live, Stream.STATE)
+    a, b = (_messages(p, Stream.STATE) for p in replays)
+    assert len(live_states) == len(a) == 40
+    for seq in a:  # the same file twice: byte-identical fused states
+        assert a[seq].to_msgpack() == b[seq].to_msgpack()
+    for seq, state in live_states.items():
+        assert np.allclose(state.p_hat, a[seq].p_hat, atol=1e-9), seq
+        assert np.allclose(state.R_world_cam, a[seq].R_world_cam, atol=1e-9)
+    for stream in (Stream.LUMENS, Stream.VO, Stream.HEADING):
+        assert set(_messages(live, stream)) == set(_messages(replays[0], stream))
+    # The recording's frames and truth pass through untouched.
+    assert _messages(live, Stream.TRUTH).keys() == _messages(replays[0], Stream.TRUTH).keys()
+
+
+def test_replay_of_a_missing_file_names_it(tmp_path):
+    r = run_cli("replay", str(tmp_path / "nope.mcap"), "--out", str(tmp_path / "x.mcap"))
+    assert r.returncode == 1 and "nope.mcap" in r.stderr
