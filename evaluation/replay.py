@@ -2,8 +2,9 @@
 
 The recorded frames (and truth) go through the offline pipeline
 (``evaluation/offline.py``: the services' own cores, in live order) and
-everything lands in a new recording: the frames and truth byte for byte, and
-freshly computed lumens, depth, heading, vo, looming and state. Log and
+everything lands in a new recording: the frames and truth byte for byte,
+freshly computed lumens, depth, heading, vo, looming and state, and their
+Foxglove views. Log and
 publish times are the frames' own stamps and no wall clock is read, so
 replaying the same file twice gives identical fused trajectories.
 """
@@ -15,11 +16,12 @@ import json
 from pathlib import Path
 
 from evaluation.offline import OfflinePipeline, PipelineFlags
+from services.recorder.foxglove import FoxgloveView
 from services.recorder.reading import iter_recorded
 from services.recorder.service import package_versions
 from services.recorder.writer import RecordingOptions, RecordingWriter
 from shared.errors import ConfigError
-from shared.messages import Frame, Stream
+from shared.messages import Frame, Stream, decode
 
 PASSED_THROUGH = (Stream.FRAME, Stream.TRUTH)
 
@@ -35,11 +37,14 @@ def replay(source: str | Path, out: str | Path, flags: PipelineFlags | None = No
     metadata = {"config": json.dumps(settings), "versions": json.dumps(package_versions())}
     writer = RecordingWriter(out, metadata, RecordingOptions())
     counts: dict[str, int] = {}
+    foxglove = FoxgloveView()
     base = ""
 
-    def write(stream: Stream, payload: bytes, stamp_ns: int) -> None:
+    def write(stream: Stream, payload: bytes, stamp_ns: int, message=None) -> None:
         writer.write(f"{base}/{stream.value}", stream, payload, stamp_ns, stamp_ns)
         counts[stream.value] = counts.get(stream.value, 0) + 1
+        for view in foxglove.convert(message if message is not None else decode(stream, payload)):
+            writer.write_foxglove(view, stamp_ns, stamp_ns)
 
     try:
         for key, stream, payload, _log_ns, publish_ns in iter_recorded(source):
@@ -50,9 +55,9 @@ def replay(source: str | Path, out: str | Path, flags: PipelineFlags | None = No
             write(stream, payload, publish_ns)
             if stream is Stream.FRAME:
                 for message in pipeline.process(Frame.from_msgpack(payload)):
-                    write(message.STREAM, message.to_msgpack(), message.stamp_ns)
+                    write(message.STREAM, message.to_msgpack(), message.stamp_ns, message)
         for _, message in pipeline.branch.finish():
-            write(message.STREAM, message.to_msgpack(), message.stamp_ns)
+            write(message.STREAM, message.to_msgpack(), message.stamp_ns, message)
     finally:
         writer.close()
     if not counts.get("frame"):

@@ -25,6 +25,9 @@ def build_parser():
         "--compression", choices=("zstd", "lz4", "none"), default="lz4", help="chunk compression"
     )
     parser.add_argument("--queue", type=int, default=256, help="messages buffered while the disk is slow")
+    parser.add_argument(
+        "--no-foxglove", action="store_true", help="raw msgpack channels only, no Foxglove views"
+    )
     return parser
 
 
@@ -36,6 +39,7 @@ def make_run(args):
         ),
         queue=args.queue,
         settings=vars(args),
+        foxglove=not args.no_foxglove,
     )
     return lambda bus, stop: run(bus, config, stop)
 

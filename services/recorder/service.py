@@ -10,6 +10,7 @@ import subprocess
 import threading
 from pathlib import Path
 
+from services.recorder.foxglove import FoxgloveView
 from services.recorder.writer import RecordingOptions, RecordingWriter
 from shared.bus import Bus
 
@@ -34,6 +35,7 @@ class RecorderConfig:
     queue: int = 256  # messages held while the disk is slow; more are counted as dropped
     poll_s: float = 0.05
     settings: dict = dataclasses.field(default_factory=dict)  # recorded as file metadata
+    foxglove: bool = True  # also write the Foxglove views (services/recorder/foxglove.py)
 
 
 def package_versions() -> dict[str, str]:
@@ -70,6 +72,7 @@ def recording_metadata(config: RecorderConfig) -> dict[str, str]:
 
 def run(bus: Bus, config: RecorderConfig, stop: threading.Event) -> None:
     writer = RecordingWriter(config.out, recording_metadata(config), config.options)
+    foxglove = FoxgloveView() if config.foxglove else None
     inbox = bus.subscribe_everything(config.queue)
     bus.announce()
 
@@ -80,6 +83,8 @@ def run(bus: Bus, config: RecorderConfig, stop: threading.Event) -> None:
         message = bus.decode(stream, item)
         if message is not None:
             writer.write(item.key, stream, item.payload, item.recv_ns, message.stamp_ns)
+            for view in foxglove.convert(message) if foxglove else ():
+                writer.write_foxglove(view, item.recv_ns, message.stamp_ns)
 
     try:
         while not stop.is_set():

@@ -94,6 +94,7 @@ class RecordingWriter:
         self._writer.start(profile="", library="bronchovo")
         self._writer.add_metadata("bronchovo", self.metadata)
         self._channels = {}
+        self._schemas: dict[str, int] = {}
         self.files.append(path)
         self._opened_at = self._flushed_at = self.clock()
         log.info("recording to %s", path)
@@ -108,6 +109,25 @@ class RecordingWriter:
             channel = self._writer.register_channel(key, MESSAGE_ENCODING, schema_id)
             self._channels[key] = channel
         return channel
+
+    def write_foxglove(self, message, log_time_ns: int, publish_time_ns: int) -> None:
+        """A :class:`services.recorder.foxglove.FoxgloveMessage`, on its own protobuf channel."""
+        if self._writer is None:
+            self._open()
+        channel = self._channels.get(message.topic)
+        if channel is None:
+            schema = message.schema
+            if schema.name not in self._schemas:
+                self._schemas[schema.name] = self._writer.register_schema(
+                    schema.name, schema.encoding, schema.data
+                )
+            channel = self._writer.register_channel(
+                message.topic, schema.encoding, self._schemas[schema.name]
+            )
+            self._channels[message.topic] = channel
+        self._writer.add_message(channel, log_time_ns, message.payload, publish_time_ns)
+        self.messages_written += 1
+        self.tick()
 
     def write(
         self, key: str, stream: Stream | None, payload: bytes, log_time_ns: int, publish_time_ns: int

@@ -93,6 +93,8 @@ def test_recorder_service_records_valid_and_counts_bad_on_a_fake_bus(tmp_path):
     assert {t: c["count"] for t, c in info["channels"].items()} == {
         "bronchovo/default/truth": 1,
         "bronchovo/default/looming": 1,
+        "/foxglove/pose/truth": 1,  # the truth's Foxglove view (tests/services/recorder/test_foxglove.py)
+        "/foxglove/tf": 1,
     }
     assert bus.stats.counters("frame").decode_errors == 1
     assert json.loads(info["metadata"]["bronchovo"]["config"]) == {"a": 1}

@@ -1,0 +1,163 @@
+"""Foxglove views of the streams, written next to the raw msgpack channels of a recording.
+
+Foxglove opens the raw channels but cannot draw them; these channels use the
+standard Foxglove schemas (protobuf, encoded by ``foxglove-sdk``), so that
+Foxglove's Image panel shows the camera with the lumen boxes and the heading
+drawn on it, and its 3D panel the fused, VO and true tip poses as paths:
+
+==========================  ==================  ==========================================
+topic                       schema              from
+==========================  ==================  ==========================================
+/foxglove/camera            CompressedImage     frame (JPEG as is; raw frames encoded once)
+/foxglove/lumens            ImageAnnotations    lumens: boxes and SORT ids
+/foxglove/heading           ImageAnnotations    heading: the vanishing point, projected
+/foxglove/pose/fused        PoseInFrame         state (frame "world")
+/foxglove/pose/vo           PoseInFrame         vo
+/foxglove/pose/truth        PoseInFrame         truth
+/foxglove/tf                FrameTransform      world -> tip_fused, tip_vo, tip_truth
+==========================  ==================  ==========================================
+
+Topics start with "/", which no bronchovo key does, so readers of the raw
+streams never mistake one for the other.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import cv2
+import numpy as np
+from foxglove import messages as fg
+from scipy.spatial.transform import Rotation
+
+from shared.messages import (
+    Frame,
+    FrameEncoding,
+    FusedState,
+    Heading,
+    LumenTracks,
+    Message,
+    TruthPose,
+    VoPose,
+)
+
+TOPIC_PREFIX = "/foxglove"
+CAMERA_FRAME = "camera"
+WORLD_FRAME = "world"
+JPEG_QUALITY = 90
+GREEN = fg.Color(r=0.25, g=0.9, b=0.25, a=1.0)
+RED = fg.Color(r=1.0, g=0.2, b=0.2, a=1.0)
+
+
+@dataclasses.dataclass(frozen=True)
+class FoxgloveMessage:
+    topic: str
+    schema: object  # foxglove.Schema: name, encoding ("protobuf"), data (a FileDescriptorSet)
+    payload: bytes
+
+
+def _stamp(stamp_ns: int) -> fg.Timestamp:
+    return fg.Timestamp(sec=stamp_ns // 1_000_000_000, nsec=stamp_ns % 1_000_000_000)
+
+
+def _encode(topic: str, message) -> FoxgloveMessage:
+    return FoxgloveMessage(f"{TOPIC_PREFIX}/{topic}", type(message).get_schema(), message.encode())
+
+
+class FoxgloveView:
+    """``convert(message) -> [FoxgloveMessage]``; remembers the camera matrix to project headings."""
+
+    def __init__(self) -> None:
+        self._K: np.ndarray | None = None
+
+    def convert(self, message: Message) -> list[FoxgloveMessage]:
+        if isinstance(message, Frame):
+            return [self._image(message)]
+        if isinstance(message, LumenTracks):
+            return [self._lumens(message)]
+        if isinstance(message, Heading):
+            return [self._heading(message)]
+        if isinstance(message, FusedState):
+            return self._pose("fused", message.stamp_ns, message.T_world_cam())
+        if isinstance(message, VoPose):
+            return self._pose("vo", message.stamp_ns, message.T_world_cam)
+        if isinstance(message, TruthPose):
+            return self._pose("truth", message.stamp_ns, message.T_world_cam)
+        return []
+
+    def _image(self, frame: Frame) -> FoxgloveMessage:
+        self._K = frame.K
+        if frame.encoding is FrameEncoding.JPEG:
+            data = frame.data
+        else:
+            ok, jpeg = cv2.imencode(".jpg", frame.image(), [cv2.IMWRITE_JPEG_QUALITY, JPEG_QUALITY])
+            data = jpeg.tobytes() if ok else b""
+        image = fg.CompressedImage(
+            timestamp=_stamp(frame.stamp_ns), frame_id=CAMERA_FRAME, data=data, format="jpeg"
+        )
+        return _encode("camera", image)
+
+    def _lumens(self, tracks: LumenTracks) -> FoxgloveMessage:
+        stamp = _stamp(tracks.stamp_ns)
+        boxes, labels = [], []
+        for t in tracks.tracks:
+            x1, y1, x2, y2 = (float(v) for v in t.box_xyxy)
+            corners = [
+                fg.Point2(x=x1, y=y1),
+                fg.Point2(x=x2, y=y1),
+                fg.Point2(x=x2, y=y2),
+                fg.Point2(x=x1, y=y2),
+            ]
+            boxes.append(
+                fg.PointsAnnotation(
+                    timestamp=stamp,
+                    type=fg.PointsAnnotationType.LineLoop,
+                    points=corners,
+                    outline_color=GREEN,
+                    thickness=2.0,
+                )
+            )
+            labels.append(
+                fg.TextAnnotation(
+                    timestamp=stamp,
+                    position=fg.Point2(x=x1, y=max(0.0, y1 - 2)),
+                    text=f"{t.track_id} ({t.score:.2f})",
+                    font_size=10.0,
+                    text_color=GREEN,
+                )
+            )
+        return _encode("lumens", fg.ImageAnnotations(timestamp=stamp, points=boxes, texts=labels))
+
+    def _heading(self, heading: Heading) -> FoxgloveMessage:
+        stamp = _stamp(heading.stamp_ns)
+        circles = []
+        if heading.valid and self._K is not None and heading.d_cam[2] > 0.05:
+            u, v, w = self._K @ heading.d_cam
+            circles.append(
+                fg.CircleAnnotation(
+                    timestamp=stamp,
+                    position=fg.Point2(x=float(u / w), y=float(v / w)),
+                    diameter=10.0,
+                    thickness=2.0,
+                    outline_color=RED,
+                )
+            )
+        return _encode("heading", fg.ImageAnnotations(timestamp=stamp, circles=circles))
+
+    @staticmethod
+    def _pose(name: str, stamp_ns: int, T_world_cam: np.ndarray) -> list[FoxgloveMessage]:
+        stamp = _stamp(stamp_ns)
+        x, y, z = (float(v) / 1000.0 for v in T_world_cam[:3, 3])  # Foxglove's 3D panel is in metres
+        qx, qy, qz, qw = (float(v) for v in Rotation.from_matrix(T_world_cam[:3, :3]).as_quat())
+        position, orientation = fg.Vector3(x=x, y=y, z=z), fg.Quaternion(x=qx, y=qy, z=qz, w=qw)
+        pose = fg.PoseInFrame(
+            timestamp=stamp, frame_id=WORLD_FRAME, pose=fg.Pose(position=position, orientation=orientation)
+        )
+        transform = fg.FrameTransform(
+            timestamp=stamp,
+            parent_frame_id=WORLD_FRAME,
+            child_frame_id=f"tip_{name}",
+            translation=position,
+            rotation=orientation,
+        )
+        return [_encode(f"pose/{name}", pose), _encode("tf", transform)]
