@@ -158,6 +158,14 @@ def _add_bench(sub) -> None:
     )
     acc.add_argument("--out", default="bench-accuracy", help="folder for the table, JSON and plots")
     acc.add_argument("--json", default=None, metavar="FILE")
+    ab = verbs.add_parser(
+        "ablation",
+        help="diagnosis: the fused ATE with the heading or the speed cue swapped for the truth",
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    )
+    ab.add_argument("--seeds", default="100-101", help="evaluation seeds (the drift preset's tuning seeds)")
+    ab.add_argument("--duration", type=float, default=60.0)
+    ab.add_argument("--json", default=None, metavar="FILE")
     sp = verbs.add_parser(
         "speed",
         help="the live pipeline, each service its own process: fps, latency per stage, CPU, memory, drops",
@@ -200,6 +208,10 @@ def _cmd_bench(args) -> int:
 
         durations = [float(d) for d in args.durations.split(",")]
         return bench(_seed_list(args.seeds), durations, args.out, args.json)
+    if args.bench_verb == "ablation":
+        from evaluation.bench_ablation import main as bench
+
+        return bench(_seed_list(args.seeds), args.duration, args.json)
     if args.bench_verb == "speed":
         from evaluation.bench_speed import main as bench
 

@@ -102,6 +102,8 @@ class RestWatcher:
                 health = httpx.get(f"{self.base}/health", timeout=2.0).json()
             except (httpx.HTTPError, ValueError):
                 continue
+            if not health["services"].get("source", {}).get("alive"):
+                continue  # the run is ending: services are being stopped in order
             self.answers.update({"pose_status_code": pose.status_code, "health": health})
             elapsed = time.monotonic() - started
             if pose.status_code != 200:

@@ -30,7 +30,8 @@ def test_lumens_depth_and_heading_follow_every_frame_they_come_from(tmp_path):
     assert result.returncode == 0, result.stderr
     by_stream: dict[Stream, list] = {s: [] for s in Stream}
     for _key, stream, payload, _log, _pub in iter_recorded(out):
-        by_stream[stream].append(payload)
+        if stream is not None:  # the Foxglove views have no stream
+            by_stream[stream].append(payload)
     frames = [Frame.from_msgpack(p) for p in by_stream[Stream.FRAME]]
     lumens = [LumenTracks.from_msgpack(p) for p in by_stream[Stream.LUMENS]]
     depths = [DepthMap.from_msgpack(p) for p in by_stream[Stream.DEPTH]]
