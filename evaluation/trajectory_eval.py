@@ -10,11 +10,13 @@ consecutive non-overlapping pairs (as evo does); rotation error in degrees,
 translation error in mm after scaling the estimate by the alignment's scale.
 
 Orientation of a fused state: the observer's forward axis has no roll (the
-paper's psi = 0), so the state carries ``R_world_cam``: optical axis d_hat,
-roll about it taken from the VO (``services/observer/core.py``). RPE rotation
-scores that. The roll-free model's own orientation, ``R_world_body(phi, theta)
-R_BODY_CAM``, would make RPE mostly a measure of phi near theta = 0, where the
-forward axis hardly depends on it (58 deg RPE against 1.7 deg on the demo run).
+paper's psi = 0), so the state carries ``R_world_cam``: the VO's orientation
+while it tracks, turned with d_hat while it does not
+(``services/observer/core.py``). RPE rotation scores that, so while the VO
+tracks, the fused RPE is the VO's own. The roll-free model's orientation,
+``R_world_body(phi, theta) R_BODY_CAM``, would make RPE mostly a measure of phi
+near theta = 0, where the forward axis hardly depends on it (58 deg RPE
+against 1.7 deg for VO on the demo run).
 """
 
 from __future__ import annotations

@@ -51,7 +51,7 @@ def make_run(args):
 
         app = create_app(
             trajectory,
-            lambda: health_report(bus, core),
+            lambda: health_report(bus, core, trajectory),
             stale_after_s=config.stale_after_s,
             lost_after_s=config.lost_after_s,
         )

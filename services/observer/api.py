@@ -4,9 +4,9 @@
 :class:`~services.observer.core.TrajectoryLog` and the pipeline's health from
 a callable, so tests can serve it from memory and the service from the bus.
 
-Orientation: the fused state's ``R_world_cam``, whose optical axis is the
-fused forward axis ``d_hat`` and whose roll about it comes from the VO (see
-``services/observer/core.py``).
+Orientation: the fused state's ``R_world_cam``: the VO's camera orientation
+while it tracks, turned with the fused forward axis ``d_hat`` while it does not
+(see ``services/observer/core.py``).
 """
 
 from __future__ import annotations
@@ -18,7 +18,7 @@ from fastapi import FastAPI, HTTPException, Query
 from pydantic import BaseModel, Field
 from scipy.spatial.transform import Rotation
 
-from services.observer.core import TrajectoryLog
+from services.observer.core import TrajectoryLog, live_status
 from shared.messages import FusedState
 
 NO_STATE = "no fused state yet: the observer has not received a frame's measurements"
@@ -32,7 +32,9 @@ class Pose(BaseModel):
     direction: list[float] = Field(description="unit forward axis d_hat, world frame")
     phi: float = Field(description="twist angle of d_hat, rad")
     theta: float = Field(description="bend angle of d_hat, rad")
-    orientation_quat_xyzw: list[float] = Field(description="camera-to-world rotation; optical axis d_hat")
+    orientation_quat_xyzw: list[float] = Field(
+        description="camera-to-world rotation: the VO's, or turned with d_hat while VO is lost"
+    )
     speed_mm_s: float = Field(description="insertion speed v_hat, mm/s")
     kappa: float = Field(description="scale of the looming cue, v_tilde = kappa v")
 
@@ -96,11 +98,7 @@ def create_app(
             "age_ms": (clock_ns() - state.stamp_ns) / 1e6,
             "since_update_ms": quiet_s * 1e3,
         }
-        # The stepped status judges the inputs the observer got; this judges the ones it stopped getting.
-        if quiet_s > lost_after_s:
-            pose["status"] = "lost"
-        elif quiet_s > stale_after_s and pose["status"] == "ok":
-            pose["status"] = "degraded"
+        pose["status"] = live_status(state.status, quiet_s, stale_after_s, lost_after_s).value
         return pose
 
     @app.get("/trajectory", response_model=Trajectory)

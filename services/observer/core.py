@@ -41,6 +41,7 @@ from __future__ import annotations
 
 import collections
 import dataclasses
+import logging
 import threading
 import time
 from typing import Literal
@@ -61,9 +62,12 @@ from shared.messages import (
     VoPose,
 )
 
+log = logging.getLogger(__name__)
+
 SpeedCue = Literal["speed_mm_s", "rho_dot_median", "rho_rate_median"]
 INPUTS = ("vo", "heading", "looming")
 PENDING_MAX = 256  # seqs waiting for their join; beyond this the oldest is stepped at once
+RESTART_SEQS = 64  # a message this many seqs behind the last step is a new run, not a late one
 
 
 @dataclasses.dataclass(frozen=True)
@@ -82,7 +86,8 @@ class JoinCounters:
     complete: int = 0  # stepped with all three inputs
     timed_out: int = 0  # stepped with one or more missing
     late: int = 0  # arrived for a seq already stepped
-    invalid: int = 0  # measurements the estimator refused (non-finite, zero direction)
+    invalid: int = 0  # measurements dropped as unusable (non-finite, zero direction)
+    restarts: int = 0  # times the seqs began again (a restarted or looping source)
 
 
 @dataclasses.dataclass
@@ -116,11 +121,25 @@ class ObserverCore:
         now_s = self.clock() if now_s is None else now_s
         field = {VoPose: "vo", Heading: "heading", Looming: "looming"}[type(message)]
         if message.seq <= self._last_seq:
-            self.counters.late += 1
-            return self.poll(now_s)
+            if self._last_seq - message.seq <= RESTART_SEQS:
+                self.counters.late += 1
+                return self.poll(now_s)
+            self._restart()  # the seqs began again: a restarted or looping source
         pending = self._pending.setdefault(message.seq, _Pending(now_s))
         setattr(pending, field, message)
         return self.poll(now_s)
+
+    def _restart(self) -> None:
+        log.warning("observer: seq went back from %d: a new run, so the estimate starts over", self._last_seq)
+        self.counters.restarts += 1
+        self.observer = HighGainObserver(self.config.gains, self.config.dt_s)
+        self._pending.clear()
+        self._last_seq = -1
+        self._last_usable_s.clear()
+        self._R_world_cam = self._R_last_vo = (
+            R_world_body(self.observer.phi, self.observer.theta) @ R_BODY_CAM
+        )
+        self._d_hat = self._R_world_cam[:, 2]
 
     def poll(self, now_s: float | None = None) -> list[FusedState]:
         """Step every seq whose join is complete or timed out (and every older one), in order."""
@@ -161,11 +180,8 @@ class ObserverCore:
         if p.looming is not None and p.looming.valid:
             v_tilde = getattr(p.looming, self.config.speed_cue)
 
-        try:
-            state = self.observer.update(t_s, p_m=p_m, d_m=d_m, v_tilde=v_tilde)
-        except ValueError:
-            c.invalid += 1
-            state = self.observer.update(t_s)
+        p_m, d_m, v_tilde = self._usable(p_m, d_m, v_tilde)
+        state = self.observer.update(t_s, p_m=p_m, d_m=d_m, v_tilde=v_tilde)
         if R_world_cam is not None:
             self._R_world_cam = R_world_cam
         else:  # the camera turns with the fused forward axis while the VO cannot say
@@ -177,6 +193,16 @@ class ObserverCore:
         self._last_seq = seq
         self.latest = self._fused(seq, stamp_ns, state)
         return self.latest
+
+    def _usable(self, p_m, d_m, v_tilde):
+        """Each measurement, or None where it cannot be used; one bad input never drops the others."""
+        if p_m is not None and not np.isfinite(p_m).all():
+            p_m, self.counters.invalid = None, self.counters.invalid + 1
+        if d_m is not None and not (np.isfinite(d_m).all() and np.linalg.norm(d_m) > 1e-9):
+            d_m, self.counters.invalid = None, self.counters.invalid + 1
+        if v_tilde is not None and not np.isfinite(v_tilde):
+            v_tilde, self.counters.invalid = None, self.counters.invalid + 1
+        return p_m, d_m, v_tilde
 
     def status_at(self, t_s: float) -> ObserverStatus:
         """The health of the estimate at frame time ``t_s``."""
@@ -204,6 +230,19 @@ class ObserverCore:
             Innovations(np.array(i.e_p), i.e_par, np.array(i.e_perp), np.array(i.e_d), i.r_v),
             self.status_at(stamp_ns / 1e9),
         )
+
+
+def live_status(status: ObserverStatus, seconds_since_update: float | None, stale_s: float, lost_s: float):
+    """The stepped status, downgraded when the observer has stopped stepping for a while (wall time).
+
+    The stepped status judges the inputs the observer got; this judges the ones it stopped getting.
+    """
+    quiet = seconds_since_update or 0.0
+    if quiet > lost_s:
+        return ObserverStatus.LOST
+    if quiet > stale_s and status is ObserverStatus.OK:
+        return ObserverStatus.DEGRADED
+    return status
 
 
 def turned_with(R_world_cam: np.ndarray, d_from: np.ndarray, d_to: np.ndarray) -> np.ndarray:

@@ -29,7 +29,8 @@ trachea's direction, where every run starts) is exactly that pole.
 
 Discretisation (the paper: "forward-Euler updates, clamp angle and speed
 increments, and low-pass filter the error terms"): each step integrates the
-laws over the time since the previous step in Euler substeps of at most the
+laws over the time since the previous step (at most ``max_gap_substeps`` dt of
+it; a repeated stamp integrates nothing) in Euler substeps of at most the
 nominal ``dt``; ``e_p``, the orientation error and ``r_v`` pass through a
 first-order low-pass of time constant ``error_lpf_tau_s``; the angle and speed
 increments of a substep are clamped. The paper gives none of these numbers;
@@ -68,7 +69,7 @@ class ObserverGains:
     error_lpf_tau_s: float = 0.05  # low-pass on e_p, the orientation error and r_v; 0 disables
     max_angle_step_rad: float = 0.2  # clamp on |delta phi|, |delta theta| per substep
     max_speed_step_mm_s: float = 5.0  # clamp on |delta v_hat| per substep
-    max_gap_substeps: int = 40  # a longer gap is integrated as this many substeps
+    max_gap_substeps: int = 40  # a gap longer than this many dt is integrated as only this long
     orientation_law: OrientationLaw = "gradient"
 
     def __post_init__(self) -> None:
@@ -124,6 +125,11 @@ def _axis(phi: float, theta: float) -> tuple[float, float, float]:
     return math.cos(theta), st * math.cos(phi), st * math.sin(phi)
 
 
+def _angles(d: tuple[float, float, float]) -> tuple[float, float]:
+    """(phi, theta) of a unit axis: the paper's theta = arccos d_x, phi = atan2(d_z, d_y)."""
+    return math.atan2(d[2], d[1]), math.acos(max(-1.0, min(1.0, d[0])))
+
+
 def _clamp(x: float, limit: float) -> float:
     return limit if x > limit else -limit if x < -limit else x
 
@@ -158,7 +164,7 @@ class HighGainObserver:
         self.dt = float(dt)
         self.p = [float(x) for x in initial_position]
         d0 = _unit3(initial_direction)
-        self.phi, self.theta = math.atan2(d0[2], d0[1]), math.acos(max(-1.0, min(1.0, d0[0])))
+        self.phi, self.theta = _angles(d0)
         self.v = 0.0
         self.kappa = self.gains.kappa_init
         self.t: float | None = None
@@ -180,13 +186,16 @@ class HighGainObserver:
             if not math.isfinite(v_tilde):
                 raise ValueError("v_tilde must be finite")
         if d_m is not None and not self.initialised:
-            self.phi, self.theta = math.atan2(d_m[2], d_m[1]), math.acos(max(-1.0, min(1.0, d_m[0])))
+            self.phi, self.theta = _angles(d_m)
             self.initialised = True
 
-        elapsed = self.dt if self.t is None or t <= self.t else t - self.t
+        if self.t is None:
+            elapsed = self.dt
+        else:  # a repeated or older stamp moves nothing; a long gap coasts at most max_gap_substeps dt
+            elapsed = min(max(t - self.t, 0.0), self.gains.max_gap_substeps * self.dt)
         self.t = t
-        n_sub = min(self.gains.max_gap_substeps, max(1, math.ceil(elapsed / self.dt - 1e-9)))
-        h = elapsed / n_sub
+        n_sub = max(1, math.ceil(elapsed / self.dt - 1e-9))
+        h = elapsed / n_sub  # never more than dt: explicit Euler with these gains needs it
         for _ in range(n_sub):
             innovations = self._substep(h, p_m, d_m, v_tilde)
         return ObserverState(
@@ -289,7 +298,9 @@ class HighGainObserver:
         theta = self.theta + _clamp(h * g.alpha_o * j_theta, limit)
         if theta < 0.0:  # d(phi, -theta) = d(phi + pi, theta): keep theta in [0, pi]
             theta, phi = -theta, phi + math.pi
-        self.phi, self.theta = math.remainder(phi, 2 * math.pi), min(theta, math.pi)
+        if theta > math.pi:  # past the far pole: the same axis with theta reflected, phi turned
+            theta, phi = 2 * math.pi - theta, phi + math.pi
+        self.phi, self.theta = math.remainder(phi, 2 * math.pi), theta
 
 
 # "tuned": the best of the observer study's grid (evaluation/observer_study.py,

@@ -6,7 +6,7 @@ import logging
 import threading
 import time
 
-from services.observer.core import ObserverCore, TrajectoryLog
+from services.observer.core import ObserverCore, TrajectoryLog, live_status
 from shared.bus import Bus
 from shared.errors import ConfigError
 from shared.messages import Stream
@@ -18,11 +18,17 @@ POLL_S = 0.02  # how often join timeouts are checked when nothing arrives
 REST_START_TIMEOUT_S = 10.0
 
 
-def health_report(bus: Bus, core: ObserverCore) -> dict:
+def health_report(bus: Bus, core: ObserverCore, trajectory: TrajectoryLog) -> dict:
     latest = core.latest
+    status = "initializing"
+    if latest is not None:
+        c = core.config
+        status = live_status(
+            latest.status, trajectory.seconds_since_update(), c.stale_after_s, c.lost_after_s
+        ).value
     return {
         "observer": {
-            "status": core.status_at(latest.stamp_ns / 1e9).value if latest else "initializing",
+            "status": status,
             "join": vars(core.counters).copy(),
         },
         "services": bus.cluster_health(),

@@ -83,7 +83,12 @@ def run(bus: Bus, config: RecorderConfig, stop: threading.Event) -> None:
         message = bus.decode(stream, item)
         if message is not None:
             writer.write(item.key, stream, item.payload, item.recv_ns, message.stamp_ns)
-            for view in foxglove.convert(message) if foxglove else ():
+            try:
+                views = foxglove.convert(message) if foxglove else ()
+            except Exception:  # a view is a convenience: it must never cost the raw recording
+                log.warning("recorder: no Foxglove view of %s %d", stream.value, message.seq, exc_info=True)
+                views = ()
+            for view in views:
                 writer.write_foxglove(view, item.recv_ns, message.stamp_ns)
 
     try:

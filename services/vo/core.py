@@ -46,9 +46,14 @@ class VoCore:
         self._vo: MonocularVO | None = None
         self._looming: LoomingEstimator | None = None
         self._K: np.ndarray | None = None
+        self._size: tuple[int, int] | None = None
         self._depth: collections.OrderedDict[int, np.ndarray] = collections.OrderedDict()
         self._prev: tuple[int, VoPose] | None = None
         self.counters = VoCounters()
+
+    def reset(self) -> None:
+        """Forget the camera: the next frame starts a new VO and looming pair."""
+        self._K = None
 
     def update_depth(self, depth: DepthMap) -> None:
         self._depth[depth.seq] = depth.depth_mm()
@@ -61,8 +66,10 @@ class VoCore:
         return None if best is None else self._depth[best]
 
     def update_frame(self, frame: Frame) -> tuple[VoPose, Looming | None]:
-        if self._K is None or not np.array_equal(self._K, frame.K):
+        size = (frame.width, frame.height)
+        if self._K is None or not np.array_equal(self._K, frame.K) or size != self._size:
             # A new camera (or the first frame): start over; a pose from another K means nothing.
+            self._size = size
             self._K = frame.K.copy()
             self._vo = MonocularVO(self._K, self.vo_config)
             self._looming = LoomingEstimator(self._K, self.looming_config)

@@ -176,7 +176,9 @@ class FlowMatcher:
         return Matches(self._alive_idx, self._ref_pts[self._alive_idx], self._alive_pts.copy())
 
     def promote(self) -> None:
-        fresh = self._corners(self._prev, self._alive_pts, max(0, self.n_features - len(self._alive_pts)))
+        room = self.n_features - len(self._alive_pts)
+        # goodFeaturesToTrack reads maxCorners <= 0 as "no limit": a full set gets no fresh corners.
+        fresh = self._corners(self._prev, self._alive_pts, room) if room > 0 else np.zeros((0, 2), np.float32)
         self._ref_pts = np.concatenate([self._alive_pts, fresh]).astype(np.float32)
         self._alive_idx = np.arange(len(self._ref_pts))
         self._alive_pts = self._ref_pts.copy()

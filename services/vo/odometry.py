@@ -6,13 +6,15 @@ then takes the relative pose from an essential matrix (RANSAC) and
 ``recoverPose`` and triangulates the inliers. Every later frame is located by
 PnP (RANSAC) against those 3D points, so its translation has the map's scale
 and no per-frame scale has to be guessed. When the features have moved
-``keyframe_parallax_px`` from the keyframe, or too few tracked features have a
-3D point, the frame becomes the next keyframe: the points that are still
+``keyframe_parallax_px`` from the keyframe, or PnP is down to
+``keyframe_min_inliers`` with at least ``init_parallax_px`` of parallax to
+triangulate from, the frame becomes the next keyframe: the points that are still
 inliers are carried over and new ones are triangulated between the two
 keyframe poses, in the same scale.
 
 Scale: a monocular map has none of its own. With a depth map of the frame
-(the depth service's estimate, never the truth) the first map is scaled so the
+(the depth service's estimate, never the truth; in the service, the newest one
+at most a few frames old, so insertion biases it by a percent or so) the first map is scaled so the
 triangulated depths match it, which puts the trajectory in millimetres; without
 one the first baseline is the unit. After a loss, a new map starts at the last
 good pose, scaled by depth again or, failing that, by the last map's mean
@@ -171,7 +173,8 @@ class MonocularVO:
             return self._lose(len(m), f"PnP found {n_inliers} inliers")
         R, _ = cv2.Rodrigues(rvec)
         self.T_world_cam = invert(_pose_from_rt(R, tvec))
-        # Outliers of this pose lose their 3D point: mismatches, or points on moving tissue.
+        # At the next keyframe, outliers of this pose lose their 3D point: mismatches, or points on
+        # moving tissue. (Until then PnP's RANSAC keeps rejecting them.)
         inlier_mask = np.zeros(len(m), bool)
         inlier_mask[np.flatnonzero(has_3d)[inl.ravel()]] = True
         # A keyframe needs parallax to triangulate from: below init_parallax_px the new points

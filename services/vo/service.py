@@ -2,11 +2,16 @@
 
 from __future__ import annotations
 
+import logging
 import threading
+
+import cv2
 
 from services.vo.core import VoCore
 from shared.bus import Bus
 from shared.messages import Stream
+
+log = logging.getLogger(__name__)
 
 
 def run(bus: Bus, core: VoCore, stop: threading.Event) -> None:
@@ -24,7 +29,13 @@ def run(bus: Bus, core: VoCore, stop: threading.Event) -> None:
         frame = bus.decode_frame(item)
         if frame is None:
             continue
-        pose, looming = core.update_frame(frame)
+        try:
+            pose, looming = core.update_frame(frame)
+        except cv2.error as exc:  # e.g. a frame of another size with the same K: start the VO over
+            log.warning("vo: frame %d broke the VO (%s); restarting it", frame.seq, exc)
+            bus.stats.decode_error(Stream.FRAME.value)
+            core.reset()
+            continue
         bus.publish(Stream.VO, pose)
         if looming is not None:
             bus.publish(Stream.LOOMING, looming)

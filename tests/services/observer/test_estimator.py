@@ -151,3 +151,12 @@ def test_the_observer_and_recorder_processes_never_import_torch():
 
     with tempfile.TemporaryDirectory() as tmp:
         subprocess.run([sys.executable, "-c", code, f"{tmp}/x.mcap"], check=True)
+
+
+def test_a_long_gap_coasts_a_bounded_time_and_a_repeated_stamp_moves_nothing():
+    obs = HighGainObserver()
+    obs.update(0.0, p_m=[0.0, 0.0, 0.0], d_m=[1.0, 0, 0])
+    s = obs.update(20.0, p_m=[0.0, 10.0, 0.0], d_m=[1.0, 0, 0])  # 20 s without a step
+    assert np.all(np.abs(s.position) < 20.0)  # explicit Euler stayed stable
+    again = obs.update(20.0, p_m=[0.0, 10.0, 0.0])
+    assert np.allclose(again.position, s.position)

@@ -136,3 +136,16 @@ def test_the_fused_orientation_is_the_vos_and_turns_with_d_hat_while_the_vo_is_l
     offset_after = np.degrees(np.arccos(turned.R_world_cam[:, 2] @ turned.d_hat))
     assert abs(offset_after - offset_before) < 0.5
     assert np.degrees(np.arccos(turned.d_hat @ last.d_hat)) > 5.0  # it did turn
+
+
+def test_seqs_that_begin_again_restart_the_estimate():
+    core = ObserverCore(clock=Clock())
+    for seq in range(100, 200):
+        for m in (_vo(seq, p=(seq * 0.1, 0, 0)), _heading(seq), _looming(seq)):
+            core.update(m)
+    assert core.update(_vo(150)) == [] and core.counters.late == 1  # merely late: dropped
+    out = []
+    for m in (_vo(0), _heading(0), _looming(0)):  # a looping source: seq 0 again
+        out += core.update(m)
+    assert core.counters.restarts == 1 and out[-1].seq == 0
+    assert np.linalg.norm(out[-1].p_hat) < 1.0  # started over, not carried from seq 199
