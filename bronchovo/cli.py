@@ -175,6 +175,7 @@ def _add_bench(sub) -> None:
     sp.add_argument("--duration", type=float, default=20.0, help="seconds of simulated video per rate")
     sp.add_argument("--size", default="256x256", help="frame size WxH")
     sp.add_argument("--p95-ms", type=float, default=150.0, help="end-to-end p95 latency target")
+    sp.add_argument("--live-sim", action="store_true", help="render the simulator live in the source")
     sp.add_argument("--json", default=None, metavar="FILE")
     ob = verbs.add_parser(
         "observer",
@@ -216,7 +217,7 @@ def _cmd_bench(args) -> int:
         from evaluation.bench_speed import main as bench
 
         rates = [float(r) for r in args.rates.split(",")]
-        return bench(rates, args.duration, args.size, args.p95_ms, args.json)
+        return bench(rates, args.duration, args.size, args.p95_ms, args.live_sim, args.json)
     if args.bench_verb == "observer":
         from evaluation.bench_observer import main as bench
 

@@ -1,7 +1,8 @@
 """``bronchovo bench speed``: the live pipeline on this machine, every service its own process over Zenoh.
 
-The simulator is the source (its rendering runs in the source process and
-costs CPU a real camera would not). For each rate it measures the sustained
+The source replays simulator frames rendered once beforehand (so it costs what
+reading a camera would); ``--live-sim`` renders them live in the source
+process instead, which costs about a core here. For each rate it measures the sustained
 fused-state rate; the latency from the frame's capture stamp to each stage's
 output as the recorder received it (lumens, depth, heading, vo, looming, and
 state, which is end to end); each process's CPU (cores, averaged) and peak
@@ -25,6 +26,7 @@ from bronchovo import launcher
 from services.recorder.reading import iter_recorded
 from shared.messages import Stream
 
+SEED = 300  # an evaluation seed
 STAGES = (Stream.LUMENS, Stream.DEPTH, Stream.HEADING, Stream.VO, Stream.LOOMING, Stream.STATE)
 HOLD_FRACTION = 0.95
 
@@ -104,15 +106,35 @@ def _percentiles(values: list[float]) -> dict[str, float]:
     return {"p50": float(p50), "p95": float(p95), "p99": float(p99), "n": len(values)}
 
 
-def measure(rate_fps: float, duration_s: float, size: str, seed: int, work_dir: Path) -> dict:
+def prerender(seed: int, duration_s: float, fps: float, size: str, work_dir: Path) -> Path:
+    """A fly-through rendered once to PNG files, so the source costs a file read, as a camera would."""
+    from shared.camera import parse_size
+    from sim.outputs import write_sequence
+    from sim.simulation import SimConfig
+
+    width, height = parse_size(size)
+    config = SimConfig(seed=seed, duration_s=duration_s, fps=fps, width=width, height=height)
+    return write_sequence(config, work_dir / "prerendered", progress=False)
+
+
+def measure(
+    rate_fps: float, duration_s: float, size: str, seed: int, work_dir: Path, folder: Path | None
+) -> dict:
     recording = work_dir / f"speed_{rate_fps:g}.mcap"
     http_port = launcher.free_ports(1)[0]
+    if folder is None:  # the simulator renders live, in the source process
+        source = f"sim:{seed}"
+        source_args = ("--sim-duration", f"{duration_s:g}", "--sim-size", size)
+    else:
+        frames = str(int(duration_s * rate_fps))
+        source = f"images:{folder / 'frames'}"
+        source_args = ("--intrinsics", str(folder / "intrinsics.json"), "--max-frames", frames)
     commands = launcher.plan(
-        f"sim:{seed}",
+        source,
         None,
         str(recording),
         scope=f"speed{time.time_ns()}",
-        source_args=("--rate", f"{rate_fps:g}", "--sim-duration", f"{duration_s:g}", "--sim-size", size),
+        source_args=("--rate", f"{rate_fps:g}", *source_args),
         service_args={"observer": ("--http-port", str(http_port), "--gains", "drift")},
     )
     sampler = ProcessSampler()
@@ -157,12 +179,22 @@ def measure(rate_fps: float, duration_s: float, size: str, seed: int, work_dir: 
 
 
 def main(
-    rates: list[float], duration_s: float, size: str, p95_target_ms: float, json_path: str | None
+    rates: list[float],
+    duration_s: float,
+    size: str,
+    p95_target_ms: float,
+    live_sim: bool,
+    json_path: str | None,
 ) -> int:
     results = []
     with tempfile.TemporaryDirectory(prefix="bronchovo-speed-") as tmp:
+        folder = None if live_sim else prerender(SEED, duration_s, max(rates), size, Path(tmp))
+        if live_sim:
+            print("source: the simulator rendering live (it costs the source process about a core)")
+        else:
+            print(f"source: {int(duration_s * max(rates))} pre-rendered simulator frames read from disk")
         for rate in rates:
-            r = measure(rate, duration_s, size, seed=300, work_dir=Path(tmp))
+            r = measure(rate, duration_s, size, seed=SEED, work_dir=Path(tmp), folder=folder)
             e2e = r["latency_ms"]["state"]
             r["holds"] = r["fused_fps"] >= HOLD_FRACTION * rate and e2e.get("p95", np.inf) <= p95_target_ms
             results.append(r)
