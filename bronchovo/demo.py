@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import collections
 import json
+import logging
 import threading
 import time
 from pathlib import Path
@@ -90,6 +91,7 @@ class RestWatcher:
         self._thread = threading.Thread(target=self._run, daemon=True)
 
     def start(self, _pids=None) -> None:
+        logging.getLogger("httpx").setLevel(logging.WARNING)  # one line per request is not progress
         self._thread.start()
 
     def _run(self) -> None:
