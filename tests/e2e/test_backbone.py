@@ -175,6 +175,11 @@ def test_bad_input_is_counted_and_nothing_dies(live_pair):
 @pytest.mark.parametrize("service", ["source", "recorder"])
 def test_a_signal_stops_a_service_cleanly_within_two_seconds(live_pair, service, signum):
     process = live_pair[service]
+    session, keys = live_pair["session"], live_pair["bus"].keys
+    # Something recorded first, so the file exists (on a loaded machine the first frames come later).
+    assert wait_until(
+        lambda: _stats(session, keys, "recorder")["streams"].get("frame", {}).get("received", 0) > 2
+    )
     t0 = time.monotonic()
     process.send_signal(signum)
     code = process.wait(timeout=10)
