@@ -176,7 +176,7 @@ def run_demo(out: Path, seed: int, duration_s: float, stop: threading.Event) -> 
         source_args=("--rate", "10", "--sim-duration", str(duration_s)),
         service_args={"observer": ("--http-port", str(http_port), "--gains", DEMO_GAINS)},
     )
-    print(f"   while it runs, the fused pose is at http://127.0.0.1:{http_port}/pose (API: /docs)")
+    print(f"   while it runs, the fused pose is at http://127.0.0.1:{http_port}/pose (spec: /openapi.json)")
     watcher = RestWatcher(http_port)
     code = launcher.run(commands, None, str(out / "logs"), stop, started=watcher.start)
     answers = watcher.stop()
