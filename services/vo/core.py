@@ -3,8 +3,10 @@
 Depth maps come from the depth service a few frames late, so neither step
 waits for one: the VO (which scales its map by depth) and the looming cue
 (which needs the depth of the earlier frame of its pair) each use the newest
-depth map at or before the seq they need, if it is at most ``DEPTH_LAG`` frames
-older; otherwise they do without.
+depth map at or before the previous frame's seq, if it is at most
+``DEPTH_LAG`` frames older; otherwise they do without. Never the current
+frame's own map: whether it has arrived is a matter of timing, and the same
+frames must give the same poses live and offline.
 """
 
 from __future__ import annotations
@@ -78,7 +80,9 @@ class VoCore:
         # frames give the same poses, whatever ran before.
         cv2.setRNGSeed(frame.seq)
         gray = cv2.cvtColor(frame.image(), cv2.COLOR_BGR2GRAY)
-        depth_now = self._depth_at(frame.seq)
+        # The previous frame's depth at the newest: whether this frame's own map has arrived yet
+        # depends on timing, and a VO that depended on it would differ between runs.
+        depth_now = self._depth_at(frame.seq - 1)
         start = time.perf_counter()
         estimate = self._vo.update(gray, depth_now)
         self.counters.vo_s += time.perf_counter() - start
