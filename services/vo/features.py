@@ -42,10 +42,20 @@ class Matches:
         return float(np.median(np.linalg.norm(self.cur_pts - self.ref_pts, axis=1)))
 
 
-# Pyramidal KLT as both the flow backend and the looming cue use it.
+# Pyramidal KLT as both the flow backend and the looming cue use it (through track_klt).
 KLT_PARAMS = dict(
     winSize=(21, 21), maxLevel=3, criteria=(cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 30, 0.01)
 )
+
+
+def track_klt(prev: np.ndarray, gray: np.ndarray, pts: np.ndarray, fb_max_px: float):
+    """KLT from ``prev`` to ``gray`` with a forward-backward check: (new (N, 2) float32, ok (N,) bool)."""
+    p0 = np.asarray(pts, np.float32).reshape(-1, 1, 2)
+    p1, st1, _ = cv2.calcOpticalFlowPyrLK(prev, gray, p0, None, **KLT_PARAMS)
+    back, st2, _ = cv2.calcOpticalFlowPyrLK(gray, prev, p1, None, **KLT_PARAMS)
+    fb = np.linalg.norm((back - p0).reshape(-1, 2), axis=1)
+    ok = (st1.ravel() == 1) & (st2.ravel() == 1) & (fb < fb_max_px)
+    return p1.reshape(-1, 2), ok
 
 
 def sample_depth(depth_mm: np.ndarray, pts: np.ndarray) -> np.ndarray:
@@ -163,14 +173,9 @@ class FlowMatcher:
             self._prev = gray
             return Matches(self._alive_idx, self._ref_pts, self._ref_pts.copy())
         if len(self._alive_pts):
-            p0 = self._alive_pts.reshape(-1, 1, 2)
-            p1, st1, _ = cv2.calcOpticalFlowPyrLK(self._prev, gray, p0, None, **KLT_PARAMS)
-            back, st2, _ = cv2.calcOpticalFlowPyrLK(gray, self._prev, p1, None, **KLT_PARAMS)
-            fb = np.linalg.norm(back.reshape(-1, 2) - self._alive_pts, axis=1)
+            p1, ok = track_klt(self._prev, gray, self._alive_pts, self.fb_max_px)
             h, w = gray.shape
-            p1 = p1.reshape(-1, 2)
-            inside = (p1[:, 0] >= 0) & (p1[:, 0] < w) & (p1[:, 1] >= 0) & (p1[:, 1] < h)
-            ok = (st1.ravel() == 1) & (st2.ravel() == 1) & (fb < self.fb_max_px) & inside
+            ok &= (p1[:, 0] >= 0) & (p1[:, 0] < w) & (p1[:, 1] >= 0) & (p1[:, 1] < h)
             self._alive_idx, self._alive_pts = self._alive_idx[ok], p1[ok].astype(np.float32)
         self._prev = gray
         return Matches(self._alive_idx, self._ref_pts[self._alive_idx], self._alive_pts.copy())

@@ -34,7 +34,7 @@ from typing import Literal
 import cv2
 import numpy as np
 
-from services.vo.features import KLT_PARAMS, sample_depth
+from services.vo.features import sample_depth, track_klt
 
 
 @dataclasses.dataclass(frozen=True)
@@ -93,12 +93,9 @@ class LoomingEstimator:
         found = cv2.goodFeaturesToTrack(prev, c.n_features, 0.01, 5, blockSize=7)
         if found is None:
             return LoomingCue(0.0, 0.0, None, 0, False)
-        p0 = found.reshape(-1, 1, 2).astype(np.float32)
-        p1, st1, _ = cv2.calcOpticalFlowPyrLK(prev, gray, p0, None, **KLT_PARAMS)
-        back, st2, _ = cv2.calcOpticalFlowPyrLK(gray, prev, p1, None, **KLT_PARAMS)
-        fb = np.linalg.norm((back - p0).reshape(-1, 2), axis=1)
-        ok = (st1.ravel() == 1) & (st2.ravel() == 1) & (fb < c.fb_max_px)
-        p0, p1 = p0.reshape(-1, 2)[ok].astype(np.float64), p1.reshape(-1, 2)[ok].astype(np.float64)
+        p0 = found.reshape(-1, 2).astype(np.float32)
+        p1, ok = track_klt(prev, gray, p0, c.fb_max_px)
+        p0, p1 = p0[ok].astype(np.float64), p1[ok].astype(np.float64)
         if len(p0) < c.min_features:
             return LoomingCue(0.0, 0.0, None, len(p0), False)
         z = sample_depth(depth_mm, p0) if depth_mm is not None else None
