@@ -22,8 +22,9 @@ from pathlib import Path
 import numpy as np
 
 from evaluation.offline import Branch, Perception
+from evaluation.sequences import forward_speed, frame_message
 from evaluation.trajectory_eval import associate_by_seq, score
-from shared.messages import Frame, FrameEncoding, FusedState, Looming, VoPose
+from shared.messages import FusedState, Looming, VoPose
 
 ORACLES = {
     "ours": (False, False),
@@ -44,10 +45,7 @@ def run(seed: int, duration_s: float, gains: str = "drift") -> dict:
     truth = {}
     previous = None
     for f in sim.frames():
-        stamp_ns = int(round(f.t_s * 1e9))
-        frame = Frame.from_image(
-            f.image_bgr, seq=f.seq, stamp_ns=stamp_ns, K=sim.intrinsics.K, encoding=FrameEncoding.BGR8
-        )
+        frame = frame_message(f, sim.intrinsics.K)
         truth[f.seq] = (f.t_s, f.T_world_cam)
         _lumens, depth, heading = perception.process(frame)
         messages = branch.process(frame, depth, heading)
@@ -56,8 +54,8 @@ def run(seed: int, duration_s: float, gains: str = "drift") -> dict:
         estimates["flow VO"][pose.seq] = (f.t_s, pose.T_world_cam)
         v_true = 0.0
         if previous is not None:
-            step = f.T_world_cam[:3, 3] - previous[1][:3, 3]
-            v_true = float(step @ previous[1][:3, 2] / (f.t_s - previous[0]))
+            pair = forward_speed(np.array([previous[0], f.t_s]), np.stack([previous[1], f.T_world_cam]))
+            v_true = float(pair[1])
         previous = (f.t_s, f.T_world_cam)
         for name, (true_heading, true_speed) in ORACLES.items():
             h, lo = heading, looming

@@ -23,8 +23,9 @@ from pathlib import Path
 import numpy as np
 
 from evaluation.offline import Branch, Perception
+from evaluation.sequences import frame_message
 from evaluation.trajectory_eval import associate_by_seq, plot, score
-from shared.messages import Frame, FrameEncoding, FusedState, VoPose
+from shared.messages import FusedState, VoPose
 
 FPS = 10.0  # the paper's rate
 
@@ -76,10 +77,7 @@ def run_sequence(seed: int, duration_s: float, rows: dict = ROWS) -> SequenceRun
                 estimates[vo_rows[vo_flags]][m.seq] = (m.stamp_ns / 1e9, m.T_world_cam)
 
     for f in sim.frames():
-        stamp_ns = int(round(f.t_s * 1e9))
-        frame = Frame.from_image(
-            f.image_bgr, seq=f.seq, stamp_ns=stamp_ns, K=sim.intrinsics.K, encoding=FrameEncoding.BGR8
-        )
+        frame = frame_message(f, sim.intrinsics.K)
         truth[f.seq] = (f.t_s, f.T_world_cam)
         branch_ids.append(f.branch)
         _lumens, depth, heading = perception.process(frame)

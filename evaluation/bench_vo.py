@@ -14,7 +14,7 @@ import numpy as np
 from scipy.stats import pearsonr
 
 from evaluation.metrics import ate
-from evaluation.sequences import SimSequence, render_sequence
+from evaluation.sequences import SimSequence, forward_speed, render_sequence
 from services.vo.core import VoCore
 from services.vo.features import BACKENDS
 from services.vo.looming import LoomingConfig
@@ -22,15 +22,6 @@ from services.vo.odometry import VoConfig
 from shared.messages import TrackingState
 
 CUES = ("rho_dot_median", "rho_rate_median", "speed_mm_s")
-
-
-def true_forward_speed(seq: SimSequence) -> np.ndarray:
-    """v_z of frame i over (i-1, i), mm/s, in the earlier camera's frame; NaN for frame 0."""
-    T = seq.T_world_cam_true
-    out = np.full(len(T), np.nan)
-    step = T[1:, :3, 3] - T[:-1, :3, 3]
-    out[1:] = np.einsum("ij,ij->i", step, T[:-1, :3, 2]) / np.diff(seq.t_s)
-    return out
 
 
 def replay(seq: SimSequence, core: VoCore, depth_lag: int = 1):
@@ -62,7 +53,7 @@ def main(seeds: list[int], duration_s: float, fps: float, json_path: str | None)
     cue_samples: dict[str, list[tuple[float, float]]] = {}
     for seed in seeds:
         seq = render_sequence(seed, duration_s, fps)
-        v_true = true_forward_speed(seq)
+        v_true = forward_speed(seq.t_s, seq.T_world_cam_true)
         truth_xyz = seq.T_world_cam_true[:, :3, 3]
         for backend in BACKENDS:
             core = VoCore(VoConfig(backend=backend))

@@ -3,6 +3,7 @@ import dataclasses
 import numpy as np
 import pytest
 
+from evaluation.sequences import frame_message
 from shared.messages import DepthEncoding, DepthMap, Frame, FrameEncoding
 
 
@@ -33,12 +34,7 @@ def sim_run() -> SimRun:
     sim = Simulation(SimConfig(seed=5, duration_s=8.0, fps=10.0))
     frames, depth, poses, t = [], [], [], []
     for f in sim.frames():
-        stamp = int(round(f.t_s * 1e9))
-        frames.append(
-            Frame.from_image(
-                f.image_bgr, seq=f.seq, stamp_ns=stamp, K=sim.intrinsics.K, encoding=FrameEncoding.JPEG
-            )
-        )
+        frames.append(frame_message(f, sim.intrinsics.K, FrameEncoding.JPEG))
         depth.append(f.depth_mm)
         poses.append(f.T_world_cam)
         t.append(f.t_s)

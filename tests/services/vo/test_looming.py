@@ -1,14 +1,12 @@
 import numpy as np
 from scipy.stats import pearsonr
 
+from evaluation.sequences import forward_speed
 from services.vo.looming import LoomingConfig, LoomingEstimator
 
 
 def _true_vz(sim_run, order):
-    T = sim_run.T_world_cam[order]
-    t = sim_run.t_s
-    step = T[1:, :3, 3] - T[:-1, :3, 3]
-    return np.einsum("ij,ij->i", step, T[:-1, :3, 2]) / np.diff(t)
+    return forward_speed(sim_run.t_s, sim_run.T_world_cam[order])[1:]
 
 
 def _cues(sim_run, order, config=None, with_depth=True):
