@@ -21,7 +21,7 @@ from services.recorder.reading import iter_recorded
 from services.recorder.service import package_versions
 from services.recorder.writer import RecordingOptions, RecordingWriter
 from shared.errors import ConfigError
-from shared.messages import Frame, Stream, decode
+from shared.messages import Stream, decode
 
 PASSED_THROUGH = (Stream.FRAME, Stream.TRUTH)
 
@@ -40,10 +40,10 @@ def replay(source: str | Path, out: str | Path, flags: PipelineFlags | None = No
     foxglove = FoxgloveView()
     base = ""
 
-    def write(stream: Stream, payload: bytes, stamp_ns: int, message=None) -> None:
-        writer.write(f"{base}/{stream.value}", stream, payload, stamp_ns, stamp_ns)
-        counts[stream.value] = counts.get(stream.value, 0) + 1
-        for view in foxglove.convert(message if message is not None else decode(stream, payload)):
+    def write(message, payload: bytes, stamp_ns: int) -> None:
+        writer.write(f"{base}/{message.STREAM.value}", message.STREAM, payload, stamp_ns, stamp_ns)
+        counts[message.STREAM.value] = counts.get(message.STREAM.value, 0) + 1
+        for view in foxglove.convert(message):
             writer.write_foxglove(view, stamp_ns, stamp_ns)
 
     try:
@@ -52,12 +52,13 @@ def replay(source: str | Path, out: str | Path, flags: PipelineFlags | None = No
                 continue
             if not base:
                 base = key.rsplit("/", 1)[0]  # keep the recording's own prefix and scope
-            write(stream, payload, publish_ns)
+            recorded = decode(stream, payload)  # passed on byte for byte; decoded once, for its view
+            write(recorded, payload, publish_ns)
             if stream is Stream.FRAME:
-                for message in pipeline.process(Frame.from_msgpack(payload)):
-                    write(message.STREAM, message.to_msgpack(), message.stamp_ns, message)
+                for message in pipeline.process(recorded):
+                    write(message, message.to_msgpack(), message.stamp_ns)
         for _, message in pipeline.branch.finish():
-            write(message.STREAM, message.to_msgpack(), message.stamp_ns, message)
+            write(message, message.to_msgpack(), message.stamp_ns)
     finally:
         writer.close()
     if not counts.get("frame"):
