@@ -37,7 +37,36 @@ def _add_up(sub) -> None:
     p.add_argument("--http-port", type=int, default=8080, help="the observer's REST port (on 127.0.0.1)")
     p.add_argument("--vo-backend", default=None, help="the VO service's feature backend: orb, sift or flow")
     p.add_argument("--log-dir", default=None, help="where each child's log goes (default: a temp folder)")
+    p.add_argument(
+        "--no-restart", action="store_true", help="leave a crashed service down instead of restarting it"
+    )
+    p.add_argument(
+        "--listen-host",
+        default="127.0.0.1",
+        help="address the children listen on; another host's address for a two-host deployment",
+    )
+    p.add_argument(
+        "--port-base",
+        type=int,
+        default=None,
+        help="fixed ports from here, in pipeline order, so another host can name them (default: free ports)",
+    )
+    p.add_argument(
+        "--peer",
+        action="append",
+        default=[],
+        metavar="ENDPOINT",
+        help="another host's endpoint that every child also dials, e.g. tcp/10.0.0.1:7447; repeatable",
+    )
     p.add_argument("--dry-run", action="store_true", help="print the exact commands and exit")
+
+
+def _port_range(base: int | None, only: tuple[str, ...] | None) -> list[int] | None:
+    from bronchovo.launcher import PIPELINE_ORDER
+
+    if base is None:
+        return None
+    return list(range(base, base + len(only or PIPELINE_ORDER)))
 
 
 def _cmd_up(args) -> int:
@@ -62,6 +91,9 @@ def _cmd_up(args) -> int:
         prefix=args.prefix,
         source_args=tuple(source_args),
         service_args=service_args,
+        listen_host=args.listen_host,
+        peers=tuple(args.peer),
+        ports=_port_range(args.port_base, only),
     )
     if args.dry_run:
         for command in commands:
@@ -69,7 +101,8 @@ def _cmd_up(args) -> int:
         return 0
     stop = threading.Event()
     install_stop_handlers(stop)
-    return launcher.run(commands, args.duration, args.log_dir, stop)
+    restart = launcher.NO_RESTART if args.no_restart else launcher.RestartPolicy()
+    return launcher.run(commands, args.duration, args.log_dir, stop, restart=restart)
 
 
 def _add_record(sub) -> None:
@@ -538,6 +571,23 @@ def _cmd_eval(args) -> int:
     return evaluate(args)
 
 
+def _add_health(sub) -> None:
+    from bronchovo.health import add_arguments
+
+    p = sub.add_parser(
+        "health",
+        help="exit 0 when the named services are alive on the bus (and --rest URL answers 200)",
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    )
+    add_arguments(p)
+
+
+def _cmd_health(args) -> int:
+    from bronchovo.health import check
+
+    return check(args)
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="bronchovo", description="vision-only bronchoscope navigation")
     parser.add_argument("--log-level", default="INFO", choices=("DEBUG", "INFO", "WARNING", "ERROR"))
@@ -557,6 +607,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_train(sub)
     _add_eval(sub)
     _add_replay(sub)
+    _add_health(sub)
     return parser
 
 
@@ -569,6 +620,7 @@ COMMANDS = {
     "train": _cmd_train,
     "eval": _cmd_eval,
     "replay": _cmd_replay,
+    "health": _cmd_health,
 }
 
 

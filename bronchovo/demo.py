@@ -161,6 +161,8 @@ def run_demo(out: Path, seed: int, duration_s: float, stop: threading.Event) -> 
     out.mkdir(parents=True, exist_ok=True)
     print("bronchovo demo: a simulated bronchoscopy through the whole pipeline")
     recording = out / "demo.mcap"
+    # An earlier demo's recording: the recorder itself never overwrites one.
+    recording.unlink(missing_ok=True)
     services = launcher.PIPELINE_ORDER
     http_port = launcher.free_ports(1)[0]
     print(
@@ -178,7 +180,9 @@ def run_demo(out: Path, seed: int, duration_s: float, stop: threading.Event) -> 
     )
     print(f"   while it runs, the fused pose is at http://127.0.0.1:{http_port}/pose (spec: /openapi.json)")
     watcher = RestWatcher(http_port)
-    code = launcher.run(commands, None, str(out / "logs"), stop, started=watcher.start)
+    code = launcher.run(
+        commands, None, str(out / "logs"), stop, started=watcher.start, restart=launcher.RestartPolicy()
+    )
     answers = watcher.stop()
     (out / "rest_answers.json").write_text(json.dumps(answers, indent=1))
     if code != 0:

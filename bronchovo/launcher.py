@@ -29,6 +29,10 @@ from shared.errors import ConfigError
 log = logging.getLogger(__name__)
 
 PIPELINE_ORDER = ("source", "detector", "depth", "vo", "observer", "recorder")
+# A restarted child listens on its old port, and the children that dialled it dial again on
+# Zenoh's retry schedule (default: 1 s, doubling to 4 s). Retrying from 100 ms, capped at 1 s,
+# lets the pipeline resume within about a second of the restarted child being up.
+RECONNECT_CFG = "connect/retry:{period_init_ms:100,period_max_ms:1000,period_increase_factor:2}"
 STOP_TIMEOUT_S = 5.0
 FINISH_GRACE_S = 1.0  # after a finite source ends, for the others to drain
 LOG_TAIL_LINES = 20
@@ -66,8 +70,15 @@ def plan(
     source_args: tuple[str, ...] = (),
     service_args: dict[str, tuple[str, ...]] | None = None,
     python: str = sys.executable,
+    listen_host: str = "127.0.0.1",
+    peers: tuple[str, ...] = (),
 ) -> list[ServiceCommand]:
-    """The exact commands ``up`` runs. ``service_args`` adds flags to named services."""
+    """The exact commands ``up`` runs. ``service_args`` adds flags to named services.
+
+    For one host of a multi-host deployment, ``listen_host`` is the address the other hosts reach
+    this one on (with fixed ``ports``) and ``peers`` the other hosts' endpoints, which every child
+    dials as well.
+    """
     wanted = only or tuple(s for s in PIPELINE_ORDER if s != "recorder" or record)
     unknown = [s for s in wanted if s not in PIPELINE_ORDER]
     if unknown:
@@ -76,7 +87,7 @@ def plan(
         raise ConfigError("the recorder needs --record FILE")
     names = [s for s in PIPELINE_ORDER if s in wanted]
     ports = ports or free_ports(len(names))
-    endpoints = {name: f"tcp/127.0.0.1:{port}" for name, port in zip(names, ports, strict=False)}
+    endpoints = {name: f"tcp/{listen_host}:{port}" for name, port in zip(names, ports, strict=False)}
     commands = []
     for name in names:
         argv = [
@@ -91,12 +102,16 @@ def plan(
             scope,
             "--listen",
             endpoints[name],
+            "--cfg",
+            RECONNECT_CFG,
         ]
         # One link per pair: each child dials only the ones started before it. When both ends of a
         # pair dial, Zenoh keeps one of the two links and messages already on the other can be lost
         # (seen: a frame 0 that one subscriber never got).
         for other in names[: names.index(name)]:
             argv += ["--connect", endpoints[other]]
+        for peer in peers:
+            argv += ["--connect", peer]
         if name == "source":
             argv += ["--source", source, *source_args]
             others = [n for n in names if n != "source"]
@@ -109,19 +124,53 @@ def plan(
     return commands
 
 
+@dataclasses.dataclass(frozen=True)
+class RestartPolicy:
+    """How a crashed child is started again: after ``first_delay_s``, doubling per crash up to
+    ``max_delay_s``; a child that stayed up ``stable_after_s`` starts again from the first delay.
+
+    A crash is any exit other than 0 while the run goes on (kill -9 included). A child that exits
+    0 has finished (a finite source) and is not restarted; one that crashes ``give_up_after`` times
+    without staying up in between is left down. The first delay is short because a
+    pipeline at 10-30 fps should lose as few frames as it can; the doubling stops a child that
+    dies at start-up (a bad flag, a missing model) from spinning a core.
+    """
+
+    enabled: bool = True
+    first_delay_s: float = 0.25
+    max_delay_s: float = 8.0
+    stable_after_s: float = 10.0
+    give_up_after: int = 5  # crashes in a row: a child that cannot start is left down, and reported
+
+    def delay(self, crashes_in_a_row: int) -> float:
+        return min(self.max_delay_s, self.first_delay_s * 2 ** max(0, crashes_in_a_row - 1))
+
+
+NO_RESTART = RestartPolicy(enabled=False)
+
+
 class Child:
     def __init__(self, command: ServiceCommand, log_dir: Path) -> None:
         self.command = command
         self.log_path = log_dir / f"{command.name}.log"
         self._log = open(self.log_path, "wb")  # noqa: SIM115 - closed in close()
+        self.reported = False
+        self.crashes = 0  # in this run
+        self.crashes_in_a_row = 0  # since it last stayed up stable_after_s
+        self.restart_at: float | None = None  # when a crashed child is due to start again
+        self.spawn()
+
+    def spawn(self) -> None:
         self.process = subprocess.Popen(
-            command.argv,
+            self.command.argv,
             stdout=self._log,
             stderr=subprocess.STDOUT,
             stdin=subprocess.DEVNULL,
             start_new_session=True,
         )
+        self.started_at = time.monotonic()
         self.reported = False
+        self.restart_at = None
 
     @property
     def name(self) -> str:
@@ -147,16 +196,53 @@ class Child:
         self._log.close()
 
 
+def _supervise(child: Child, policy: RestartPolicy, on_spawn: Callable[[str, int], None] | None) -> bool:
+    """One look at a child: report its exit, restart it when due. True if it crashed just now."""
+    now = time.monotonic()
+    if child.restart_at is not None:
+        if now >= child.restart_at:
+            child.spawn()
+            log.warning("%s restarted (pid %d, crash %d)", child.name, child.process.pid, child.crashes)
+            if on_spawn is not None:
+                on_spawn(child.name, child.process.pid)
+        return False
+    code = child.process.poll()
+    if code is None:
+        if now - child.started_at >= policy.stable_after_s:
+            child.crashes_in_a_row = 0
+        return False
+    if child.reported:
+        return False
+    child.reported = True
+    if code == 0:
+        log.info("%s finished", child.name)
+        return False
+    child.crashes += 1
+    child.crashes_in_a_row += 1
+    how = f"was killed by {signal.Signals(-code).name}" if code < 0 else f"exited with code {code}"
+    log.error("%s %s; last lines of %s:\n%s", child.name, how, child.log_path, child.tail())
+    if policy.enabled and child.crashes_in_a_row >= policy.give_up_after:
+        log.error("%s crashed %d times in a row; not restarting it again", child.name, child.crashes_in_a_row)
+    elif policy.enabled:
+        delay = policy.delay(child.crashes_in_a_row)
+        child.restart_at = now + delay
+        log.warning("%s will be restarted in %.2f s", child.name, delay)
+    return True
+
+
 def run(
     commands: list[ServiceCommand],
     duration_s: float | None = None,
     log_dir: str | None = None,
     stop: threading.Event | None = None,
     started: Callable[[dict[str, int]], None] | None = None,
+    restart: RestartPolicy = NO_RESTART,
+    on_spawn: Callable[[str, int], None] | None = None,
 ) -> int:
-    """Start, supervise and stop the children; 0 if every child ended cleanly.
+    """Start, supervise and stop the children; 0 if every child ended cleanly and none crashed.
 
-    ``started`` is called once with each child's pid, for a caller that watches them.
+    ``started`` is called once with each child's pid, for a caller that watches them;
+    ``on_spawn(name, pid)`` on every restart under ``restart``'s policy.
     """
     stop = stop or threading.Event()
     folder = Path(log_dir) if log_dir else Path(tempfile.mkdtemp(prefix="bronchovo-up-"))
@@ -170,25 +256,12 @@ def run(
     try:
         while not stop.is_set():
             for child in children:
-                code = child.process.poll()
-                if code is not None and not child.reported:
-                    child.reported = True
-                    if code != 0:
-                        failed = True
-                        log.error(
-                            "%s exited with code %d; last lines of %s:\n%s",
-                            child.name,
-                            code,
-                            child.log_path,
-                            child.tail(),
-                        )
-                    else:
-                        log.info("%s finished", child.name)
+                failed |= _supervise(child, restart, on_spawn)
             source = next((c for c in children if c.name == "source"), None)
-            if source is not None and source.reported:
+            if source is not None and source.reported and source.restart_at is None:
                 stop.wait(FINISH_GRACE_S)
                 break
-            if all(c.reported for c in children):
+            if all(c.reported and c.restart_at is None for c in children):
                 break
             if deadline is not None and time.monotonic() >= deadline:
                 log.info("duration reached")

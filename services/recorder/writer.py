@@ -51,6 +51,20 @@ class RecordingOptions:
     compression: str = "zstd"  # zstd, lz4 or none
 
 
+def unused_path(path: Path) -> Path:
+    """``path``, or ``stem.1.mcap``, ``stem.2.mcap`` ... if it exists: a recording is never overwritten.
+
+    A recorder restarted after a crash (the launcher does that) keeps its flags, so the file the
+    crashed one left, readable up to its last chunk, must survive the new one.
+    """
+    n = 0
+    candidate = path
+    while candidate.exists():
+        n += 1
+        candidate = path.with_name(f"{path.stem}.{n}{path.suffix}")
+    return candidate
+
+
 class RecordingWriter:
     """MCAP files at ``path`` (or ``stem_0000.mcap``, ``stem_0001.mcap`` ... when rotating)."""
 
@@ -80,9 +94,13 @@ class RecordingWriter:
         return self.options.max_bytes is not None or self.options.max_seconds is not None
 
     def _next_path(self) -> Path:
-        if not self.rotating:
-            return self.path
-        return self.path.with_name(f"{self.path.stem}_{len(self.files):04d}{self.path.suffix or '.mcap'}")
+        path = self.path
+        if self.rotating:
+            path = path.with_name(f"{path.stem}_{len(self.files):04d}{path.suffix or '.mcap'}")
+        free = unused_path(path)
+        if free != path:
+            log.warning("%s exists and is kept; recording to %s", path, free)
+        return free
 
     def _open(self) -> None:
         path = self._next_path()

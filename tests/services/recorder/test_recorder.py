@@ -104,3 +104,15 @@ def _wait(predicate, timeout=5.0):
     from tests.helpers import wait_until
 
     return wait_until(predicate, timeout)
+
+
+def test_an_existing_recording_is_never_overwritten(tmp_path):
+    from services.recorder.writer import RecordingOptions, RecordingWriter
+
+    first = tmp_path / "run.mcap"
+    first.write_bytes(b"a crashed recorder's file")
+    writer = RecordingWriter(first, {}, RecordingOptions())
+    writer.write("bronchovo/default/truth", None, b"x", 1, 1)
+    writer.close()
+    assert first.read_bytes() == b"a crashed recorder's file"
+    assert writer.files == [tmp_path / "run.1.mcap"]

@@ -1,0 +1,102 @@
+"""``bronchovo health``: is a deployment's pipeline up? For container healthchecks and operators.
+
+A service is alive when its liveliness token is on the bus (``<prefix>/<scope>/alive/<name>``,
+declared once its subscribers are): that covers the services that serve no HTTP. With ``--rest``
+the observer's ``/health`` must also answer 200; the bearer token, if the deployment set one, is
+read the way the observer reads it (``BRONCHOVO_API_TOKEN_FILE`` or ``BRONCHOVO_API_TOKEN``).
+Exit 0 when everything named is up, 1 otherwise, with one line saying what is missing.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import time
+import urllib.error
+import urllib.request
+
+from shared.errors import ConfigError
+from shared.zenoh_config import add_zenoh_arguments, build_zenoh_config, keyspace_from, zenoh_settings
+
+TOKEN_FILE_ENV = "BRONCHOVO_API_TOKEN_FILE"
+TOKEN_ENV = "BRONCHOVO_API_TOKEN"
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("services", nargs="*", help="services whose liveliness token must be on the bus")
+    parser.add_argument("--rest", default=None, metavar="URL", help="also GET this URL; it must answer 200")
+    parser.add_argument("--timeout", type=float, default=3.0, metavar="S", help="how long to keep trying")
+    add_zenoh_arguments(parser)
+
+
+def api_token(env=os.environ) -> str | None:
+    """The REST bearer token from the environment: a file (a container secret) or the value itself."""
+    path = env.get(TOKEN_FILE_ENV)
+    if path:
+        try:
+            with open(path, encoding="utf-8") as f:
+                token = f.read().strip()
+        except OSError as exc:
+            raise ConfigError(f"{TOKEN_FILE_ENV}={path}: {exc.strerror}") from None
+        if not token:
+            raise ConfigError(f"{TOKEN_FILE_ENV}={path}: the file is empty")
+        return token
+    return env.get(TOKEN_ENV) or None
+
+
+def missing_services(args: argparse.Namespace, deadline: float) -> list[str]:
+    import zenoh
+
+    keys = keyspace_from(args)
+    wanted = set(args.services)
+    with zenoh.open(build_zenoh_config(zenoh_settings(args))) as session:
+        while True:
+            remaining = max(0.2, deadline - time.monotonic())
+            replies = session.liveliness().get(keys.alive_all(), timeout=min(1.0, remaining))
+            seen = {str(r.ok.key_expr).rsplit("/", 1)[-1] for r in replies if r.ok is not None}
+            missing = sorted(wanted - seen)
+            if not missing or time.monotonic() >= deadline:
+                return missing
+            time.sleep(0.1)
+
+
+def rest_problem(url: str, deadline: float) -> str | None:
+    """None when ``url`` answers 200 before the deadline, else what went wrong last."""
+    request = urllib.request.Request(url)
+    token = api_token()
+    if token:
+        request.add_header("Authorization", f"Bearer {token}")
+    problem = "no answer"
+    while True:
+        try:
+            with urllib.request.urlopen(request, timeout=max(0.2, deadline - time.monotonic())) as reply:
+                if reply.status == 200:
+                    return None
+                problem = f"HTTP {reply.status}"
+        except urllib.error.HTTPError as exc:
+            problem = f"HTTP {exc.code}"
+        except (urllib.error.URLError, OSError) as exc:
+            problem = str(getattr(exc, "reason", exc))
+        if time.monotonic() >= deadline:
+            return problem
+        time.sleep(0.2)
+
+
+def check(args: argparse.Namespace) -> int:
+    if not args.services and not args.rest:
+        raise ConfigError("name at least one service or --rest URL")
+    deadline = time.monotonic() + args.timeout
+    problems = []
+    if args.services:
+        missing = missing_services(args, deadline)
+        if missing:
+            problems.append(f"not alive: {', '.join(missing)}")
+    if args.rest:
+        problem = rest_problem(args.rest, deadline)
+        if problem:
+            problems.append(f"{args.rest}: {problem}")
+    if problems:
+        print("unhealthy: " + "; ".join(problems))
+        return 1
+    print("healthy: " + ", ".join([*args.services, *([args.rest] if args.rest else [])]))
+    return 0
