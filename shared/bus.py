@@ -103,6 +103,8 @@ class Bus(Protocol):
 
     def serve_latest(self, stream: Stream, latest: Callable[[], Message | None]) -> None: ...
 
+    def query_latest(self, stream: Stream, timeout: float = 1.0) -> Message | None: ...
+
     def prepare(self, streams: tuple[Stream, ...]) -> None: ...
 
 
@@ -205,6 +207,19 @@ class ZenohBus(BusBase):
                 query.reply(key, message.to_msgpack())
 
         self._declared.append(self.session.declare_queryable(key, on_query))
+
+    def query_latest(self, stream: Stream, timeout: float = 1.0) -> Message | None:
+        """Ask whoever serves ``keys.latest(stream)`` for its newest message; None if nobody has one."""
+        for reply in self.session.get(self.keys.latest(stream), timeout=timeout):
+            if reply.ok is None:
+                continue
+            try:
+                return decode(stream, reply.ok.payload.to_bytes())
+            except MessageError as exc:
+                log.warning(
+                    "%s: unreadable answer to a query for the latest %s: %s", self.service, stream, exc
+                )
+        return None
 
     def cluster_health(self, timeout: float = 0.5) -> dict[str, dict]:
         """Every service of the scope: alive (its liveliness token) and its counters (its stats query)."""

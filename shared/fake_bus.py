@@ -64,6 +64,11 @@ class FakeBus(BusBase):
     def serve_latest(self, stream: Stream, latest) -> None:
         self.latest_providers = getattr(self, "latest_providers", {}) | {stream: latest}
 
+    def query_latest(self, stream: Stream, timeout: float = 1.0) -> Message | None:
+        """What a test put in ``latest_providers`` (another service's ``serve_latest``), else None."""
+        provider = getattr(self, "latest_providers", {}).get(stream)
+        return None if provider is None else provider()
+
     def sent_messages(self, stream: Stream) -> list[Message]:
         from shared.messages import decode
 

@@ -51,11 +51,16 @@ class VoCore:
         self._size: tuple[int, int] | None = None
         self._depth: collections.OrderedDict[int, np.ndarray] = collections.OrderedDict()
         self._prev: tuple[int, VoPose] | None = None
+        self._start: np.ndarray | None = None
         self.counters = VoCounters()
 
     def reset(self) -> None:
         """Forget the camera: the next frame starts a new VO and looming pair."""
         self._K = None
+
+    def start_from(self, T_world_cam: np.ndarray) -> None:
+        """Start the next VO at this pose instead of the origin (a restart, continuing the fused pose)."""
+        self._start = np.array(T_world_cam, dtype=np.float64)
 
     def update_depth(self, depth: DepthMap) -> None:
         self._depth[depth.seq] = depth.depth_mm()
@@ -73,7 +78,8 @@ class VoCore:
             # A new camera (or the first frame): start over; a pose from another K means nothing.
             self._size = size
             self._K = frame.K.copy()
-            self._vo = MonocularVO(self._K, self.vo_config)
+            self._vo = MonocularVO(self._K, self.vo_config, self._start)
+            self._start = None
             self._looming = LoomingEstimator(self._K, self.looming_config)
             self._prev = None
         # RANSAC draws from OpenCV's global RNG: seeding it per frame makes a replay of the same

@@ -77,12 +77,19 @@ def _pose_from_rt(R: np.ndarray, t: np.ndarray) -> np.ndarray:
 class MonocularVO:
     """``update(gray, depth_mm=None) -> VoEstimate``, one call per frame."""
 
-    def __init__(self, K: np.ndarray, config: VoConfig | None = None) -> None:
+    def __init__(
+        self, K: np.ndarray, config: VoConfig | None = None, T_world_start: np.ndarray | None = None
+    ) -> None:
+        """``T_world_start``: where the first map starts (default the paper's frame, at the origin);
+        a restarted VO service passes the fused pose, so its world frame is the one it left."""
         self.K = np.asarray(K, dtype=np.float64)
         self.config = config or VoConfig()
         self.matcher = make_matcher(self.config.backend)
-        self.T_world_cam = np.eye(4)
-        self.T_world_cam[:3, :3] = R_BODY_CAM
+        if T_world_start is None:
+            self.T_world_cam = np.eye(4)
+            self.T_world_cam[:3, :3] = R_BODY_CAM
+        else:
+            self.T_world_cam = np.array(T_world_start, dtype=np.float64)
         self._T_world_kf = self.T_world_cam.copy()
         self._points_world: np.ndarray | None = None  # (N_ref, 3), NaN where a feature has no 3D point
         self._baselines: list[float] = []  # keyframe baselines of the current map, map units
