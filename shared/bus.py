@@ -131,29 +131,36 @@ class BusBase:
 
     def decode(self, stream: Stream, item: Received) -> Message | None:
         """Decode one received payload; a bad one is counted, logged and dropped (None)."""
-        try:
-            message = decode(stream, item.payload)
-        except MessageError as exc:
-            n = self.stats.decode_error(stream.value)
-            if n <= LOG_FIRST or n % LOG_EVERY == 0:
-                log.warning("%s: dropped bad message #%d on %s: %s", self.service, n, item.key, exc)
-            return None
-        self.stats.received(stream.value, getattr(message, "stamp_ns", None), item.recv_ns)
+        message = self._decode(stream, item)
+        if message is not None:
+            self.stats.received(stream.value, message.stamp_ns, item.recv_ns)
         return message
 
     def decode_frame(self, item: Received) -> Message | None:
-        """Decode a frame and its image; a JPEG that does not decode counts as a bad message."""
-        frame = self.decode(Stream.FRAME, item)
+        """Decode a frame and its image; a JPEG that does not decode counts as a bad message (only)."""
+        frame = self._decode(Stream.FRAME, item)
         if frame is None:
             return None
         try:
             frame.image()
         except MessageError as exc:
-            n = self.stats.decode_error(Stream.FRAME.value)
-            if n <= LOG_FIRST or n % LOG_EVERY == 0:
-                log.warning("%s: dropped frame %d: %s", self.service, frame.seq, exc)
+            self._dropped(Stream.FRAME, item, exc)
             return None
+        self.stats.received(Stream.FRAME.value, frame.stamp_ns, item.recv_ns)
         return frame
+
+    def _decode(self, stream: Stream, item: Received) -> Message | None:
+        try:
+            return decode(stream, item.payload)
+        except MessageError as exc:
+            self._dropped(stream, item, exc)
+            return None
+
+    def _dropped(self, stream: Stream, item: Received, exc: MessageError) -> None:
+        """Count a bad message once (decode_errors of its stream) and log it, rate-limited per stream."""
+        n = self.stats.decode_error(stream.value)
+        if n <= LOG_FIRST or n % LOG_EVERY == 0:
+            log.warning("%s: dropped bad message #%d on %s: %s", self.service, n, item.key, exc)
 
     def sync_dropped(self) -> None:
         for name, inbox in self._inboxes.items():

@@ -15,6 +15,7 @@ import dataclasses
 import enum
 import functools
 import math
+import reprlib
 from collections.abc import Sequence
 from typing import Any
 
@@ -26,6 +27,21 @@ MAX_ARRAY_BYTES = 64 * 1024 * 1024  # a 4K BGR frame is 25 MB
 MAX_STRING_CHARS = 1024
 MAX_LIST_ITEMS = 1024
 MAX_DIM = 16384
+
+
+class _BriefRepr(reprlib.Repr):
+    def repr_bytes(self, x: bytes, level: int) -> str:
+        return f"<{len(x)} bytes>"
+
+
+_brief = _BriefRepr()
+_brief.maxlevel, _brief.maxstring, _brief.maxother, _brief.maxlong = 2, 48, 48, 24
+_brief.maxlist = _brief.maxdict = _brief.maxtuple = 4
+
+
+def brief(value: Any) -> str:
+    """A short repr for an error message: a hostile payload must not get its 64 KiB string into a log line."""
+    return _brief.repr(value)
 
 
 class Bad(Exception):
@@ -131,7 +147,7 @@ class Enum(Spec):
             return self.cls(raw)
         except (ValueError, TypeError):
             allowed = ", ".join(repr(m.value) for m in self.cls)
-            raise Bad(f"{raw!r} is not one of {allowed}") from None
+            raise Bad(f"{brief(raw)} is not one of {allowed}") from None
 
 
 @dataclasses.dataclass(frozen=True)
@@ -161,13 +177,13 @@ class Array(Spec):
             raise Bad("expected an array map with dtype, shape and data")
         dtype_str, shape, data = raw["dtype"], raw["shape"], raw["data"]
         if dtype_str not in self._wire_dtypes:
-            raise Bad(f"dtype {dtype_str!r} is not one of {self.dtypes} (little-endian)")
+            raise Bad(f"dtype {brief(dtype_str)} is not one of {self.dtypes} (little-endian)")
         dtype = np.dtype(dtype_str)
         if not isinstance(shape, list) or len(shape) != len(self.shape):
-            raise Bad(f"expected {len(self.shape)} dimensions, got {shape!r}")
+            raise Bad(f"expected {len(self.shape)} dimensions, got {brief(shape)}")
         for i, (got, want) in enumerate(zip(shape, self.shape, strict=True)):
             if isinstance(got, bool) or not isinstance(got, int) or not 0 <= got <= MAX_DIM:
-                raise Bad(f"bad length {got!r} in dimension {i}")
+                raise Bad(f"bad length {brief(got)} in dimension {i}")
             if want is not None and got != want:
                 raise Bad(f"shape {shape} does not match {list(self.shape)}")
         if not isinstance(data, bytes):
@@ -267,7 +283,7 @@ def decode_fields(cls: type, raw: Any) -> Any:
         if missing:
             raise Bad("missing", missing[0])
         unknown = sorted(str(k) for k in raw if k not in dict(specs))
-        raise Bad(f"unknown fields {unknown[:5]}")
+        raise Bad(f"unknown fields {brief(unknown)}")
     values = {}
     for name, s in specs:
         try:

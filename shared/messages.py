@@ -118,19 +118,62 @@ class Message:
         try:
             raw = msgpack.unpackb(payload, raw=False, strict_map_key=True, **_UNPACK_LIMITS)
         except Exception as exc:  # msgpack raises many types for corrupt input
-            raise MessageError(stream, "<payload>", f"not msgpack: {type(exc).__name__}: {exc}") from None
+            reason = f"not msgpack: {type(exc).__name__}: {codec.brief(str(exc))[1:-1]}"
+            raise MessageError(stream, "<payload>", reason) from None
         if not isinstance(raw, dict):
             raise MessageError(stream, "<payload>", f"expected a map, got {type(raw).__name__}")
         version = raw.pop("schema", None)
-        if version != SCHEMA_VERSION:
-            raise MessageError(stream, "schema", f"version {version!r}, this build reads {SCHEMA_VERSION}")
+        if type(version) is not int or version != SCHEMA_VERSION:  # True and 1.0 equal 1, and are not it
+            raise MessageError(
+                stream, "schema", f"version {codec.brief(version)}, this build reads {SCHEMA_VERSION}"
+            )
         name = raw.pop("type", None)
         if name != cls.__name__:
-            raise MessageError(stream, "type", f"{name!r} where {cls.__name__} was expected")
+            raise MessageError(stream, "type", f"{codec.brief(name)} where {cls.__name__} was expected")
         try:
             return codec.decode_fields(cls, raw)
         except codec.Bad as exc:
             raise MessageError(stream, exc.path or "<payload>", exc.reason) from None
+
+
+# JPEG frame headers (SOFn) say the image size; DHT (C4), JPG (C8) and DAC (CC) share the range.
+_JPEG_SOF = frozenset(range(0xC0, 0xD0)) - {0xC4, 0xC8, 0xCC}
+_JPEG_MAX_SEGMENTS = 1024
+
+
+def jpeg_size(data: bytes) -> tuple[int, int] | None:
+    """(width, height) from a JPEG's frame header, without decoding it; None if it has none.
+
+    A JPEG says its size in a few bytes of header, and the decoder allocates
+    what they say before it reads any pixel: a 600-byte file can claim
+    16384x16384 (800 MB). So the header is read first and must agree with the
+    frame's width and height. Only the segments before the header are walked,
+    at most ``_JPEG_MAX_SEGMENTS`` of them.
+    """
+    if data[:2] != b"\xff\xd8":
+        return None
+    i, n = 2, len(data)
+    for _ in range(_JPEG_MAX_SEGMENTS):
+        if i + 4 > n or data[i] != 0xFF:
+            return None
+        marker = data[i + 1]
+        if marker == 0xFF:  # a fill byte before the marker
+            i += 1
+            continue
+        if marker == 0x01 or 0xD0 <= marker <= 0xD7:  # standalone markers carry no length
+            i += 2
+            continue
+        if marker in (0xD9, 0xDA):  # end of image, or the scan, before any frame header
+            return None
+        if marker in _JPEG_SOF:
+            if i + 9 > n:
+                return None
+            return int.from_bytes(data[i + 7 : i + 9], "big"), int.from_bytes(data[i + 5 : i + 7], "big")
+        length = int.from_bytes(data[i + 2 : i + 4], "big")
+        if length < 2:
+            return None
+        i += 2 + length
+    return None
 
 
 def _check_K(K: np.ndarray) -> None:
@@ -139,6 +182,8 @@ def _check_K(K: np.ndarray) -> None:
 
 
 def _check_rotation(R: np.ndarray, name: str) -> None:
+    # Entries of a rotation lie in [-1, 1]; checked first, so that R^T R of a hostile 1e300 cannot overflow.
+    check(bool(np.all(np.abs(R) <= 1 + 1e-6)), name, "rotation block is not orthonormal")
     check(np.allclose(R.T @ R, np.eye(3), atol=1e-6), name, "rotation block is not orthonormal")
     check(np.linalg.det(R) > 0, name, "rotation block is a reflection")
 
@@ -164,11 +209,26 @@ class Frame(Message):
 
     def __post_init__(self) -> None:
         _check_K(self.K)
+        check(
+            self.width * self.height * 3 <= codec.MAX_ARRAY_BYTES,
+            "height",
+            f"a {self.width}x{self.height} image exceeds {codec.MAX_ARRAY_BYTES} bytes decoded",
+        )
         if self.encoding is FrameEncoding.BGR8:
             check(
                 len(self.data) == self.width * self.height * 3,
                 "data",
                 f"{len(self.data)} bytes for a {self.width}x{self.height} BGR8 image",
+            )
+        else:
+            size = jpeg_size(self.data)
+            check(size is not None, "data", "not a JPEG with a frame header")
+            # Transposed is allowed: the decoder turns an image by its EXIF orientation. Either way
+            # the decoder allocates no more than the frame says, and image() checks what it got.
+            check(
+                size in ((self.width, self.height), (self.height, self.width)),
+                "data",
+                f"the JPEG header says {size[0]}x{size[1]}, the frame {self.width}x{self.height}",
             )
 
     @classmethod

@@ -1,5 +1,7 @@
 import threading
 
+import pytest
+
 from shared.channels import Inbox, Received
 from shared.fake_bus import FakeBus
 from shared.messages import Stream
@@ -53,11 +55,23 @@ def test_a_frame_whose_jpeg_does_not_decode_is_a_counted_bad_message():
     bus = FakeBus("svc")
     inbox = bus.subscribe(Stream.FRAME)
     good = every_message()[1]
-    bus.publish(
-        Stream.FRAME, Frame(0, 1, good.width, good.height, FrameEncoding.JPEG, b"\xff\xd8 not a jpeg", good.K)
-    )
+    sof = good.data.find(b"\xff\xc0")
+    header_only = good.data[: sof + 2 + int.from_bytes(good.data[sof + 2 : sof + 4], "big")] + b"\xff\xd9"
+    bus.publish(Stream.FRAME, Frame(0, 1, good.width, good.height, FrameEncoding.JPEG, header_only, good.K))
     bus.publish(Stream.FRAME, good)
     assert bus.decode_frame(inbox.pop()) is None
     frame = bus.decode_frame(inbox.pop())
     assert frame is not None and frame.image() is frame.image()  # decoded once, kept
-    assert bus.stats.counters("frame").decode_errors == 1
+    counters = bus.stats.counters("frame")
+    assert counters.decode_errors == 1 and counters.received == 1  # the bad one counted once, as bad only
+
+
+def test_a_jpeg_is_refused_at_decode_when_its_header_disagrees_with_the_frame():
+    from shared.messages import Frame, FrameEncoding, jpeg_size
+
+    good = every_message()[1]
+    assert jpeg_size(good.data) == (good.width, good.height)
+    with pytest.raises(ValueError, match="JPEG header says 64x48"):
+        Frame(0, 1, good.width + 1, good.height, FrameEncoding.JPEG, good.data, good.K)
+    with pytest.raises(ValueError, match="not a JPEG"):
+        Frame(0, 1, good.width, good.height, FrameEncoding.JPEG, b"\xff\xd8 not a jpeg", good.K)

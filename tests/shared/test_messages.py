@@ -198,3 +198,30 @@ def test_random_maps_raise_only_message_error(raw, stream):
     raw.setdefault("type", MESSAGE_TYPES[stream].__name__)
     with contextlib.suppress(MessageError):
         decode(stream, _pack(raw))
+
+
+@pytest.mark.parametrize("version", [True, 1.0])
+def test_a_schema_that_only_equals_the_version_is_refused(version):
+    raw = _raw(every_message()[0])
+    raw["schema"] = version
+    assert _error(Frame, raw).field == "schema"
+
+
+def test_errors_quote_hostile_values_briefly():
+    raw = _raw(every_message()[7])
+    raw["state"] = "x" * 60_000
+    assert len(str(_error(VoPose, raw))) < 200
+    raw = _raw(every_message()[7])
+    raw["k" * 60_000] = 1
+    assert len(str(_error(VoPose, raw))) < 200
+    raw = _raw(every_message()[0])
+    raw["schema"] = b"\x00" * 1_000_000
+    assert len(str(_error(Frame, raw))) < 200
+
+
+def test_a_rotation_block_of_huge_entries_is_refused_without_overflow():
+    raw = _raw(every_message()[-1])
+    T = np.eye(4)
+    T[:3, :3] *= 1e300
+    raw["T_world_cam"] = codec.Array(("float64",), (4, 4)).encode(T)
+    assert _error(TruthPose, raw).field == "T_world_cam"  # and no RuntimeWarning (warnings are errors)
