@@ -122,6 +122,8 @@ def _cmd_record(args) -> int:
 
 
 def _add_bench(sub) -> None:
+    from evaluation.fault_drill import VICTIMS
+
     p = sub.add_parser("bench", help="benchmarks that print what they measured")
     verbs = p.add_subparsers(dest="bench_verb", required=True)
     bus = verbs.add_parser(
@@ -210,6 +212,21 @@ def _add_bench(sub) -> None:
     sp.add_argument("--p95-ms", type=float, default=150.0, help="end-to-end p95 latency target")
     sp.add_argument("--live-sim", action="store_true", help="render the simulator live in the source")
     sp.add_argument("--json", default=None, metavar="FILE")
+    fd = verbs.add_parser(
+        "faults",
+        help="kill -9 each service in turn during a live run: detection, restart and recovery times",
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    )
+    fd.add_argument("--victims", default=",".join(VICTIMS), help="services to kill, in this order")
+    fd.add_argument("--seed", type=int, default=0, help="simulated fly-through")
+    fd.add_argument("--json", default=None, metavar="FILE")
+    th = verbs.add_parser(
+        "two-host",
+        help="perception and cart hosts in network namespaces over a veth pair: clean, delay+loss, link down",
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    )
+    th.add_argument("--seed", type=int, default=0, help="simulated fly-through")
+    th.add_argument("--json", default=None, metavar="FILE")
     ob = verbs.add_parser(
         "observer",
         help="the paper's observer simulation study, the tuned variant and the update cost",
@@ -251,6 +268,14 @@ def _cmd_bench(args) -> int:
 
         rates = [float(r) for r in args.rates.split(",")]
         return bench(rates, args.duration, args.size, args.p95_ms, args.live_sim, args.json)
+    if args.bench_verb == "faults":
+        from evaluation.fault_drill import main as bench
+
+        return bench(tuple(v.strip() for v in args.victims.split(",") if v.strip()), args.seed, args.json)
+    if args.bench_verb == "two-host":
+        from evaluation.two_host import main as bench
+
+        return bench(args.seed, args.json)
     if args.bench_verb == "observer":
         from evaluation.bench_observer import main as bench
 

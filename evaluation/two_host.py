@@ -1,0 +1,456 @@
+"""The two-host deployment on one machine: a perception host and a cart host in their own network
+namespaces, joined by a veth pair, each running its half of the pipeline from this checkout.
+
+The perception host (source, detector, depth, vo) and the cart host (observer, recorder) each run
+``bronchovo up --only ...`` on their own veth address with fixed ports; every cart service also dials
+the perception endpoints (``--peer``). The REST API is on the cart host's 127.0.0.1, so the pose is
+watched by ``python -m evaluation.probes`` started inside the cart namespace. Then the link is
+abused, in phases: clean; delay and loss on both directions (``tc netem`` where the kernel has it,
+else :mod:`evaluation.delay_relay` and an nftables loss rule); the link down for a few seconds and
+up again. Per phase: the fused-state rate and the age of the pose at the REST answer, the messages
+each service dropped (from ``/health``), and the packets the impairment dropped.
+
+Needs root (``ip netns``); :func:`namespaces_permitted` tells. Only the two namespaces it makes are
+touched: the veth pair lives inside them and goes with them, and the root namespace keeps its
+addresses and routes.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import json
+import os
+import re
+import shutil
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+from evaluation.probes import Probe, read_probe_file, steady_ok
+
+PERCEPTION = ("source", "detector", "depth", "vo")
+CART = ("observer", "recorder")
+PORT_BASE = 7447
+HTTP_PORT = 8080
+
+
+@dataclasses.dataclass(frozen=True)
+class Hosts:
+    """Names and addresses of one run's two namespaces (unique per process, so runs never clash)."""
+
+    tag: str
+    subnet: int  # the third octet of 10.231.<subnet>.0/30
+
+    @property
+    def perception(self) -> str:
+        return f"bvo-p-{self.tag}"
+
+    @property
+    def cart(self) -> str:
+        return f"bvo-c-{self.tag}"
+
+    @property
+    def perception_dev(self) -> str:
+        return f"bvp{self.tag}"[:15]
+
+    @property
+    def cart_dev(self) -> str:
+        return f"bvc{self.tag}"[:15]
+
+    @property
+    def perception_ip(self) -> str:
+        return f"10.231.{self.subnet}.1"
+
+    @property
+    def cart_ip(self) -> str:
+        return f"10.231.{self.subnet}.2"
+
+
+def _ip(*args: str, check: bool = True) -> subprocess.CompletedProcess:
+    return subprocess.run(["ip", *args], capture_output=True, text=True, check=check, timeout=10)
+
+
+def in_ns(ns: str, *argv: str) -> list[str]:
+    return ["ip", "netns", "exec", ns, *argv]
+
+
+def namespaces_permitted() -> str | None:
+    """None if this process may make network namespaces and veth pairs; else why not."""
+    if sys.platform != "linux":
+        return "network namespaces are Linux only"
+    if os.geteuid() != 0:
+        return "ip netns needs root"
+    probe = f"bvo-probe-{os.getpid()}"
+    try:
+        made = _ip("netns", "add", probe, check=False)
+    except (OSError, subprocess.TimeoutExpired) as exc:
+        return f"ip netns: {exc}"
+    if made.returncode != 0:
+        return f"ip netns add: {made.stderr.strip()}"
+    _ip("netns", "del", probe, check=False)
+    return None
+
+
+@contextlib.contextmanager
+def two_hosts() -> Iterator[Hosts]:
+    """The two namespaces joined by a veth pair, torn down afterwards whatever happened."""
+    hosts = Hosts(tag=f"{os.getpid() % 100000}", subnet=os.getpid() % 250 + 1)
+    try:
+        _ip("netns", "add", hosts.perception)
+        _ip("netns", "add", hosts.cart)
+        _ip("link", "add", hosts.perception_dev, "netns", hosts.perception, "type", "veth", "peer", "name",
+            hosts.cart_dev, "netns", hosts.cart)  # fmt: skip
+        for ns, dev, ip in (
+            (hosts.perception, hosts.perception_dev, hosts.perception_ip),
+            (hosts.cart, hosts.cart_dev, hosts.cart_ip),
+        ):
+            _ip("-n", ns, "link", "set", "lo", "up")
+            _ip("-n", ns, "addr", "add", f"{ip}/30", "dev", dev)
+            _ip("-n", ns, "link", "set", dev, "up")
+        yield hosts
+    finally:
+        _ip("netns", "del", hosts.perception, check=False)  # takes its veth end, and so the pair
+        _ip("netns", "del", hosts.cart, check=False)
+
+
+def _nft(ns: str, *args: str) -> subprocess.CompletedProcess:
+    return subprocess.run(in_ns(ns, "nft", *args), capture_output=True, text=True, timeout=10)
+
+
+def impair_loss(hosts: Hosts, percent: int | None) -> None:
+    """Drop ``percent`` % of the packets leaving each veth end, at random (None removes the rule).
+
+    nftables, not netem: this kernel has no sch_netem. The rule counts what it drops.
+    """
+    for ns, dev in ((hosts.perception, hosts.perception_dev), (hosts.cart, hosts.cart_dev)):
+        _nft(ns, "delete", "table", "inet", "bvo_loss")
+        if percent is None:
+            continue
+        for rule in (
+            ("add", "table", "inet", "bvo_loss"),
+            ("add", "chain", "inet", "bvo_loss", "out", "{ type filter hook output priority 0 ; }"),
+            (
+                "add",
+                "rule",
+                "inet",
+                "bvo_loss",
+                "out",
+                "oifname",
+                dev,
+                "numgen",
+                "random",
+                "mod",
+                "100",
+                "<",
+                str(percent),
+                "counter",
+                "drop",
+            ),  # fmt: skip
+        ):
+            done = _nft(ns, *rule)
+            if done.returncode != 0:
+                raise RuntimeError(f"nft {' '.join(rule)}: {done.stderr.strip()}")
+
+
+def link_counts(hosts: Hosts) -> dict[str, dict[str, int]]:
+    """Packets each veth end sent, and the packets the loss rule dropped there."""
+    counts = {}
+    for name, ns, dev in (
+        ("perception", hosts.perception, hosts.perception_dev),
+        ("cart", hosts.cart, hosts.cart_dev),
+    ):
+        stats = json.loads(_ip("-n", ns, "-s", "-j", "link", "show", "dev", dev).stdout)[0]["stats64"]
+        rules = _nft(ns, "list", "table", "inet", "bvo_loss").stdout if shutil.which("nft") else ""
+        match = re.search(r"counter packets (\d+)", rules)
+        counts[name] = {"sent": stats["tx"]["packets"], "dropped": int(match[1]) if match else 0}
+    return counts
+
+
+def netem_available(hosts: Hosts) -> bool:
+    """Whether this kernel has sch_netem (many VM kernels do not)."""
+    ns, dev = hosts.perception, hosts.perception_dev
+    added = subprocess.run(in_ns(ns, "tc", "qdisc", "add", "dev", dev, "root", "netem", "delay", "1ms"),
+                           capture_output=True, timeout=10)  # fmt: skip
+    subprocess.run(in_ns(ns, "tc", "qdisc", "del", "dev", dev, "root"), capture_output=True, timeout=10)
+    return added.returncode == 0
+
+
+class Impairment:
+    """Delay and loss on the link, both directions: ``tc netem`` where the kernel has it; otherwise
+    the delay from :mod:`evaluation.delay_relay` (always in the path, switched by signal) and the
+    loss from an nftables rule on each veth end."""
+
+    def __init__(self, hosts: Hosts, delay_ms: float, loss_percent: int, relay: subprocess.Popen) -> None:
+        self.hosts, self.delay_ms, self.relay = hosts, delay_ms, relay
+        self.netem = netem_available(hosts)
+        if self.netem:
+            self.method = "tc netem"
+        elif shutil.which("nft"):
+            self.method = "delay relay + nftables loss"
+        else:
+            self.method = "delay relay only (no sch_netem and no nft here: no loss)"
+            loss_percent = 0
+        self.loss_percent = loss_percent
+
+    def _ends(self):
+        return ((self.hosts.perception, self.hosts.perception_dev), (self.hosts.cart, self.hosts.cart_dev))
+
+    def on(self) -> None:
+        if self.netem:
+            for ns, dev in self._ends():
+                subprocess.run(in_ns(ns, "tc", "qdisc", "replace", "dev", dev, "root", "netem", "delay",
+                               f"{self.delay_ms:g}ms", "loss", f"{self.loss_percent}%"), check=True,
+                               capture_output=True, timeout=10)  # fmt: skip
+        else:
+            self.relay.send_signal(signal.SIGUSR1)
+            if self.loss_percent:
+                impair_loss(self.hosts, self.loss_percent)
+
+    def off(self) -> None:
+        if self.netem:
+            for ns, dev in self._ends():
+                subprocess.run(
+                    in_ns(ns, "tc", "qdisc", "del", "dev", dev, "root"), capture_output=True, timeout=10
+                )
+        else:
+            self.relay.send_signal(signal.SIGUSR2)
+            if self.loss_percent:
+                impair_loss(self.hosts, None)
+
+    def counts(self) -> dict[str, dict[str, int]]:
+        if not self.netem:
+            return link_counts(self.hosts)
+        counts = {}
+        for name, (ns, dev) in zip(("perception", "cart"), self._ends(), strict=True):
+            out = subprocess.run(in_ns(ns, "tc", "-s", "qdisc", "show", "dev", dev), capture_output=True,
+                                 text=True, timeout=10).stdout  # fmt: skip
+            match = re.search(r"Sent \d+ bytes (\d+) pkt \(dropped (\d+)", out)
+            counts[name] = {"sent": int(match[1]), "dropped": int(match[2])} if match else {}
+        return counts
+
+
+def link(hosts: Hosts, up: bool) -> None:
+    _ip("-n", hosts.perception, "link", "set", hosts.perception_dev, "up" if up else "down")
+
+
+RELAY_PORT_BASE = 9447
+# No gossip: the cart reaches perception only through the endpoints it is given (the relay), so
+# no second, direct link can bypass the impairment.
+NO_GOSSIP = {"BRONCHOVO_ZENOH_CFG": "scouting/gossip/enabled:false"}
+
+
+def _spawn(argv: list[str], log_path: Path) -> subprocess.Popen:
+    with open(log_path, "wb") as log_file:
+        return subprocess.Popen(argv, stdout=log_file, stderr=subprocess.STDOUT, start_new_session=True,
+                                env={**os.environ, **NO_GOSSIP})  # fmt: skip
+
+
+def _up(hosts: Hosts, ns: str, only: tuple[str, ...], listen_ip: str, work: Path, extra: list[str]):
+    argv = [sys.executable, "-m", "bronchovo.cli", "up", "--only", ",".join(only), "--listen-host", listen_ip,
+            "--port-base", str(PORT_BASE), "--log-dir", str(work / f"logs_{only[0]}"), *extra]  # fmt: skip
+    return _spawn(in_ns(ns, *argv), work / f"{only[0]}_up.log")
+
+
+def start_hosts(hosts: Hosts, work: Path, seed: int, scope: str):
+    """The relay, the perception host and the cart host; the cart dials perception via the relay."""
+    routes = [f"{RELAY_PORT_BASE + i}={hosts.perception_ip}:{PORT_BASE + i}" for i in range(len(PERCEPTION))]
+    relay = _spawn(in_ns(hosts.cart, sys.executable, "-m", "evaluation.delay_relay", *routes, "--delay-ms",
+                         "20"), work / "relay.log")  # fmt: skip
+    common = ["--scope", scope, "--source", f"sim:{seed}"]
+    perception = _up(hosts, hosts.perception, PERCEPTION, hosts.perception_ip, work,
+                     [*common, "--sim-duration", "900"])  # fmt: skip
+    peers = [a for i in range(len(PERCEPTION)) for a in ("--peer", f"tcp/127.0.0.1:{RELAY_PORT_BASE + i}")]
+    recording = ["--record", str(work / "cart.mcap"), "--http-port", str(HTTP_PORT)]
+    cart = _up(hosts, hosts.cart, CART, hosts.cart_ip, work, [*common, *peers, *recording])
+    return relay, perception, cart
+
+
+def _stop(process: subprocess.Popen) -> int:
+    if process.poll() is None:
+        process.send_signal(signal.SIGINT)
+        try:
+            process.wait(30)
+        except subprocess.TimeoutExpired:
+            os.killpg(process.pid, signal.SIGKILL)
+            process.wait()
+    return process.returncode
+
+
+def _phase(probes: list[Probe], t0: float, t1: float) -> dict:
+    inside = [p for p in probes if t0 <= p.t < t1]
+    ok = [p for p in inside if p.code == 200]
+    seqs = sorted({p.seq for p in ok if p.seq is not None})
+    ages = sorted(p.age_ms for p in ok if p.age_ms is not None)
+    span = t1 - t0
+    return {
+        "seconds": span,
+        "fused_frames": len(seqs),
+        "fused_fps": (seqs[-1] - seqs[0]) / span if len(seqs) > 1 else 0.0,
+        "ok_fraction": sum(p.status == "ok" for p in ok) / max(1, len(inside)),
+        "pose_age_ms_p50": ages[len(ages) // 2] if ages else None,
+        "pose_age_ms_p95": ages[int(len(ages) * 0.95)] if ages else None,
+        "statuses": sorted({p.status or f"HTTP {p.code}" for p in inside}),
+    }
+
+
+def _drops(health: dict | None) -> dict:
+    """Per service and stream: messages dropped (full inbox) and undecodable ones, from /health."""
+    out = {}
+    for name, entry in ((health or {}).get("services") or {}).items():
+        streams = (entry.get("stats") or {}).get("streams") or {}
+        out[name] = {
+            stream: {k: counters.get(k, 0) for k in ("received", "dropped", "decode_errors")}
+            for stream, counters in streams.items()
+            if counters.get("received")
+        }
+    return out
+
+
+def _health_at(health: list[tuple[float, dict]], t: float) -> dict | None:
+    before = [h for ht, h in health if ht <= t]
+    return before[-1] if before else None
+
+
+def _wait_ok(probe_file: Path, after: float, newer_than: int | None, timeout_s: float) -> float | None:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if probe_file.exists():
+            t = steady_ok(read_probe_file(probe_file)[0], after, newer_than, n=5)
+            if t is not None:
+                return t
+        time.sleep(0.2)
+    return None
+
+
+def _restarts(work: Path) -> int:
+    return "".join(p.read_text(errors="replace") for p in work.glob("*_up.log")).count(" restarted (pid ")
+
+
+def run(
+    seed: int = 0,
+    clean_s: float = 10.0,
+    delay_ms: float = 20.0,
+    loss_percent: int = 2,
+    impaired_s: float = 15.0,
+    down_s: float = 3.0,
+    after_s: float = 10.0,
+    work_dir: Path | None = None,
+) -> dict:
+    """Every phase in one run; the figures as a dict (see the module docstring)."""
+    work = Path(work_dir or tempfile.mkdtemp(prefix="bronchovo-two-host-"))
+    work.mkdir(parents=True, exist_ok=True)
+    scope = f"twohost{time.time_ns()}"
+    report: dict = {"seed": seed, "work_dir": str(work), "delay_ms": delay_ms, "loss_percent": loss_percent}
+    with two_hosts() as hosts:
+        report["hosts"] = {"perception": hosts.perception_ip, "cart": hosts.cart_ip}
+        relay, perception, cart = start_hosts(hosts, work, seed, scope)
+        impairment = Impairment(hosts, delay_ms, loss_percent, relay)
+        report["impairment"] = impairment.method
+        report["loss_percent"] = impairment.loss_percent
+        probe_file = work / "probes.jsonl"
+        probe = subprocess.Popen(in_ns(hosts.cart, sys.executable, "-m", "evaluation.probes",
+                                       f"http://127.0.0.1:{HTTP_PORT}", str(probe_file)))  # fmt: skip
+        try:
+            if _wait_ok(probe_file, 0.0, None, 240.0) is None:
+                raise RuntimeError(f"the pipeline never became ok across the link; logs in {work}")
+            t_clean0 = time.monotonic()
+            time.sleep(clean_s)
+            t_clean = time.monotonic()
+            before = impairment.counts()
+            impairment.on()
+            time.sleep(impaired_s)
+            t_impaired = time.monotonic()
+            after = impairment.counts()
+            impairment.off()
+            time.sleep(2.0)
+            last_seq = next((p.seq for p in reversed(read_probe_file(probe_file)[0]) if p.code == 200), None)
+            t_down = time.monotonic()
+            link(hosts, up=False)
+            time.sleep(down_s)
+            link(hosts, up=True)
+            t_up = time.monotonic()
+            t_back = _wait_ok(probe_file, t_up, last_seq, 60.0)
+            time.sleep(after_s)
+            t_end = time.monotonic()
+        finally:
+            probe.send_signal(signal.SIGINT)
+            probe.wait(10)
+            report["exit_codes"] = {
+                "perception": _stop(perception),
+                "cart": _stop(cart),
+                "relay": _stop(relay),
+            }
+    probes, health = read_probe_file(probe_file)
+    report["phases"] = {
+        "clean": _phase(probes, t_clean0, t_clean),
+        "impaired": _phase(probes, t_clean, t_impaired),
+        "after_link_down": _phase(probes, t_back or t_up, t_end),
+    }
+    report["phases"]["impaired"]["packets"] = {
+        end: {k: after[end].get(k, 0) - before[end].get(k, 0) for k in ("sent", "dropped")} for end in after
+    }
+    report["drops_clean"] = _drops(_health_at(health, t_clean))
+    report["drops_impaired"] = _drops(_health_at(health, t_impaired))
+    report["link_down"] = {
+        "down_s": t_up - t_down,
+        "recovered_after_up_s": None if t_back is None else t_back - t_up,
+        "statuses": sorted(
+            {p.status or f"HTTP {p.code}" for p in probes if t_down <= p.t < (t_back or t_end)}
+        ),
+    }
+    report["restarts"] = _restarts(work)
+    report["cart_recording"] = recorded_seqs(work / "cart.mcap")
+    return report
+
+
+def recorded_seqs(recording: Path) -> dict:
+    """Per stream in the cart's recording: messages, and the seqs missing between the first and last."""
+    from services.recorder.reading import iter_recorded
+    from shared.messages import decode
+
+    seqs: dict[str, set[int]] = {}
+    for _key, stream, payload, _log_ns, _publish_ns in iter_recorded(recording):
+        if stream is not None:
+            seqs.setdefault(stream.value, set()).add(decode(stream, payload).seq)
+    return {
+        name: {"messages": len(got), "missing": max(got) - min(got) + 1 - len(got)}
+        for name, got in sorted(seqs.items())
+    }
+
+
+def main(seed: int, json_path: str | None) -> int:
+    why = namespaces_permitted()
+    if why:
+        print(f"bench two-host: cannot run here: {why}")
+        return 1
+    print("two hosts in network namespaces joined by a veth pair: perception (source, detector, depth, vo) "
+          "and cart (observer, recorder, REST)")  # fmt: skip
+    report = run(seed)
+    print(f"impairment: {report['delay_ms']:g} ms delay and {report['loss_percent']} % loss each way, by "
+          f"{report['impairment']}")  # fmt: skip
+    print("| phase | fused fps | /pose ok | pose age p50 / p95 (ms) | statuses |")
+    print("| --- | --- | --- | --- | --- |")
+    for name, p in report["phases"].items():
+        ages = f"{p['pose_age_ms_p50'] or 0:.0f} / {p['pose_age_ms_p95'] or 0:.0f}"
+        print(f"| {name} | {p['fused_fps']:.1f} | {p['ok_fraction'] * 100:.0f} % | {ages} | "
+              f"{', '.join(p['statuses'])} |")  # fmt: skip
+    print(f"packets while impaired: {report['phases']['impaired']['packets']}")
+    print(
+        f"messages dropped or undecodable, end of the impaired phase: {json.dumps(report['drops_impaired'])}"
+    )
+    down = report["link_down"]
+    back = down["recovered_after_up_s"]
+    print(
+        f"link down {down['down_s']:.1f} s: "
+        + ("never recovered" if back is None else f"ok again {back:.2f} s after the link came up")
+        + f"; statuses meanwhile {down['statuses']}; service restarts {report['restarts']}"
+    )
+    print(f"the cart's recording (messages, seqs missing): {json.dumps(report['cart_recording'])}")
+    if json_path:
+        Path(json_path).write_text(json.dumps(report, indent=2))
+    return 0 if back is not None else 1

@@ -1,0 +1,52 @@
+"""kill -9 each service in turn during a live run: the observer keeps answering, everything comes back."""
+
+import pytest
+
+from evaluation.fault_drill import VICTIMS, run_drill
+
+pytestmark = pytest.mark.e2e
+
+INPUTS = ("detector", "depth", "vo", "source")
+
+
+@pytest.fixture(scope="module")
+def drill(tmp_path_factory):
+    return run_drill(VICTIMS, seed=0, settle_s=2.0, work_dir=tmp_path_factory.mktemp("faults"))
+
+
+def _victim(drill, name):
+    return next(r for r in drill["victims"] if r["victim"] == name)
+
+
+@pytest.mark.parametrize("name", VICTIMS)
+def test_each_killed_service_is_restarted_and_the_pipeline_resumes(drill, name):
+    r = _victim(drill, name)
+    assert r["respawned_s"] is not None, f"{name} was not restarted"
+    assert r["alive_s"] is not None, f"{name} never announced itself again"
+    assert r["resumed_s"] is not None, f"the pipeline did not resume after {name}: {r}"
+
+
+@pytest.mark.parametrize("name", INPUTS)
+def test_the_observer_serves_its_last_pose_as_degraded_while_an_input_is_down(drill, name):
+    r = _victim(drill, name)
+    assert r["pose_answers_while_down"] > 0
+    assert set(r["statuses_while_down"]) & {"degraded", "lost"}, r["statuses_while_down"]
+    assert "HTTP 0" not in r["statuses_while_down"], "the REST API must not go away with an input"
+
+
+def test_a_killed_observer_is_noticed_and_serves_again(drill):
+    r = _victim(drill, "observer")
+    assert "HTTP 0" in r["statuses_while_down"]  # nothing answered while it was down
+    assert r["noticed_s"] is not None
+
+
+def test_the_killed_recorders_file_is_readable_and_the_new_one_is_separate(drill):
+    r = _victim(drill, "recorder")
+    assert r["killed_file_messages"] > 100
+    assert r["lost_s"] < 1.5, f"the newest recorded message is {r['lost_s']:.2f} s older than the kill"
+    assert len(drill["recordings"]) == 2, drill["recordings"]
+
+
+def test_a_restarted_vo_continues_from_the_fused_pose(drill):
+    r = _victim(drill, "vo")
+    assert r["max_state_step_mm"] < 5.0, f"the fused position jumped {r['max_state_step_mm']:.1f} mm"

@@ -1,0 +1,48 @@
+"""Two hosts in network namespaces: perception and cart, joined by a veth pair, then the link abused."""
+
+import pytest
+
+from evaluation.two_host import namespaces_permitted, run
+
+pytestmark = pytest.mark.e2e
+
+WHY_NOT = namespaces_permitted()
+
+
+@pytest.fixture(scope="module")
+def report(tmp_path_factory):
+    if WHY_NOT:
+        pytest.skip(f"no network namespaces here: {WHY_NOT}")
+    return run(
+        seed=0, clean_s=6.0, impaired_s=10.0, down_s=3.0, after_s=5.0, work_dir=tmp_path_factory.mktemp("two")
+    )
+
+
+def test_the_pipeline_works_across_the_link(report):
+    clean = report["phases"]["clean"]
+    assert clean["ok_fraction"] > 0.9, clean
+    assert clean["fused_fps"] > 5.0, clean  # the source runs at 10 fps
+    recorded = report["cart_recording"]
+    # The cart recorded what perception published, across the link.
+    for stream in ("frame", "lumens", "depth", "heading", "vo", "looming", "state"):
+        assert recorded[stream]["messages"] > 50, (stream, recorded)
+
+
+def test_it_keeps_working_under_delay_and_loss_and_counts_the_drops(report):
+    impaired = report["phases"]["impaired"]
+    assert impaired["fused_fps"] > 5.0, impaired
+    assert impaired["ok_fraction"] > 0.9, impaired
+    if report["loss_percent"]:
+        dropped = sum(end["dropped"] for end in impaired["packets"].values())
+        assert dropped > 0, impaired["packets"]
+    # Every service's counters are in /health; the impairment cost no message (TCP resent the packets).
+    assert report["drops_impaired"]["observer"], report["drops_impaired"]
+
+
+def test_it_recovers_on_its_own_after_the_link_was_down(report):
+    down = report["link_down"]
+    assert down["recovered_after_up_s"] is not None, down
+    assert set(down["statuses"]) & {"degraded", "lost"}, "the cart must notice the link is down"
+    assert report["restarts"] == 0, "recovery must come from the transport, not from restarts"
+    assert report["phases"]["after_link_down"]["fused_fps"] > 5.0
+    assert report["exit_codes"] == {"perception": 0, "cart": 0, "relay": 0}
