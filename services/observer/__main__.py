@@ -1,16 +1,33 @@
 """The paper's high-gain observer: fuses each frame's VO position, vanishing-point heading and looming
 speed cue into the tip state on `state`; serves it over REST (/pose, /trajectory, /health, OpenAPI at
-/openapi.json) and answers Zenoh queries on <prefix>/<scope>/latest/state."""
+/openapi.json) and answers Zenoh queries on <prefix>/<scope>/latest/state. REST binds to 127.0.0.1
+unless --http-host says otherwise; with a token (--http-token-file, BRONCHOVO_API_TOKEN_FILE or
+BRONCHOVO_API_TOKEN) every data endpoint needs `Authorization: Bearer <token>`, and on any other
+address the observer refuses to start without one unless --http-no-auth is given."""
 
 from __future__ import annotations
 
+import ipaddress
+import logging
+import os
+import re
 import sys
 import typing
+from collections.abc import Mapping
+from pathlib import Path
 
 from services.observer.core import ObserverConfig, ObserverCore, SpeedCue, TrajectoryLog
 from services.observer.estimator import PRESETS, ObserverGains
 from services.observer.service import RestServer, health_report, run
+from shared.errors import ConfigError
 from shared.service import serve, service_parser
+
+log = logging.getLogger("services.observer")
+
+TOKEN_ENV = {"file": "BRONCHOVO_API_TOKEN_FILE", "value": "BRONCHOVO_API_TOKEN"}
+MIN_TOKEN_CHARS = 16
+# RFC 6750's b64token: what can follow "Bearer " in an Authorization header.
+_TOKEN = re.compile(r"^[A-Za-z0-9\-._~+/]+=*$")
 
 
 def build_parser():
@@ -25,7 +42,63 @@ def build_parser():
     parser.add_argument("--http-host", default="127.0.0.1", help="REST bind address")
     parser.add_argument("--http-port", type=int, default=8080, help="REST port")
     parser.add_argument("--no-http", action="store_true", help="do not serve REST")
+    parser.add_argument(
+        "--http-token-file",
+        default=None,
+        metavar="FILE",
+        help="bearer token that REST requests must carry, read from FILE "
+        f"(env {TOKEN_ENV['file']}, or the token itself in {TOKEN_ENV['value']})",
+    )
+    parser.add_argument(
+        "--http-no-auth",
+        action="store_true",
+        help="serve REST without a token on a non-loopback --http-host (refused otherwise)",
+    )
     return parser
+
+
+def api_token(args, env: Mapping[str, str] | None = None) -> str | None:
+    """The REST bearer token from --http-token-file, then the environment; None if none is set."""
+    env = os.environ if env is None else env
+    path = args.http_token_file or env.get(TOKEN_ENV["file"]) or None
+    if path:
+        try:
+            token = Path(path).read_text().strip()
+        except (OSError, UnicodeDecodeError) as exc:
+            raise ConfigError(f"API token file {path}: {getattr(exc, 'strerror', None) or exc}") from None
+        where = f"file {path}"
+    else:
+        token = env.get(TOKEN_ENV["value"], "").strip()
+        if not token:
+            return None
+        where = TOKEN_ENV["value"]
+    if len(token) < MIN_TOKEN_CHARS or not _TOKEN.match(token):
+        raise ConfigError(
+            f"API token from {where}: use at least {MIN_TOKEN_CHARS} characters of A-Z a-z 0-9 -._~+/ "
+            "(e.g. openssl rand -hex 32)"
+        )
+    return token
+
+
+def is_loopback(host: str) -> bool:
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:  # a host name: it may resolve to anything
+        return False
+
+
+def check_exposure(host: str, token: str | None, no_auth: bool) -> None:
+    """Refuse to serve REST open on an address other hosts can reach, unless told to."""
+    if token or is_loopback(host):
+        return
+    if not no_auth:
+        raise ConfigError(
+            f"REST on {host} needs a bearer token: pass --http-token-file FILE (or set "
+            f"{TOKEN_ENV['file']}), or --http-no-auth to serve it without one"
+        )
+    log.warning("REST on %s without a token (--http-no-auth): anyone who reaches it can read it", host)
 
 
 def build_core(args, clock=None) -> ObserverCore:
@@ -40,6 +113,10 @@ def build_core(args, clock=None) -> ObserverCore:
 
 
 def make_run(args):
+    token = None
+    if not args.no_http:
+        token = api_token(args)
+        check_exposure(args.http_host, token, args.http_no_auth)
     core = build_core(args)
     config = core.config
     trajectory = TrajectoryLog()
@@ -54,7 +131,10 @@ def make_run(args):
             lambda: health_report(bus, core, trajectory),
             stale_after_s=config.stale_after_s,
             lost_after_s=config.lost_after_s,
+            token=token,
         )
+        if token:
+            log.info("observer REST requires a bearer token")
         with RestServer(app, args.http_host, args.http_port):
             run(bus, core, trajectory, stop)
 

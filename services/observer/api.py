@@ -4,6 +4,10 @@
 :class:`~services.observer.core.TrajectoryLog` and the pipeline's health from
 a callable, so tests can serve it from memory and the service from the bus.
 
+With a ``token``, every data endpoint (/pose, /trajectory, /health) answers 401 unless the
+request carries ``Authorization: Bearer <token>``; the OpenAPI document (/openapi.json) stays
+open and declares the scheme.
+
 Orientation: the fused state's ``R_world_cam``: the VO's camera orientation
 while it tracks, turned with the fused forward axis ``d_hat`` while it does not
 (see ``services/observer/core.py``).
@@ -11,10 +15,13 @@ while it tracks, turned with the fused forward axis ``d_hat`` while it does not
 
 from __future__ import annotations
 
+import hmac
 import time
 from collections.abc import Callable
+from typing import Annotated
 
-from fastapi import FastAPI, HTTPException, Query
+from fastapi import Depends, FastAPI, HTTPException, Query
+from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 from pydantic import BaseModel, Field
 from scipy.spatial.transform import Rotation
 
@@ -22,6 +29,9 @@ from services.observer.core import TrajectoryLog, live_status
 from shared.messages import FusedState
 
 NO_STATE = "no fused state yet: the observer has not received a frame's measurements"
+UNAUTHORIZED = "missing or wrong bearer token"
+# Module level, so the dependency's (postponed) annotation below can name it.
+BEARER = HTTPBearer(auto_error=False, description="the observer's API token (--http-token-file)")
 
 
 class Pose(BaseModel):
@@ -73,20 +83,41 @@ def pose_of(state: FusedState) -> dict:
     }
 
 
+def bearer_guard(token: str) -> Callable:
+    """A FastAPI dependency that lets a request through only with ``Authorization: Bearer <token>``."""
+    expected = token.encode()
+
+    def require_token(credentials: Annotated[HTTPAuthorizationCredentials | None, Depends(BEARER)]) -> None:
+        # Compared as bytes: compare_digest takes str only when it is ASCII.
+        if credentials is None or not hmac.compare_digest(credentials.credentials.encode(), expected):
+            raise HTTPException(status_code=401, detail=UNAUTHORIZED, headers={"WWW-Authenticate": "Bearer"})
+
+    return require_token
+
+
 def create_app(
     trajectory: TrajectoryLog,
     health: Callable[[], dict],
     clock_ns: Callable[[], int] = time.time_ns,
     stale_after_s: float = 0.5,
     lost_after_s: float = 2.0,
+    token: str | None = None,
 ) -> FastAPI:
+    """The REST app; with ``token`` set, /pose, /trajectory and /health need it as a bearer token."""
     app = FastAPI(
         title="bronchovo observer",
         version="1",
         description="The fused bronchoscope tip pose from the high-gain observer.",
     )
+    deps = [Depends(bearer_guard(token))] if token else []
+    refused = {401: {"description": UNAUTHORIZED}} if token else {}
 
-    @app.get("/pose", response_model=LivePose, responses={503: {"description": NO_STATE}})
+    @app.get(
+        "/pose",
+        response_model=LivePose,
+        dependencies=deps,
+        responses={**refused, 503: {"description": NO_STATE}},
+    )
     def get_pose() -> dict:
         """The latest fused state. 503 until the observer has stepped once."""
         state = trajectory.latest()
@@ -101,7 +132,7 @@ def create_app(
         pose["status"] = live_status(state.status, quiet_s, stale_after_s, lost_after_s).value
         return pose
 
-    @app.get("/trajectory", response_model=Trajectory)
+    @app.get("/trajectory", response_model=Trajectory, dependencies=deps, responses=refused)
     def get_trajectory(
         since: int | None = Query(None, ge=0, description="only states with stamp_ns greater than this"),
         limit: int = Query(10_000, ge=1, le=100_000, description="at most this many states"),
@@ -114,7 +145,7 @@ def create_app(
             "total": len(trajectory),
         }
 
-    @app.get("/health", response_model=Health)
+    @app.get("/health", response_model=Health, dependencies=deps, responses=refused)
     def get_health() -> dict:
         """Liveliness, rates and error counters of every service on the scope."""
         return health()

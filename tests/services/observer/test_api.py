@@ -12,10 +12,14 @@ from services.observer.service import RestServer
 from tests.services.observer.test_observer_core import Clock, _heading, _looming, _vo
 
 
+def fake_health() -> dict:
+    return {"observer": {"status": "ok"}, "services": {"vo": {"alive": True, "stats": None}}}
+
+
 @contextlib.contextmanager
-def _client(trajectory, now_ns=0):
-    health = lambda: {"observer": {"status": "ok"}, "services": {"vo": {"alive": True, "stats": None}}}  # noqa: E731
-    app = create_app(trajectory, health, clock_ns=lambda: now_ns)
+def _client(trajectory, now_ns=0, token=None):
+    """A client of the app on real uvicorn; with ``token``, the app requires it."""
+    app = create_app(trajectory, fake_health, clock_ns=lambda: now_ns, token=token)
     with (
         RestServer(app, "127.0.0.1", free_ports(1)[0]) as server,
         httpx.Client(base_url=server.address) as client,
