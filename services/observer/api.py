@@ -30,6 +30,7 @@ from shared.messages import FusedState
 
 NO_STATE = "no fused state yet: the observer has not received a frame's measurements"
 UNAUTHORIZED = "missing or wrong bearer token"
+INT64_MAX = 2**63 - 1  # stamps are int64 nanoseconds
 # Module level, so the dependency's (postponed) annotation below can name it.
 BEARER = HTTPBearer(auto_error=False, description="the observer's API token (--http-token-file)")
 
@@ -134,7 +135,9 @@ def create_app(
 
     @app.get("/trajectory", response_model=Trajectory, dependencies=deps, responses=refused)
     def get_trajectory(
-        since: int | None = Query(None, ge=0, description="only states with stamp_ns greater than this"),
+        since: int | None = Query(
+            None, ge=0, le=INT64_MAX, description="only states with stamp_ns greater than this (int64 ns)"
+        ),
         limit: int = Query(10_000, ge=1, le=100_000, description="at most this many states"),
     ) -> dict:
         """The fused trajectory, oldest first."""

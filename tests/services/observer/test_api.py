@@ -51,6 +51,9 @@ def _pose_and_trajectory(client, trajectory):
     newer = client.get("/trajectory", params={"since": everything["poses"][0]["stamp_ns"]}).json()
     assert [p["seq"] for p in newer["poses"]] == [1, 2]
     assert client.get("/trajectory", params={"since": -1}).status_code == 422
+    # since is an int64 stamp: the largest one is taken (and echoed), anything larger is refused.
+    assert client.get("/trajectory", params={"since": 2**63 - 1}).json()["next_since"] == 2**63 - 1
+    assert client.get("/trajectory", params={"since": 2**63}).status_code == 422
 
 
 def test_pose_status_turns_degraded_then_lost_when_the_observer_stops_stepping():
