@@ -273,6 +273,8 @@ def test_only_the_observer_publishes_state(cart_and_perception):
     recorder = buses["recorder"]
     states, headings = recorder.subscribe(Stream.STATE), recorder.subscribe(Stream.HEADING)
     recorder.announce()
+    # A peer the policy does not name cannot subscribe: its declaration is dropped, nothing is routed to it.
+    eavesdropped = buses[INTRUDER].subscribe(Stream.STATE)
     for name in ("observer", "depth"):
         buses[name].prepare((Stream.STATE, Stream.HEADING))
         assert buses[name].wait_for(("recorder",), 5, threading.Event()) == []
@@ -287,6 +289,7 @@ def test_only_the_observer_publishes_state(cart_and_perception):
     time.sleep(GRACE_S)
     assert _seqs(recorder, Stream.STATE, states) == [3]
     assert _seqs(recorder, Stream.HEADING, headings) == [2]
+    assert len(eavesdropped) == 0
 
 
 def test_no_one_announces_or_answers_for_another_service(cart_and_perception):
