@@ -13,6 +13,7 @@ import json
 import os
 import re
 import shutil
+import signal
 import subprocess
 import threading
 import time
@@ -25,7 +26,8 @@ from shared.bus import ZenohBus
 from shared.keys import KeySpace
 from shared.messages import FusedState, Heading, Stream
 from shared.zenoh_config import build_zenoh_config
-from tests.helpers import REPO, every_message, wait_until
+from tests.helpers import REPO, every_message, start_service, wait_alive, wait_until
+from tests.services.observer import test_observer_core as observer_inputs
 
 pytestmark = pytest.mark.integration
 
@@ -310,3 +312,52 @@ def test_no_one_announces_or_answers_for_another_service(cart_and_perception):
     assert all(entry["alive"] and entry["stats"] for entry in health.values())
     for bus in impostors:
         bus.close()
+
+
+# --- a real service process --------------------------------------------------------------------------
+
+
+def test_the_observer_process_runs_on_its_rendered_config(secrets, tmp_path):
+    """`--config` with a rendered config and a tls/ endpoint: the service fuses what perception sends."""
+    (endpoint,) = _endpoints(1)
+    keys = KeySpace(scope=f"proc{time.time_ns()}")
+    observer = start_service(
+        "observer",
+        "--config",
+        str(secrets / "observer.json5"),
+        "--listen",
+        endpoint,
+        "--scope",
+        keys.scope,
+        "--no-http",
+        log_path=tmp_path / "observer.log",
+    )
+    try:
+        with (
+            _open(secrets, "depth", connect=[endpoint], cfg=_fail_fast_retrying()) as depth,
+            _open(secrets, "vo", connect=[endpoint], cfg=_fail_fast_retrying()) as vo,
+            _open(secrets, "recorder", connect=[endpoint], cfg=_fail_fast_retrying()) as recorder,
+        ):
+            buses = [ZenohBus(s, keys, n) for s, n in ((depth, "depth"), (vo, "vo"), (recorder, "recorder"))]
+            depth_bus, vo_bus, recorder_bus = buses
+            states = recorder_bus.subscribe(Stream.STATE)
+            wait_alive(recorder_bus, ("observer",))
+            for seq in range(5):
+                vo_bus.publish(Stream.VO, observer_inputs._vo(seq))
+                depth_bus.publish(Stream.HEADING, observer_inputs._heading(seq))
+                vo_bus.publish(Stream.LOOMING, observer_inputs._looming(seq))
+            assert wait_until(lambda: len(states) == 5, 10)
+            assert _seqs(recorder_bus, Stream.STATE, states) == list(range(5))
+            for bus in buses:
+                bus.close()
+        observer.send_signal(signal.SIGINT)
+        assert observer.wait(10) == 0
+    finally:
+        if observer.poll() is None:
+            observer.kill()
+            observer.wait(10)
+
+
+def _fail_fast_retrying() -> list[tuple[str, str]]:
+    """Like _fail_fast, but waits for a listener that is still starting (a child process)."""
+    return [("connect/timeout_ms", "15000"), ("connect/exit_on_failure", "true")]
