@@ -97,11 +97,13 @@ class RestWatcher:
     def _run(self) -> None:
         import httpx
 
+        from bronchovo.health import auth_headers
+
         started = time.monotonic()
         while not self._stop.wait(self.every_s):
             try:
-                pose = httpx.get(f"{self.base}/pose", timeout=2.0)
-                health = httpx.get(f"{self.base}/health", timeout=2.0).json()
+                pose = httpx.get(f"{self.base}/pose", timeout=2.0, headers=auth_headers())
+                health = httpx.get(f"{self.base}/health", timeout=2.0, headers=auth_headers()).json()
             except (httpx.HTTPError, ValueError):
                 continue
             if not health["services"].get("source", {}).get("alive"):

@@ -44,6 +44,12 @@ def api_token(env=os.environ) -> str | None:
     return env.get(TOKEN_ENV) or None
 
 
+def auth_headers() -> dict[str, str]:
+    """The Authorization header for the observer's REST API, if the environment names a token."""
+    token = api_token()
+    return {"Authorization": f"Bearer {token}"} if token else {}
+
+
 def missing_services(args: argparse.Namespace, deadline: float) -> list[str]:
     import zenoh
 
@@ -62,10 +68,7 @@ def missing_services(args: argparse.Namespace, deadline: float) -> list[str]:
 
 def rest_problem(url: str, deadline: float) -> str | None:
     """None when ``url`` answers 200 before the deadline, else what went wrong last."""
-    request = urllib.request.Request(url)
-    token = api_token()
-    if token:
-        request.add_header("Authorization", f"Bearer {token}")
+    request = urllib.request.Request(url, headers=auth_headers())
     problem = "no answer"
     while True:
         try:
@@ -75,6 +78,7 @@ def rest_problem(url: str, deadline: float) -> str | None:
                 problem = f"HTTP {reply.status}"
         except urllib.error.HTTPError as exc:
             problem = f"HTTP {exc.code}"
+            exc.close()
         except (urllib.error.URLError, OSError) as exc:
             problem = str(getattr(exc, "reason", exc))
         if time.monotonic() >= deadline:

@@ -23,6 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from bronchovo import launcher
+from bronchovo.health import auth_headers
 from services.recorder.reading import iter_recorded
 from shared.messages import Stream
 
@@ -88,7 +89,9 @@ def _poll_health(port: int, stop: threading.Event, latest: dict) -> None:
 
     while not stop.wait(1.0):
         try:
-            latest.update(httpx.get(f"http://127.0.0.1:{port}/health", timeout=2.0).json())
+            latest.update(
+                httpx.get(f"http://127.0.0.1:{port}/health", timeout=2.0, headers=auth_headers()).json()
+            )
         except (httpx.HTTPError, ValueError):
             continue
 

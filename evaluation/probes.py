@@ -48,7 +48,9 @@ class PoseProbe:
         import httpx
 
         next_health = 0.0
-        with httpx.Client(timeout=1.0) as client:
+        from bronchovo.health import auth_headers
+
+        with httpx.Client(timeout=1.0, headers=auth_headers()) as client:
             while not self._stop.wait(PROBE_EVERY_S):
                 t = time.monotonic()
                 try:
