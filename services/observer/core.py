@@ -8,6 +8,36 @@ dead stream never stalls the others; whatever is still missing is then absent
 from that step. Steps run in seq order (the observer integrates forward in
 time), so a message for a seq already stepped is counted as late and dropped.
 
+Repeated, out-of-order and stale input (each counted in :class:`JoinCounters`,
+which ``/health`` shows under ``observer.join``):
+
+- a *duplicate*, a second message of the same input for a seq (pending or
+  stepped), is dropped and the first one kept: no seq is stepped twice;
+- a *late* message, for a seq at or before the last step (and not newer by
+  its stamp), is dropped: nothing goes back in time;
+- a message whose stamp differs from the stamp its seq already has
+  (``stamp_mismatch``) is dropped: two runs or a bad publisher, not one frame;
+- a message far from the run (more than ``RESTART_SEQS`` seqs behind or ahead
+  of the last step), or at an older seq but with a newer stamp than the last
+  step (a restarted source), is *held*. Held messages become a new run once
+  they confirm each other: two inputs for one seq, or ``CONFIRM_SEQS`` seqs
+  within ``RESTART_SEQS`` of each other. Behind, the estimate then starts over
+  (``restarts``: a looping or restarted source); ahead, the run jumps
+  (``jumps``: the pipeline stalled). A held message that is not confirmed
+  within ``HOLD_S`` is dropped as ``stale``, so one stray message (a replayed
+  old one, a hostile seq of 2**63-1) can neither restart nor derail the run;
+- stamps: the estimator integrates the time between the stamps of successive
+  steps. A stamp before the previous step's, or more than ``MAX_STAMP_JUMP_S``
+  after it, is a jump of the source's clock (``stamp_jumps``): that step
+  integrates one nominal ``dt`` and later stamps are read relative to the
+  jump, so a single stamp in the far future cannot freeze the estimate (every
+  later step would otherwise integrate nothing) and one in the past cannot
+  make it coast. A stamp equal to the previous one integrates nothing;
+- a measurement that is not finite, or beyond ``MAX_MEASUREMENT`` (1 km, or
+  1 km/s: no VO or looming cue means that), is ``invalid`` and left out of
+  its step; should the estimate itself ever stop being finite, it is started
+  afresh (``diverged``) and that step publishes nothing.
+
 Measurements (the paper's ``p_m``, ``d_m``, ``v_tilde``):
 
 - ``p_m``: the VO position, only while the VO says it is tracking;
@@ -42,6 +72,7 @@ from __future__ import annotations
 import collections
 import dataclasses
 import logging
+import math
 import threading
 import time
 from typing import Literal
@@ -67,7 +98,13 @@ log = logging.getLogger(__name__)
 SpeedCue = Literal["speed_mm_s", "rho_dot_median", "rho_rate_median"]
 INPUTS = ("vo", "heading", "looming")
 PENDING_MAX = 256  # seqs waiting for their join; beyond this the oldest is stepped at once
-RESTART_SEQS = 64  # a message this many seqs behind the last step is a new run, not a late one
+RESTART_SEQS = 64  # a message this many seqs from the last step belongs to another run, not this one
+CONFIRM_SEQS = 3  # held seqs (near each other) that confirm a new run; or two inputs of one seq
+HOLD_S = 1.0  # wall time a held message waits for its run to be confirmed
+HOLD_MAX = 32  # held messages kept at most
+STEPPED_MEMORY = 2 * RESTART_SEQS  # stepped seqs whose inputs are remembered, to tell duplicates from late
+MAX_STAMP_JUMP_S = 10.0  # a step this far past the previous one's stamp (or before it) is a clock jump
+MAX_MEASUREMENT = 1e6  # |p_m| components (mm) and |v_tilde| beyond this are not measurements
 
 
 @dataclasses.dataclass(frozen=True)
@@ -86,13 +123,20 @@ class JoinCounters:
     complete: int = 0  # stepped with all three inputs
     timed_out: int = 0  # stepped with one or more missing
     late: int = 0  # arrived for a seq already stepped
-    invalid: int = 0  # measurements dropped as unusable (non-finite, zero direction)
+    duplicates: int = 0  # a second message of the same input for one seq; the first is kept
+    stamp_mismatch: int = 0  # a message whose stamp differs from its seq's other messages
+    stale: int = 0  # held (far from the run, or a newer stamp at an older seq) and never confirmed
+    invalid: int = 0  # measurements dropped as unusable (non-finite, implausible, zero direction)
     restarts: int = 0  # times the seqs began again (a restarted or looping source)
+    jumps: int = 0  # times the seqs jumped far ahead (the pipeline stalled)
+    stamp_jumps: int = 0  # steps whose stamp went backwards or leapt forward
+    diverged: int = 0  # times the estimate stopped being finite and was started afresh
 
 
 @dataclasses.dataclass
 class _Pending:
     first_arrival_s: float
+    stamp_ns: int
     vo: VoPose | None = None
     heading: Heading | None = None
     looming: Looming | None = None
@@ -107,12 +151,22 @@ class ObserverCore:
     def __init__(self, config: ObserverConfig | None = None, clock=time.monotonic) -> None:
         self.config = config or ObserverConfig()
         self.clock = clock
-        self.observer = HighGainObserver(self.config.gains, self.config.dt_s)
-        self._pending: dict[int, _Pending] = {}
-        self._last_seq = -1
-        self._last_usable_s: dict[str, float] = {}  # input -> frame time it last gave a measurement
         self.counters = JoinCounters()
         self.latest: FusedState | None = None
+        self._pending: dict[int, _Pending] = {}
+        self._held: list[tuple[float, str, Message]] = []  # (arrival, input, message) of another run
+        self._start()
+
+    def _start(self) -> None:
+        """A fresh estimate and join: at construction, and when the seqs begin again."""
+        self.observer = HighGainObserver(self.config.gains, self.config.dt_s)
+        self._pending.clear()
+        self._stepped: collections.OrderedDict[int, set[str]] = collections.OrderedDict()
+        self._last_seq = -1
+        self._last_stamp_ns = -1
+        self._last_stamp_s: float | None = None  # the previous step's stamp, s
+        self._time_offset_s = 0.0  # stamp time minus observer time, grown by clock jumps
+        self._last_usable_s: dict[str, float] = {}  # input -> observer time it last gave a measurement
         self._R_world_cam = R_world_body(self.observer.phi, self.observer.theta) @ R_BODY_CAM
         self._R_last_vo = self._R_world_cam  # the VO's world starts at the first camera, so do we
         self._d_hat = self._R_world_cam[:, 2]
@@ -120,26 +174,94 @@ class ObserverCore:
     def update(self, message: Message, now_s: float | None = None) -> list[FusedState]:
         now_s = self.clock() if now_s is None else now_s
         field = {VoPose: "vo", Heading: "heading", Looming: "looming"}[type(message)]
-        if message.seq <= self._last_seq:
-            if self._last_seq - message.seq <= RESTART_SEQS:
-                self.counters.late += 1
-                return self.poll(now_s)
-            self._restart()  # the seqs began again: a restarted or looping source
-        pending = self._pending.setdefault(message.seq, _Pending(now_s))
-        setattr(pending, field, message)
-        return self.poll(now_s)
+        if self._other_run(message):
+            return self._hold(field, message, now_s)
+        out = self._accept(field, message, now_s)
+        return out + self.poll(now_s)
 
-    def _restart(self) -> None:
-        log.warning("observer: seq went back from %d: a new run, so the estimate starts over", self._last_seq)
-        self.counters.restarts += 1
-        self.observer = HighGainObserver(self.config.gains, self.config.dt_s)
-        self._pending.clear()
-        self._last_seq = -1
-        self._last_usable_s.clear()
-        self._R_world_cam = self._R_last_vo = (
-            R_world_body(self.observer.phi, self.observer.theta) @ R_BODY_CAM
-        )
-        self._d_hat = self._R_world_cam[:, 2]
+    def _anchor(self) -> int | None:
+        """The seq the run is at: the last step's, or before any step the first one waiting."""
+        if self._last_seq >= 0:
+            return self._last_seq
+        return min(self._pending) if self._pending else None
+
+    def _other_run(self, message: Message) -> bool:
+        """Far from the run, either way, or at an older seq with a newer stamp than the last step."""
+        anchor = self._anchor()
+        if anchor is None:
+            return False
+        if abs(message.seq - anchor) > RESTART_SEQS:
+            return True
+        return message.seq <= self._last_seq and message.stamp_ns > self._last_stamp_ns
+
+    def _accept(self, field: str, message: Message, now_s: float) -> list[FusedState]:
+        c = self.counters
+        if message.seq <= self._last_seq:
+            if field in self._stepped.get(message.seq, ()):
+                c.duplicates += 1
+            else:
+                c.late += 1
+            return []
+        pending = self._pending.get(message.seq)
+        if pending is None:
+            pending = self._pending[message.seq] = _Pending(now_s, message.stamp_ns)
+        elif getattr(pending, field) is not None:
+            c.duplicates += 1
+            return []
+        elif message.stamp_ns != pending.stamp_ns:
+            c.stamp_mismatch += 1
+            return []
+        setattr(pending, field, message)
+        return []
+
+    def _hold(self, field: str, message: Message, now_s: float) -> list[FusedState]:
+        """Keep a message of another run until more of that run confirms it (see the module doc)."""
+        self._expire_held(now_s)
+        self._held.append((now_s, field, message))
+        if len(self._held) > HOLD_MAX:
+            self._held.pop(0)
+            self.counters.stale += 1
+        run = [(t, f, m) for t, f, m in self._held if abs(m.seq - message.seq) <= RESTART_SEQS]
+        same_seq = {f for _, f, m in run if m.seq == message.seq}
+        if len(same_seq) < 2 and len({m.seq for _, _, m in run}) < CONFIRM_SEQS:
+            return self.poll(now_s)
+        self._held = [h for h in self._held if all(h is not r for r in run)]
+        self.counters.stale += len(self._held)  # of yet another run: dropped with this one's start
+        self._held.clear()
+        out: list[FusedState] = []
+        if min(m.seq for _, _, m in run) <= self._anchor():
+            log.warning(
+                "observer: seq went back from %d to %d: a new run, so the estimate starts over",
+                self._last_seq,
+                message.seq,
+            )
+            self.counters.restarts += 1
+            self._start()
+        else:
+            log.warning(
+                "observer: seq jumped from %d to %d: the run goes on there", self._last_seq, message.seq
+            )
+            self.counters.jumps += 1
+            first = min(m.seq for _, _, m in run)
+            out += self._flush(below=first)  # what the old run still had waiting comes first
+            self._last_seq = max(self._last_seq, first - 1)
+        for arrival_s, f, m in sorted(run, key=lambda h: h[2].seq):
+            out += self._accept(f, m, arrival_s)
+        return out + self.poll(now_s)
+
+    def _expire_held(self, now_s: float) -> None:
+        kept = [h for h in self._held if now_s - h[0] < HOLD_S]
+        self.counters.stale += len(self._held) - len(kept)
+        self._held = kept
+
+    def _flush(self, below: int) -> list[FusedState]:
+        """Step every pending seq before ``below`` now, in order."""
+        out = []
+        for seq in sorted(s for s in self._pending if s < below):
+            state = self._step(seq, self._pending.pop(seq))
+            if state is not None:
+                out.append(state)
+        return out
 
     def poll(self, now_s: float | None = None) -> list[FusedState]:
         """Step every seq whose join is complete or timed out (and every older one), in order."""
@@ -151,23 +273,43 @@ class ObserverCore:
         ]
         if len(self._pending) > PENDING_MAX:
             ready.append(min(self._pending))
+        self._expire_held(now_s)
         if not ready:
             return []
         newest_ready = max(ready)
         out = []
         for seq in sorted(s for s in self._pending if s <= newest_ready):
-            out.append(self._step(seq, self._pending.pop(seq)))
+            state = self._step(seq, self._pending.pop(seq))
+            if state is not None:
+                out.append(state)
         return out
 
-    def _step(self, seq: int, p: _Pending) -> FusedState:
+    def _observer_time(self, stamp_ns: int) -> float:
+        """The step's time for the estimator: its stamp, less the source's clock jumps so far."""
+        t_s = stamp_ns / 1e9
+        if self._last_stamp_s is not None:
+            gap = t_s - self._last_stamp_s
+            if gap < 0 or gap > MAX_STAMP_JUMP_S:
+                self.counters.stamp_jumps += 1
+                if self.counters.stamp_jumps <= 10 or self.counters.stamp_jumps % 1000 == 0:
+                    log.warning("observer: stamps jumped by %.3g s; stepping one dt across it", gap)
+                self._time_offset_s += gap - self.config.dt_s
+        self._last_stamp_s = t_s
+        return t_s - self._time_offset_s
+
+    def _step(self, seq: int, p: _Pending) -> FusedState | None:
         c = self.counters
         c.stepped += 1
         if p.complete():
             c.complete += 1
         else:
             c.timed_out += 1
-        stamp_ns = next(m.stamp_ns for m in (p.vo, p.heading, p.looming) if m is not None)
-        t_s = stamp_ns / 1e9
+        stamp_ns = p.stamp_ns
+        t_s = self._observer_time(stamp_ns)
+        self._last_seq, self._last_stamp_ns = seq, stamp_ns
+        self._stepped[seq] = {f for f in INPUTS if getattr(p, f) is not None}
+        while len(self._stepped) > STEPPED_MEMORY:
+            self._stepped.popitem(last=False)
 
         p_m = R_world_cam = None
         if p.vo is not None and p.vo.state is TrackingState.TRACKING:
@@ -182,6 +324,11 @@ class ObserverCore:
 
         p_m, d_m, v_tilde = self._usable(p_m, d_m, v_tilde)
         state = self.observer.update(t_s, p_m=p_m, d_m=d_m, v_tilde=v_tilde)
+        if not _finite(state):  # unreachable with bounded measurements; a service must not die of it
+            c.diverged += 1
+            log.warning("observer: the estimate stopped being finite at seq %d; starting it afresh", seq)
+            self.observer = HighGainObserver(self.config.gains, self.config.dt_s)
+            return None
         if R_world_cam is not None:
             self._R_world_cam = R_world_cam
         else:  # the camera turns with the fused forward axis while the VO cannot say
@@ -190,22 +337,21 @@ class ObserverCore:
         for name, usable in zip(INPUTS, state.measured, strict=True):
             if usable:
                 self._last_usable_s[name] = t_s
-        self._last_seq = seq
-        self.latest = self._fused(seq, stamp_ns, state)
+        self.latest = self._fused(seq, stamp_ns, t_s, state)
         return self.latest
 
     def _usable(self, p_m, d_m, v_tilde):
         """Each measurement, or None where it cannot be used; one bad input never drops the others."""
-        if p_m is not None and not np.isfinite(p_m).all():
+        if p_m is not None and not (np.isfinite(p_m).all() and np.abs(p_m).max() <= MAX_MEASUREMENT):
             p_m, self.counters.invalid = None, self.counters.invalid + 1
         if d_m is not None and not (np.isfinite(d_m).all() and np.linalg.norm(d_m) > 1e-9):
             d_m, self.counters.invalid = None, self.counters.invalid + 1
-        if v_tilde is not None and not np.isfinite(v_tilde):
+        if v_tilde is not None and not (np.isfinite(v_tilde) and abs(v_tilde) <= MAX_MEASUREMENT):
             v_tilde, self.counters.invalid = None, self.counters.invalid + 1
         return p_m, d_m, v_tilde
 
     def status_at(self, t_s: float) -> ObserverStatus:
-        """The health of the estimate at frame time ``t_s``."""
+        """The health of the estimate at observer time ``t_s`` (the stamp, less any clock jumps)."""
         if not self.observer.initialised:
             return ObserverStatus.INITIALIZING
         age = {name: t_s - self._last_usable_s.get(name, -np.inf) for name in INPUTS}
@@ -215,7 +361,7 @@ class ObserverCore:
             return ObserverStatus.DEGRADED
         return ObserverStatus.OK
 
-    def _fused(self, seq: int, stamp_ns: int, s: ObserverState) -> FusedState:
+    def _fused(self, seq: int, stamp_ns: int, t_s: float, s: ObserverState) -> FusedState:
         i = s.innovations
         return FusedState(
             seq,
@@ -228,8 +374,14 @@ class ObserverCore:
             s.speed,
             s.kappa,
             Innovations(np.array(i.e_p), i.e_par, np.array(i.e_perp), np.array(i.e_d), i.r_v),
-            self.status_at(stamp_ns / 1e9),
+            self.status_at(t_s),
         )
+
+
+def _finite(s: ObserverState) -> bool:
+    i = s.innovations
+    values = (*s.p, s.phi, s.theta, s.speed, s.kappa, *i.e_p, i.e_par, *i.e_perp, *i.e_d, i.r_v)
+    return all(map(math.isfinite, values))
 
 
 def live_status(status: ObserverStatus, seconds_since_update: float | None, stale_s: float, lost_s: float):

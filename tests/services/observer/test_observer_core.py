@@ -1,3 +1,5 @@
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -143,9 +145,138 @@ def test_seqs_that_begin_again_restart_the_estimate():
     for seq in range(100, 200):
         for m in (_vo(seq, p=(seq * 0.1, 0, 0)), _heading(seq), _looming(seq)):
             core.update(m)
-    assert core.update(_vo(150)) == [] and core.counters.late == 1  # merely late: dropped
+    assert core.update(_vo(150)) == [] and core.counters.duplicates == 1  # seq 150 had its VO: dropped
+    assert core.update(_vo(150, p=(99.0, 0, 0))) == [] and core.counters.duplicates == 2
     out = []
     for m in (_vo(0), _heading(0), _looming(0)):  # a looping source: seq 0 again
         out += core.update(m)
     assert core.counters.restarts == 1 and out[-1].seq == 0
     assert np.linalg.norm(out[-1].p_hat) < 1.0  # started over, not carried from seq 199
+
+
+def _frame_messages(seq, stamp_ns=None, p=(0.0, 0.0, 0.0)):
+    messages = [_vo(seq, p=p), _heading(seq), _looming(seq)]
+    if stamp_ns is not None:
+        messages = [dataclasses.replace(m, stamp_ns=stamp_ns) for m in messages]
+    return messages
+
+
+def _run(core, messages, clock=None, dt_s=0.0):
+    out = []
+    for m in messages:
+        if clock is not None:
+            clock.now += dt_s
+        out += core.update(m)
+    return out
+
+
+def test_a_duplicate_never_steps_twice_and_the_first_copy_wins():
+    core = ObserverCore(clock=Clock())
+    core.update(_vo(0, p=(1.0, 0, 0)))
+    core.update(_vo(0, p=(500.0, 0, 0)))  # a second VO for seq 0 while it waits: dropped
+    core.update(_heading(0))
+    (state,) = core.update(_looming(0))
+    assert core.counters.duplicates == 1 and core.counters.stepped == 1
+    assert state.innovations.e_p[0] == pytest.approx(1.0)  # the first copy's position
+    for m in _frame_messages(0):  # all three again after the step: nothing is stepped
+        assert core.update(m) == []
+    assert core.counters.duplicates == 4 and core.counters.stepped == 1
+
+
+def test_an_older_seq_after_a_newer_one_was_stepped_is_late_and_dropped():
+    core = ObserverCore(clock=Clock())
+    _run(core, _frame_messages(5))
+    before = core.latest
+    assert _run(core, _frame_messages(3)) == []
+    assert core.counters.late == 3 and core.counters.stepped == 1 and core.latest is before
+
+
+def test_one_stray_message_far_behind_or_ahead_neither_restarts_nor_derails_the_run():
+    clock = Clock()
+    core = ObserverCore(clock=clock)
+    states = []
+    for seq in range(100, 110):
+        states += _run(core, _frame_messages(seq, p=(seq - 100.0, 0, 0)))
+    assert core.update(_vo(0)) == []  # a replayed old message: held, not a restart
+    assert core.update(_heading(2**63 - 1)) == []  # a hostile seq far ahead: held
+    for seq in range(110, 120):
+        clock.now += 0.5
+        states += _run(core, _frame_messages(seq, p=(seq - 100.0, 0, 0)))
+    assert [s.seq for s in states] == list(range(100, 120))
+    assert core.counters.restarts == 0 and core.counters.jumps == 0 and core.counters.stale == 2
+
+
+def test_a_run_far_ahead_is_confirmed_and_the_estimate_goes_on_there():
+    core = ObserverCore(clock=Clock())
+    for seq in range(10):
+        _run(core, _frame_messages(seq, p=(float(seq), 0, 0)))
+    out = _run(core, _frame_messages(5000, p=(10.0, 0, 0)))  # the pipeline stalled for a while
+    assert [s.seq for s in out] == [5000] and core.counters.jumps == 1 and core.counters.restarts == 0
+    assert np.linalg.norm(out[0].p_hat - [10.0, 0, 0]) < 5.0  # not started over
+
+
+def test_a_short_loop_restarts_by_its_newer_stamps_though_its_seqs_go_back_only_a_little():
+    core = ObserverCore(clock=Clock())
+    for seq in range(30):
+        _run(core, _frame_messages(seq, p=(seq * 2.0, 0, 0)))
+    # the source looped a 30-frame clip: seq 0 again, but stamped after seq 29
+    out = []
+    for seq in range(5):
+        out += _run(core, _frame_messages(seq, stamp_ns=(30 + seq) * DT_NS))
+    assert core.counters.restarts == 1 and [s.seq for s in out] == [0, 1, 2, 3, 4]
+    assert np.linalg.norm(out[-1].p_hat) < 1.0  # started over, not carried from seq 29
+
+
+def test_a_stamp_in_the_far_future_does_not_freeze_the_estimate():
+    core = ObserverCore(clock=Clock())
+    states = []
+    for seq in range(10):
+        stamp = 10**18 if seq == 3 else seq * DT_NS  # one frame stamped 30 years ahead
+        states += _run(core, _frame_messages(seq, stamp_ns=stamp, p=(seq * 1.0, 0, 0)))
+    assert [s.seq for s in states] == list(range(10))
+    assert core.counters.stamp_jumps == 2  # out to the future and back
+    assert states[-1].p_hat[0] > states[4].p_hat[0] + 2.0  # still integrating after it
+    assert states[-1].status is ObserverStatus.OK
+
+
+def test_a_stamp_going_backwards_integrates_one_dt_not_nothing():
+    core = ObserverCore(clock=Clock())
+    states = []
+    for seq, t in enumerate([0, 1, 2, 3, 1, 2]):  # the source's clock stepped back by 0.2 s
+        states += _run(core, _frame_messages(seq, stamp_ns=t * DT_NS))
+    assert core.counters.stamp_jumps == 1 and len(states) == 6
+
+
+def test_messages_of_one_seq_with_different_stamps_do_not_join():
+    core = ObserverCore(clock=Clock())
+    core.update(_vo(0))
+    core.update(dataclasses.replace(_heading(0), stamp_ns=123))
+    assert core.counters.stamp_mismatch == 1
+
+
+def test_implausible_measurements_are_invalid_and_the_estimate_stays_finite():
+    core = ObserverCore(clock=Clock())
+    states = []
+    for seq in range(6):
+        p = (1.7e308 if seq % 2 else -1.7e308, 0.0, 0.0)
+        states += _run(
+            core, [_vo(seq, p=p), _heading(seq), _looming(seq, speed=-1.7e308 if seq % 2 else 1.7e308)]
+        )
+    assert len(states) == 6 and core.counters.invalid == 12
+    assert all(np.isfinite(s.p_hat).all() and np.isfinite(s.v_hat) for s in states)
+
+
+def test_an_estimate_that_stops_being_finite_starts_afresh_without_killing_the_service(monkeypatch):
+    core = ObserverCore(clock=Clock())
+    _run(core, _frame_messages(0))
+    real = core.observer.update
+
+    def broken(*args, **kwargs):
+        state = real(*args, **kwargs)
+        return dataclasses.replace(state, p=(float("nan"), 0.0, 0.0))
+
+    monkeypatch.setattr(core.observer, "update", broken)
+    assert _run(core, _frame_messages(1)) == []  # nothing published for that step
+    assert core.counters.diverged == 1
+    (state,) = _run(core, _frame_messages(2))
+    assert np.isfinite(state.p_hat).all()
