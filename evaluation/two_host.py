@@ -1,7 +1,7 @@
 """The two-host deployment on one machine: a perception host and a cart host in their own network
 namespaces, joined by a veth pair, each running its half of the pipeline from this checkout.
 
-The perception host (source, detector, depth, vo) and the cart host (observer, recorder) each run
+The perception host (detector, depth, vo) and the cart host (source, observer, recorder) each run
 ``bronchovo up --only ...`` on their own veth address with fixed ports; every cart service also dials
 the perception endpoints (``--peer``). The REST API is on the cart host's 127.0.0.1, so the pose is
 watched by ``python -m evaluation.probes`` started inside the cart namespace. Then the link is
@@ -33,8 +33,10 @@ from pathlib import Path
 
 from evaluation.probes import Probe, read_probe_file, steady_ok
 
-PERCEPTION = ("source", "detector", "depth", "vo")
-CART = ("observer", "recorder")
+# As in compose.yaml and deploy/zenoh: the video comes in on the cart (the scope's video tower),
+# perception runs on the GPU box, and the fused pose is served where the bronchoscopist is.
+PERCEPTION = ("detector", "depth", "vo")
+CART = ("source", "observer", "recorder")
 PORT_BASE = 7447
 HTTP_PORT = 8080
 
@@ -250,10 +252,10 @@ def _spawn(argv: list[str], log_path: Path) -> subprocess.Popen:
                                 env={**os.environ, **NO_GOSSIP})  # fmt: skip
 
 
-def _up(hosts: Hosts, ns: str, only: tuple[str, ...], listen_ip: str, work: Path, extra: list[str]):
+def _up(host: str, ns: str, only: tuple[str, ...], listen_ip: str, work: Path, extra: list[str]):
     argv = [sys.executable, "-m", "bronchovo.cli", "up", "--only", ",".join(only), "--listen-host", listen_ip,
-            "--port-base", str(PORT_BASE), "--log-dir", str(work / f"logs_{only[0]}"), *extra]  # fmt: skip
-    return _spawn(in_ns(ns, *argv), work / f"{only[0]}_up.log")
+            "--port-base", str(PORT_BASE), "--log-dir", str(work / f"logs_{host}"), *extra]  # fmt: skip
+    return _spawn(in_ns(ns, *argv), work / f"{host}_up.log")
 
 
 def start_hosts(hosts: Hosts, work: Path, seed: int, scope: str):
@@ -262,11 +264,10 @@ def start_hosts(hosts: Hosts, work: Path, seed: int, scope: str):
     relay = _spawn(in_ns(hosts.cart, sys.executable, "-m", "evaluation.delay_relay", *routes, "--delay-ms",
                          "20"), work / "relay.log")  # fmt: skip
     common = ["--scope", scope, "--source", f"sim:{seed}"]
-    perception = _up(hosts, hosts.perception, PERCEPTION, hosts.perception_ip, work,
-                     [*common, "--sim-duration", "900"])  # fmt: skip
+    perception = _up("perception", hosts.perception, PERCEPTION, hosts.perception_ip, work, common)
     peers = [a for i in range(len(PERCEPTION)) for a in ("--peer", f"tcp/127.0.0.1:{RELAY_PORT_BASE + i}")]
-    recording = ["--record", str(work / "cart.mcap"), "--http-port", str(HTTP_PORT)]
-    cart = _up(hosts, hosts.cart, CART, hosts.cart_ip, work, [*common, *peers, *recording])
+    recording = ["--record", str(work / "cart.mcap"), "--http-port", str(HTTP_PORT), "--sim-duration", "900"]
+    cart = _up("cart", hosts.cart, CART, hosts.cart_ip, work, [*common, *peers, *recording])
     return relay, perception, cart
 
 
@@ -428,8 +429,8 @@ def main(seed: int, json_path: str | None) -> int:
     if why:
         print(f"bench two-host: cannot run here: {why}")
         return 1
-    print("two hosts in network namespaces joined by a veth pair: perception (source, detector, depth, vo) "
-          "and cart (observer, recorder, REST)")  # fmt: skip
+    print("two hosts in network namespaces joined by a veth pair: perception (detector, depth, vo) "
+          "and cart (source, observer, recorder, REST)")  # fmt: skip
     report = run(seed)
     print(f"impairment: {report['delay_ms']:g} ms delay and {report['loss_percent']} % loss each way, by "
           f"{report['impairment']}")  # fmt: skip
