@@ -160,6 +160,7 @@ class ObserverCore:
     def _start(self) -> None:
         """A fresh estimate and join: at construction, and when the seqs begin again."""
         self.observer = HighGainObserver(self.config.gains, self.config.dt_s)
+        self._positioned = False  # whether the estimate has had a position measurement yet
         self._pending.clear()
         self._stepped: collections.OrderedDict[int, set[str]] = collections.OrderedDict()
         self._last_seq = -1
@@ -323,11 +324,18 @@ class ObserverCore:
             v_tilde = getattr(p.looming, self.config.speed_cue)
 
         p_m, d_m, v_tilde = self._usable(p_m, d_m, v_tilde)
+        if p_m is not None and not self._positioned:
+            # An estimate starts at its first position measurement. At a cold start that is about
+            # the origin anyway; an observer restarted mid-run (kill -9, the launcher brings it back)
+            # would otherwise pull the tip from the origin to the VO's position (seen: 17 mm in 1 s).
+            self.observer.p = [float(x) for x in p_m]
+            self._positioned = True
         state = self.observer.update(t_s, p_m=p_m, d_m=d_m, v_tilde=v_tilde)
         if not _finite(state):  # unreachable with bounded measurements; a service must not die of it
             c.diverged += 1
             log.warning("observer: the estimate stopped being finite at seq %d; starting it afresh", seq)
             self.observer = HighGainObserver(self.config.gains, self.config.dt_s)
+            self._positioned = False
             return None
         if R_world_cam is not None:
             self._R_world_cam = R_world_cam

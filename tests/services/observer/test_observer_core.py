@@ -177,7 +177,7 @@ def test_a_duplicate_never_steps_twice_and_the_first_copy_wins():
     core.update(_heading(0))
     (state,) = core.update(_looming(0))
     assert core.counters.duplicates == 1 and core.counters.stepped == 1
-    assert state.innovations.e_p[0] == pytest.approx(1.0)  # the first copy's position
+    assert state.p_hat[0] == pytest.approx(1.0, abs=0.1)  # the first copy's position, where it starts
     for m in _frame_messages(0):  # all three again after the step: nothing is stepped
         assert core.update(m) == []
     assert core.counters.duplicates == 4 and core.counters.stepped == 1
@@ -280,3 +280,10 @@ def test_an_estimate_that_stops_being_finite_starts_afresh_without_killing_the_s
     assert core.counters.diverged == 1
     (state,) = _run(core, _frame_messages(2))
     assert np.isfinite(state.p_hat).all()
+
+
+def test_an_estimate_starts_at_its_first_position_measurement():
+    # An observer restarted mid-run meets a VO that is already 40 mm in: it starts there.
+    core = ObserverCore(ObserverConfig())
+    out = _run(core, _frame_messages(100, stamp_ns=10**9, p=(40.0, -3.0, 2.0)))
+    np.testing.assert_allclose(out[-1].p_hat, (40.0, -3.0, 2.0), atol=0.5)
