@@ -85,7 +85,8 @@ services:
     image: bronchovo-perception:0.1.0
     profiles: [perception, all]
     restart: unless-stopped
-    command: ["services.detector", "--weights", "/app/models/${BRONCHOVO_DETECTOR_WEIGHTS:-lumen_yolov8n.onnx}"]
+    command: ["services.detector", "--weights", "/app/models/${BRONCHOVO_DETECTOR_WEIGHTS:-lumen_yolov8n.pt}",
+              "--device", "${BRONCHOVO_DEVICE:-auto}"]
     environment:
       <<: *bus-env
       BRONCHOVO_ZENOH_LISTEN: ${BRONCHOVO_ZENOH_PROTOCOL:-tcp}/0.0.0.0:7448
@@ -109,6 +110,7 @@ services:
     profiles: [perception, all]
     restart: unless-stopped
     command: ["services.depth", "--weights", "/app/models/${BRONCHOVO_DEPTH_WEIGHTS:-depth_unet.pt}",
+              "--device", "${BRONCHOVO_DEVICE:-auto}",
               "--cfg", "connect/retry:{period_init_ms:100,period_max_ms:1000,period_increase_factor:2}"]
     environment:
       <<: *bus-env

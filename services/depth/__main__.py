@@ -10,6 +10,7 @@ from services.depth.service import run
 from shared.messages import DepthEncoding
 from shared.paths import models_dir
 from shared.service import serve, service_parser
+from shared.torch_device import DEVICE_CHOICES_HELP
 
 DEFAULT_WEIGHTS = models_dir() / "depth_unet.pt"
 
@@ -24,6 +25,7 @@ def build_parser():
     )
     parser.add_argument("--weights", default=str(DEFAULT_WEIGHTS), help="depth U-Net weights (.pt)")
     parser.add_argument("--threads", type=int, default=1, help="torch threads (2 cores are shared)")
+    parser.add_argument("--device", default="auto", help=f"where the U-Net runs: {DEVICE_CHOICES_HELP}")
     parser.add_argument(
         "--encoding",
         choices=[e.value for e in DepthEncoding],
@@ -38,7 +40,7 @@ def build_core(args) -> DepthCore:
     if args.method == "network":
         from services.depth.network import load_depth_net, predict_depth_mm
 
-        model = load_depth_net(args.weights, args.threads)
+        model = load_depth_net(args.weights, args.threads, args.device)
         estimate = lambda image: predict_depth_mm(model, image)  # noqa: E731
     else:
         from services.depth.photometric import photometric_depth_mm as estimate

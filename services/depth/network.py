@@ -221,21 +221,26 @@ def train_depth(
     return card
 
 
-def load_depth_net(path: str | Path, threads: int = 1) -> DepthNet:
+def load_depth_net(path: str | Path, threads: int = 1, device: str = "cpu") -> DepthNet:
+    """The U-Net from its checkpoint, on ``device`` (see :func:`shared.torch_device.torch_device`)."""
+    from shared.torch_device import torch_device
+
     path = Path(path)
     if not path.is_file():
         raise ConfigError(f"depth weights not found: {path}")
+    target = torch_device(device)
     torch.set_num_threads(threads)
     checkpoint = torch.load(path, map_location="cpu", weights_only=True)
     model = DepthNet(tuple(checkpoint["widths"]))
     model.load_state_dict(checkpoint["state_dict"])
-    return model.eval()
+    return model.eval().to(target)
 
 
 def predict_depth_mm(model: DepthNet, image_bgr: np.ndarray) -> np.ndarray:
-    """Metric depth (mm, HxW float32) at the frame's own size."""
+    """Metric depth (mm, HxW float32) at the frame's own size, on whichever device the model is."""
+    device = next(model.parameters()).device
     with torch.no_grad():
-        log_depth = model(to_input(image_bgr)[None])[0, 0].numpy()
+        log_depth = model(to_input(image_bgr)[None].to(device))[0, 0].cpu().numpy()
     depth = np.exp(log_depth).astype(np.float32)
     h, w = image_bgr.shape[:2]
     return cv2.resize(depth, (w, h), interpolation=cv2.INTER_LINEAR)

@@ -10,6 +10,7 @@ from services.detector.service import run
 from services.detector.sort import SortParams
 from shared.paths import models_dir
 from shared.service import serve, service_parser
+from shared.torch_device import DEVICE_CHOICES_HELP
 
 DEFAULT_WEIGHTS = models_dir() / "lumen_yolov8n.onnx"
 
@@ -22,6 +23,7 @@ def build_parser():
     parser.add_argument(
         "--backend", choices=("torch", "onnx"), default=None, help="default: by the file suffix"
     )
+    parser.add_argument("--device", default="auto", help=f"where the network runs: {DEVICE_CHOICES_HELP}")
     parser.add_argument("--conf", type=float, default=0.25, help="detection confidence threshold")
     parser.add_argument("--iou", type=float, default=0.5, help="NMS overlap threshold")
     parser.add_argument("--imgsz", type=int, default=256, help="network input size")
@@ -35,7 +37,10 @@ def build_parser():
 def build_core(args) -> DetectorCore:
     """The service's pure core from its flags (the offline pipeline builds it the same way)."""
     detector = LumenDetector(
-        args.weights, args.backend, DetectorParams(args.imgsz, args.conf, args.iou, threads=args.threads)
+        args.weights,
+        args.backend,
+        DetectorParams(args.imgsz, args.conf, args.iou, threads=args.threads),
+        device=args.device,
     )
     return DetectorCore(detector, SortParams(args.max_age, args.min_hits, args.iou_threshold))
 

@@ -63,9 +63,14 @@ class LumenDetector:
     """``detect(image_bgr) -> Detections`` with the backend chosen by the weights' suffix or by name."""
 
     def __init__(
-        self, weights: str | Path, backend: str | None = None, params: DetectorParams = DetectorParams()
+        self,
+        weights: str | Path,
+        backend: str | None = None,
+        params: DetectorParams = DetectorParams(),
+        device: str = "cpu",
     ):
         self.weights = Path(weights)
+        self.device = device
         if not self.weights.is_file():
             raise ConfigError(f"detector weights not found: {self.weights}")
         self.backend = backend or ("onnx" if self.weights.suffix == ".onnx" else "torch")
@@ -80,17 +85,21 @@ class LumenDetector:
     def _torch_runner(self):
         import torch
 
+        from shared.torch_device import torch_device
+
+        device = torch_device(self.device)
+        self.device = str(device)
         torch.set_num_threads(self.params.threads)
         try:
             checkpoint = torch.load(self.weights, map_location="cpu", weights_only=False)
-            model = (checkpoint.get("ema") or checkpoint["model"]).float().eval()
+            model = (checkpoint.get("ema") or checkpoint["model"]).float().eval().to(device)
         except (KeyError, AttributeError, RuntimeError, ModuleNotFoundError) as exc:
             raise ConfigError(f"{self.weights} is not an ultralytics YOLO checkpoint: {exc}") from None
 
         def run(x: np.ndarray) -> np.ndarray:
             with torch.inference_mode():
-                out = model(torch.from_numpy(x))
-            return (out[0] if isinstance(out, (list, tuple)) else out).numpy()
+                out = model(torch.from_numpy(x).to(device))
+            return (out[0] if isinstance(out, (list, tuple)) else out).float().cpu().numpy()
 
         return run
 
@@ -100,8 +109,18 @@ class LumenDetector:
         options = ort.SessionOptions()
         options.intra_op_num_threads = self.params.threads
         options.inter_op_num_threads = 1
+        providers = ["CPUExecutionProvider"]
+        gpu = "CUDAExecutionProvider" in ort.get_available_providers()
+        if self.device.startswith("cuda") and not gpu:
+            raise ConfigError(
+                f"--device {self.device}: this onnxruntime has no CUDA provider; use the .pt weights "
+                "(torch) on the GPU, or --device cpu"
+            )
+        if gpu and self.device != "cpu":
+            providers.insert(0, "CUDAExecutionProvider")
+        self.device = "cuda" if providers[0].startswith("CUDA") else "cpu"
         try:
-            session = ort.InferenceSession(str(self.weights), options, providers=["CPUExecutionProvider"])
+            session = ort.InferenceSession(str(self.weights), options, providers=providers)
         except Exception as exc:  # onnxruntime raises its own exception types for a bad file
             raise ConfigError(f"{self.weights} is not a loadable ONNX model: {exc}") from None
         name = session.get_inputs()[0].name
