@@ -92,7 +92,13 @@ def check(args: argparse.Namespace) -> int:
     deadline = time.monotonic() + args.timeout
     problems = []
     if args.services:
-        missing = missing_services(args, deadline)
+        import zenoh
+
+        try:
+            missing = missing_services(args, deadline)
+        except zenoh.ZError as exc:  # e.g. a TLS config whose files are missing: one line, not a trace
+            missing = []
+            problems.append(f"zenoh: {exc}")
         if missing:
             problems.append(f"not alive: {', '.join(missing)}")
     if args.rest:

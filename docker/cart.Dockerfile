@@ -34,6 +34,7 @@ LABEL org.opencontainers.image.title="bronchovo-cart" \
       org.opencontainers.image.revision="${BRONCHOVO_REVISION}" \
       org.opencontainers.image.licenses="Apache-2.0"
 ENV PATH=/opt/venv/bin:$PATH \
+    BRONCHOVO_REVISION=${BRONCHOVO_REVISION} \
     PYTHONDONTWRITEBYTECODE=1 \
     PYTHONUNBUFFERED=1 \
     HOME=/tmp

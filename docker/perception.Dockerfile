@@ -45,6 +45,7 @@ RUN apt-get update \
 # HOME and YOLO_CONFIG_DIR point into /tmp (a tmpfs; the root file system is read-only in
 # compose); YOLO_OFFLINE keeps ultralytics from reaching for the network.
 ENV PATH=/opt/venv/bin:$PATH \
+    BRONCHOVO_REVISION=${BRONCHOVO_REVISION} \
     PYTHONDONTWRITEBYTECODE=1 \
     PYTHONUNBUFFERED=1 \
     HOME=/tmp \

@@ -6,6 +6,7 @@ import dataclasses
 import importlib.metadata
 import json
 import logging
+import os
 import subprocess
 import threading
 from pathlib import Path
@@ -49,6 +50,9 @@ def package_versions() -> dict[str, str]:
 
 
 def git_revision() -> str:
+    """The checkout's revision; in an image, which has no .git, the one it was built from."""
+    if os.environ.get("BRONCHOVO_REVISION"):
+        return os.environ["BRONCHOVO_REVISION"]
     try:
         out = subprocess.run(
             ["git", "describe", "--always", "--dirty", "--abbrev=40"],
