@@ -6,24 +6,52 @@ waits for one: the VO (which scales its map by depth) and the looming cue
 depth map at or before the previous frame's seq, if it is at most
 ``DEPTH_LAG`` frames older; otherwise they do without. Never the current
 frame's own map: whether it has arrived is a matter of timing, and the same
-frames must give the same poses live and offline.
+frames must give the same poses live and offline. A depth map of another size
+than the frames is not used (``depth_size_mismatch``).
+
+Frames out of order (each counted in :class:`VoCounters`). The service
+publishes one pose per frame it is handed, so a frame that is not stepped
+still gets one:
+
+- a *duplicate* (the seq and stamp of the last frame) is not stepped again:
+  its pose is the last one, republished, with no looming cue;
+- a *late* frame (an older seq of this run) is not stepped, since the map has
+  moved on: its pose is the current one, ``lost`` (no estimate for that frame);
+- a frame far from the run (more than ``RESTART_SEQS`` seqs either way), or at
+  an older seq but stamped later (a restarted source), is *held* like a late
+  one. If the next frame continues from it, a new run has begun: behind, the
+  VO and the looming cue start over at the origin (``restarts``); ahead, the
+  VO starts a new map where it is and the cue a new pair (``jumps``); if not,
+  the held frame was ``stale``. One stray frame
+  therefore costs nothing, and a restarted source one frame;
+- a newer frame stamped at or before the last one (``stamp_backwards``) is
+  stepped, but gives no looming cue: its dt, the stamp difference, is not > 0.
+
+An estimate that is not finite or not a rigid pose, or a looming cue that is
+not finite, is not published (``invalid``): the VO starts a new map at its
+last good pose, and the cue is published as not valid.
 """
 
 from __future__ import annotations
 
 import collections
 import dataclasses
+import logging
+import math
 import time
 
 import cv2
 import numpy as np
 
-from services.vo.looming import LoomingConfig, LoomingEstimator
+from services.vo.looming import LoomingConfig, LoomingCue, LoomingEstimator
 from services.vo.odometry import MonocularVO, VoConfig
 from shared.messages import DepthMap, Frame, Looming, TrackingState, VoPose
 
+log = logging.getLogger(__name__)
+
 DEPTH_WINDOW = 8  # depth maps kept, by seq
 DEPTH_LAG = 3  # how many frames older than wanted a depth map may be
+RESTART_SEQS = 64  # a frame this many seqs from the last belongs to another run
 
 
 @dataclasses.dataclass
@@ -33,6 +61,14 @@ class VoCounters:
     looming_with_depth: int = 0
     losses: int = 0
     keyframes: int = 0
+    duplicates: int = 0  # frames with the last frame's seq and stamp, not stepped again
+    late: int = 0  # older frames of this run, not stepped
+    restarts: int = 0  # the seqs began again: the VO started over
+    jumps: int = 0  # the seqs jumped far ahead
+    stale: int = 0  # frames far from the run that the next frame did not confirm
+    stamp_backwards: int = 0  # newer frames stamped at or before the last: no looming cue
+    depth_size_mismatch: int = 0  # depth maps of another size than the frames, not used
+    invalid: int = 0  # VO estimates or looming cues that were not finite (or not rigid), dropped
     vo_s: float = 0.0  # time spent in the VO step, s
     looming_s: float = 0.0  # time spent in the looming cue, s
 
@@ -50,7 +86,8 @@ class VoCore:
         self._K: np.ndarray | None = None
         self._size: tuple[int, int] | None = None
         self._depth: collections.OrderedDict[int, np.ndarray] = collections.OrderedDict()
-        self._prev: tuple[int, VoPose] | None = None
+        self._prev: tuple[int, VoPose] | None = None  # the last frame stepped and its pose
+        self._held: tuple[int, int] | None = None  # (seq, stamp) of a frame far from the run
         self._start: np.ndarray | None = None
         self.counters = VoCounters()
 
@@ -63,28 +100,84 @@ class VoCore:
         self._start = np.array(T_world_cam, dtype=np.float64)
 
     def update_depth(self, depth: DepthMap) -> None:
-        self._depth[depth.seq] = depth.depth_mm()
+        depth_mm = depth.depth_mm()
+        if self._size is not None and depth_mm.shape != (self._size[1], self._size[0]):
+            self.counters.depth_size_mismatch += 1
+            return
+        self._depth[depth.seq] = depth_mm
         self._depth.move_to_end(depth.seq)
         while len(self._depth) > DEPTH_WINDOW:
             self._depth.popitem(last=False)
 
     def _depth_at(self, seq: int) -> np.ndarray | None:
-        best = max((s for s in self._depth if seq - DEPTH_LAG <= s <= seq), default=None)
-        return None if best is None else self._depth[best]
+        """The newest depth map at or before ``seq`` (at most DEPTH_LAG older), of the frames' size."""
+        shape = None if self._size is None else (self._size[1], self._size[0])
+        fits = [
+            s
+            for s, d in self._depth.items()
+            if seq - DEPTH_LAG <= s <= seq and (shape is None or d.shape == shape)
+        ]
+        return self._depth[max(fits)] if fits else None
+
+    def _new_camera(self, frame: Frame, start: np.ndarray | None) -> None:
+        self._size = (frame.width, frame.height)
+        self._K = frame.K.copy()
+        self._vo = MonocularVO(self._K, self.vo_config, start)
+        self._looming = LoomingEstimator(self._K, self.looming_config)
+        self._prev = self._held = None
+        shape = (frame.height, frame.width)
+        self._depth = collections.OrderedDict((s, d) for s, d in self._depth.items() if d.shape == shape)
+
+    def _order(self, frame: Frame) -> str:
+        """step, duplicate, late, held, restart or jump: where the frame stands to the last one."""
+        if self._prev is None:
+            return "step"
+        seq, stamp_ns = self._prev[0], self._prev[1].stamp_ns
+        if frame.seq == seq and frame.stamp_ns == stamp_ns:
+            return "duplicate"
+        held, self._held = self._held, None
+        if abs(frame.seq - seq) > RESTART_SEQS or (frame.seq <= seq and frame.stamp_ns > stamp_ns):
+            if held is not None and 0 < frame.seq - held[0] <= RESTART_SEQS and frame.stamp_ns >= held[1]:
+                return "restart" if frame.seq <= seq else "jump"
+            self.counters.stale += held is not None
+            self._held = (frame.seq, frame.stamp_ns)
+            return "held"
+        self.counters.stale += held is not None
+        if frame.seq <= seq:
+            return "late"
+        if frame.stamp_ns <= stamp_ns:
+            self.counters.stamp_backwards += 1
+        return "step"
+
+    def _not_stepped(self, frame: Frame) -> VoPose:
+        T = self._vo.T_world_cam.copy()
+        return VoPose(frame.seq, frame.stamp_ns, T, TrackingState.LOST, 0, self.vo_config.backend)
 
     def update_frame(self, frame: Frame) -> tuple[VoPose, Looming | None]:
         size = (frame.width, frame.height)
         if self._K is None or not np.array_equal(self._K, frame.K) or size != self._size:
             # A new camera (or the first frame): start over; a pose from another K means nothing.
-            self._size = size
-            self._K = frame.K.copy()
-            self._vo = MonocularVO(self._K, self.vo_config, self._start)
+            self._new_camera(frame, self._start)
             self._start = None
+        order = self._order(frame)
+        if order == "duplicate":
+            self.counters.duplicates += 1
+            return self._prev[1], None
+        if order in ("late", "held"):
+            self.counters.late += order == "late"
+            return self._not_stepped(frame), None
+        if order == "restart":  # a new run is a new fly-through: its world starts at the origin
+            log.warning("vo: seq went back to %d: a new run, so the VO starts over", frame.seq)
+            self.counters.restarts += 1
+            self._new_camera(frame, None)
+        if order == "jump":  # the last frame is from long ago: a new map (where we are) and a new pair
+            self.counters.jumps += 1
+            self._vo.restart_at(self._vo.T_world_cam)
             self._looming = LoomingEstimator(self._K, self.looming_config)
             self._prev = None
         # RANSAC draws from OpenCV's global RNG: seeding it per frame makes a replay of the same
-        # frames give the same poses, whatever ran before.
-        cv2.setRNGSeed(frame.seq)
+        # frames give the same poses, whatever ran before. (The seed is a C int: seq 2**31 raised.)
+        cv2.setRNGSeed(frame.seq % 2**31)
         gray = cv2.cvtColor(frame.image(), cv2.COLOR_BGR2GRAY)
         # The previous frame's depth at the newest: whether this frame's own map has arrived yet
         # depends on timing, and a VO that depended on it would differ between runs.
@@ -92,6 +185,13 @@ class VoCore:
         start = time.perf_counter()
         estimate = self._vo.update(gray, depth_now)
         self.counters.vo_s += time.perf_counter() - start
+        if not is_rigid(estimate.T_world_cam):  # never published: VoPose would refuse it
+            self.counters.invalid += 1
+            good = self._prev[1].T_world_cam if self._prev is not None else self._vo.T_world_start
+            self._vo.restart_at(good)
+            estimate = dataclasses.replace(
+                estimate, T_world_cam=good.copy(), state=TrackingState.LOST, n_inliers=0, keyframe=False
+            )
         c = self.counters
         c.frames += 1
         c.with_depth += depth_now is not None
@@ -120,6 +220,10 @@ class VoCore:
         self._prev = (frame.seq, pose)
         if cue is None:
             return pose, None
+        speed = 0.0 if cue.speed_mm_s is None else cue.speed_mm_s
+        if not all(map(math.isfinite, (cue.rho_dot_median, cue.rho_rate_median, speed))):
+            c.invalid += 1
+            cue = LoomingCue(0.0, 0.0, None, cue.n_features, False)
         c.looming_with_depth += cue.speed_mm_s is not None
         looming = Looming(
             frame.seq,
@@ -131,3 +235,12 @@ class VoCore:
             cue.valid,
         )
         return pose, looming
+
+
+def is_rigid(T: np.ndarray) -> bool:
+    """A finite 4x4 rigid pose, as VoPose checks it: what the VO may publish."""
+    if T.shape != (4, 4) or not np.isfinite(T).all() or not np.allclose(T[3], [0, 0, 0, 1]):
+        return False
+    R = T[:3, :3]
+    orthonormal = np.abs(R).max() <= 1 + 1e-6 and np.allclose(R.T @ R, np.eye(3), atol=1e-6)
+    return bool(orthonormal and np.linalg.det(R) > 0)

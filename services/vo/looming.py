@@ -105,18 +105,22 @@ class LoomingEstimator:
             from_depth = self._rotation_from_depth(p0[has_z], z[has_z], p1[has_z])
             R = from_depth if from_depth is not None else R
         p0_derotated = p0 if R is None else self._derotate(p0, R)
+        seen = np.isfinite(p0_derotated).all(axis=1)  # a rotation can send a point to infinity
+        if not seen.any():
+            return LoomingCue(0.0, 0.0, None, len(p0), False)
         centre = self.K[:2, 2]
         rho0 = np.linalg.norm(p0_derotated - centre, axis=1)
         rho1 = np.linalg.norm(p1 - centre, axis=1)
         rho_dot = (rho1 - rho0) / dt
-        away = rho0 >= c.min_radius_frac * 2 * centre[0]
+        # rho0 > 0 too: with a principal point at or left of the image's edge the threshold is <= 0
+        away = seen & (rho0 >= c.min_radius_frac * 2 * centre[0]) & (rho0 > 0)
         rate = rho_dot[away] / rho0[away]
         speed = None
         if has_z is not None and (has_z & away).sum() >= c.min_features:
             # Z along the optical axis, of the feature in the earlier frame: rho_dot Z / rho = v_z.
             speed = float(np.median(rate[has_z[away]] * z[away & has_z]))
         return LoomingCue(
-            float(np.median(rho_dot)),
+            float(np.median(rho_dot[seen])),
             float(np.median(rate)) if rate.size else 0.0,
             speed,
             len(p0),
@@ -128,7 +132,8 @@ class LoomingEstimator:
         there its radial motion starts."""
         H = self.K @ R_cur_prev @ np.linalg.inv(self.K)
         q = np.c_[pts, np.ones(len(pts))] @ H.T
-        return q[:, :2] / q[:, 2:3]
+        with np.errstate(divide="ignore", invalid="ignore"):  # a point turned to infinity: not finite
+            return q[:, :2] / q[:, 2:3]
 
     def _rotation_from_depth(self, p0: np.ndarray, z: np.ndarray, p1: np.ndarray) -> np.ndarray | None:
         """R_cur_prev from PnP: the earlier frame's features back-projected with their depth, seen again.

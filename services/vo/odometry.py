@@ -90,6 +90,7 @@ class MonocularVO:
             self.T_world_cam[:3, :3] = R_BODY_CAM
         else:
             self.T_world_cam = np.array(T_world_start, dtype=np.float64)
+        self.T_world_start = self.T_world_cam.copy()
         self._T_world_kf = self.T_world_cam.copy()
         self._points_world: np.ndarray | None = None  # (N_ref, 3), NaN where a feature has no 3D point
         self._baselines: list[float] = []  # keyframe baselines of the current map, map units
@@ -253,6 +254,13 @@ class MonocularVO:
         points[: len(mapped)] = mapped
         self._points_world = points
         self._T_world_kf = self.T_world_cam.copy()
+
+    def restart_at(self, T_world_cam: np.ndarray) -> None:
+        """Drop the map and start a new one from this pose (after an estimate that could not be used)."""
+        self.T_world_cam = np.array(T_world_cam, dtype=np.float64)
+        self._points_world = None
+        self._T_world_kf = self.T_world_cam.copy()
+        self.matcher.reset()
 
     def _lose(self, n_matches: int, why: str) -> VoEstimate:
         """Declare tracking lost; the next frames start a new map from the last good pose."""

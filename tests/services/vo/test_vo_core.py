@@ -1,10 +1,12 @@
 import dataclasses
 import threading
 
+import numpy as np
+
 from services.vo.core import DEPTH_LAG, VoCore
 from services.vo.service import run
 from shared.fake_bus import FakeBus
-from shared.messages import Stream, TrackingState
+from shared.messages import DepthEncoding, DepthMap, Stream, TrackingState
 from tests.helpers import wait_until
 
 
@@ -61,3 +63,87 @@ def test_the_service_publishes_vo_and_looming_and_drops_bad_input(sim_run):
     assert bus.stats.counters("frame").decode_errors == 1
     assert bus.stats.counters("depth").decode_errors == 1
     assert [m.seq for m in bus.sent_messages(Stream.VO)] == [0, 1, 2, 3]
+
+
+def _frame(sim_run, i, seq=None, stamp_ns=None):
+    f = sim_run.frames[i]
+    return dataclasses.replace(
+        f, seq=f.seq if seq is None else seq, stamp_ns=f.stamp_ns if stamp_ns is None else stamp_ns
+    )
+
+
+def test_a_repeated_frame_is_not_stepped_again(sim_run):
+    core = VoCore()
+    for i in range(8):
+        pose, _ = core.update_frame(sim_run.frames[i])
+    again, looming = core.update_frame(sim_run.frames[7])
+    assert again is pose and looming is None
+    assert core.counters.duplicates == 1 and core.counters.frames == 8
+
+
+def test_an_older_frame_is_late_not_stepped_and_gets_a_lost_pose(sim_run):
+    core = VoCore()
+    for i in range(10):
+        core.update_frame(sim_run.frames[i])
+    pose, looming = core.update_frame(sim_run.frames[4])
+    assert pose.seq == sim_run.frames[4].seq and pose.state is TrackingState.LOST and looming is None
+    assert core.counters.late == 1 and core.counters.frames == 10
+    pose, looming = core.update_frame(sim_run.frames[10])  # and the run goes on
+    assert pose.state is TrackingState.TRACKING and looming is not None and looming.valid
+
+
+def test_one_stray_frame_far_away_costs_nothing_a_restarted_source_one_frame(sim_run):
+    core = VoCore()
+    for i in range(10):
+        core.update_frame(sim_run.frames[i])
+    stray, _ = core.update_frame(_frame(sim_run, 3, seq=2**40))  # seq beyond 2**31 (a C int) too
+    assert stray.state is TrackingState.LOST
+    pose, looming = core.update_frame(sim_run.frames[10])
+    assert pose.state is TrackingState.TRACKING and looming is not None
+    assert core.counters.stale == 1 and core.counters.restarts == 0
+    # The source restarts: seqs from 0 again, stamped later. The first frame is held, the second confirms.
+    t0 = sim_run.frames[10].stamp_ns
+    first, _ = core.update_frame(_frame(sim_run, 0, seq=0, stamp_ns=t0 + 10**8))
+    second, _ = core.update_frame(_frame(sim_run, 1, seq=1, stamp_ns=t0 + 2 * 10**8))
+    assert first.state is TrackingState.LOST and core.counters.restarts == 1
+    assert second.state is TrackingState.INITIALIZING and np.allclose(second.T_world_cam[:3, 3], 0)
+
+
+def test_a_stamp_that_does_not_advance_gives_no_looming_cue(sim_run):
+    core = VoCore()
+    core.update_frame(sim_run.frames[0])
+    pose, looming = core.update_frame(_frame(sim_run, 1, stamp_ns=sim_run.frames[0].stamp_ns))
+    assert pose.seq == sim_run.frames[1].seq and looming is None
+    assert core.counters.stamp_backwards == 1
+
+
+def test_depth_maps_of_another_size_or_empty_are_not_used(sim_run):
+    core = VoCore()
+    core.update_frame(sim_run.frames[0])
+    h, w = sim_run.depth_mm[0].shape
+    for shape in [(0, w), (h // 2, w), (h, 0)]:
+        core.update_depth(
+            DepthMap.from_mm(np.full(shape, 30.0), seq=0, stamp_ns=0, encoding=DepthEncoding.FLOAT16)
+        )
+    assert core.counters.depth_size_mismatch == 3
+    for i in range(1, 6):  # an empty map at the previous seq once raised IndexError in sample_depth
+        core.update_frame(sim_run.frames[i])
+    assert core.counters.with_depth == 0
+
+
+def test_an_estimate_that_is_not_a_rigid_pose_is_not_published(sim_run, monkeypatch):
+    core = VoCore()
+    for i in range(8):
+        good, _ = core.update_frame(sim_run.frames[i])
+    real = core._vo.update
+
+    def broken(gray, depth_mm=None):
+        estimate = real(gray, depth_mm)
+        T = estimate.T_world_cam.copy()
+        T[0, 3] = np.nan
+        return dataclasses.replace(estimate, T_world_cam=T)
+
+    monkeypatch.setattr(core._vo, "update", broken)
+    pose, _ = core.update_frame(sim_run.frames[8])
+    assert pose.state is TrackingState.LOST and np.allclose(pose.T_world_cam, good.T_world_cam)
+    assert core.counters.invalid == 1
