@@ -13,10 +13,14 @@ from tests.fuzz.harness import CASES, REPORT_ENV, SECONDS, long_run
 def pytest_collection_modifyitems(config, items) -> None:
     # hypothesis imports mypy_extensions while it reports a failing case, which warns; with warnings as
     # errors that hid the failure behind an INTERNALERROR.
-    ignore = pytest.mark.filterwarnings("ignore:mypy_extensions.TypedDict is deprecated:DeprecationWarning")
+    marks = [
+        pytest.mark.filterwarnings("ignore:mypy_extensions.TypedDict is deprecated:DeprecationWarning"),
+        pytest.mark.filterwarnings("ignore:Generating overly large repr"),
+    ]
     for item in items:
         if "tests/fuzz/" in item.nodeid:
-            item.add_marker(ignore)
+            for mark in marks:
+                item.add_marker(mark)
 
 
 def pytest_terminal_summary(terminalreporter) -> None:

@@ -9,7 +9,6 @@ valid (random bytes, a field replaced by a random value) and only the kind of er
 
 from __future__ import annotations
 
-import dataclasses
 import math
 from typing import Any
 
@@ -49,12 +48,17 @@ R_BODY_CAM = np.array([[0.0, 0, 1], [1, 0, 0], [0, 1, 0]])
 DT_NS = 100_000_000
 
 
-@dataclasses.dataclass(frozen=True)
 class Payload:
-    stream: Stream
-    data: bytes
-    must_fail: tuple[str, ...] | None  # the decoder must name one of these fields (or a field under it)
-    kind: str
+    """A payload on a stream, and what the decoder must say about it (not a dataclass: hypothesis would
+    print a dataclass field by field, megabytes of image bytes included, where this repr is short)."""
+
+    __slots__ = ("stream", "data", "must_fail", "kind")
+
+    def __init__(self, stream: Stream, data: bytes, must_fail: tuple[str, ...] | None, kind: str) -> None:
+        self.stream = stream
+        self.data = data
+        self.must_fail = must_fail  # the decoder must name one of these fields (or a field under it)
+        self.kind = kind
 
     def __repr__(self) -> str:  # hypothesis prints failing cases: keep them readable
         head = self.data[:48]
@@ -161,8 +165,8 @@ def intrinsics(draw, width: int, height: int) -> np.ndarray:
 
 
 @st.composite
-def frames(draw, seq=seqs, stamp=stamps, hostile_K: bool = True) -> Frame:
-    image = draw(images())
+def frames(draw, seq=seqs, stamp=stamps, hostile_K: bool = True, image=None) -> Frame:
+    image = draw(image if image is not None else images())
     h, w = image.shape[:2]
     encoding = draw(st.sampled_from(list(FrameEncoding)))
     frame = Frame.from_image(
@@ -195,9 +199,12 @@ def lumen_tracks(draw, seq=seqs, stamp=stamps) -> LumenTracks:
 
 
 @st.composite
-def depth_maps(draw, seq=seqs, stamp=stamps) -> DepthMap:
-    h = draw(st.one_of(st.just(H), st.integers(0, 40)))
-    w = draw(st.one_of(st.just(W), st.integers(0, 40)))
+def depth_maps(draw, seq=seqs, stamp=stamps, shape=None) -> DepthMap:
+    if shape is not None:
+        h, w = draw(shape)
+    else:
+        h = draw(st.one_of(st.just(H), st.integers(0, 40)))
+        w = draw(st.one_of(st.just(W), st.integers(0, 40)))
     encoding = draw(st.sampled_from(list(DepthEncoding)))
     rng = np.random.default_rng(draw(st.integers(0, 2**32 - 1)))
     pattern = draw(st.sampled_from(["uniform", "zeros", "negative", "max", "bits"]))
