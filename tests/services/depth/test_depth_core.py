@@ -72,3 +72,72 @@ def test_the_service_publishes_depth_and_heading_on_a_fake_bus():
         stop.set()
         thread.join(5)
     assert bus.sent_messages(Stream.HEADING)[0].seq == 3
+
+
+def _frame_at(seq: int, stamp_ns: int, K=None) -> Frame:
+    frame = _frame(seq)
+    return Frame(
+        seq, stamp_ns, frame.width, frame.height, frame.encoding, frame.data, frame.K if K is None else K
+    )
+
+
+def _tracks_at(seq: int, stamp_ns: int, width: int = 64, height: int = 48) -> LumenTracks:
+    return LumenTracks(seq, stamp_ns, width, height, (LumenTrack(0, np.array([10.0, 10, 30, 30]), 0.9, 0),))
+
+
+def test_a_repeated_frame_or_lumens_never_joins_twice():
+    core = DepthCore(_depth)
+    core.update_frame(_frame(1))
+    assert core.update_lumens(_tracks(1)) is not None
+    assert core.update_lumens(_tracks(1)) is None  # the same lumens again
+    depth, heading = core.update_frame(_frame(1))  # the same frame again: its depth, no heading
+    assert depth.seq == 1 and heading is None
+    assert core.update_lumens(_tracks(1)) is None
+    assert core.counters.joined == 1 and core.counters.duplicates == 3
+    core.update_lumens(_tracks(2))
+    core.update_lumens(_tracks(2))  # waiting twice: the first copy waits
+    _, heading = core.update_frame(_frame(2))
+    assert heading is not None and core.counters.duplicates == 4 and core.counters.joined == 2
+
+
+def test_one_stray_frame_far_ahead_does_not_turn_away_the_lumens_that_wait_for_their_depth():
+    core = DepthCore(_depth)
+    core.update_frame(_frame(2**63 - 1))  # once made every later lumens look "older than any depth"
+    for seq in range(5):
+        assert core.update_lumens(_tracks(seq)) is None  # the detector is ahead of the depth network
+        _, heading = core.update_frame(_frame(seq))
+        assert heading is not None and heading.seq == seq
+
+
+def test_a_restarted_source_never_joins_its_frames_with_the_last_runs_lumens():
+    core = DepthCore(_depth)
+    core.update_lumens(_tracks_at(3, stamp_ns=1000))  # run A's lumens of seq 3; its depth never came
+    _, heading = core.update_frame(_frame_at(3, stamp_ns=9000))  # run B's frame 3
+    assert heading is None
+    heading = core.update_lumens(_tracks_at(3, stamp_ns=9000))
+    assert heading is not None and heading.stamp_ns == 9000
+
+
+def test_lumens_of_another_image_size_give_an_invalid_heading():
+    core = DepthCore(_depth)
+    core.update_frame(_frame(4))
+    heading = core.update_lumens(LumenTracks(4, 1004, 640, 480, _tracks(4).tracks))
+    assert heading is not None and not heading.valid and core.counters.size_mismatch == 1
+
+
+def test_rays_that_are_not_finite_give_an_invalid_heading_not_an_exception():
+    K = np.diag([5e-324, 5e-324, 1.0])  # passes the message's checks; K^-1 overflows
+    core = DepthCore(_depth)
+    core.update_frame(_frame_at(6, 1006, K=K))
+    heading = core.update_lumens(_tracks_at(6, 1006))
+    assert heading is not None and not heading.valid and core.counters.invalid == 1
+
+
+def test_a_depth_estimate_that_is_not_finite_is_published_with_no_depth_there():
+    def estimate(image):
+        depth = _depth(image)
+        depth[0, 0] = np.nan
+        return depth
+
+    depth, _ = DepthCore(estimate).update_frame(_frame(7))
+    assert np.isfinite(depth.depth_mm()).all() and depth.depth_mm()[0, 0] == 0
