@@ -58,6 +58,13 @@ def _add_up(sub) -> None:
         metavar="ENDPOINT",
         help="another host's endpoint that every child also dials, e.g. tcp/10.0.0.1:7447; repeatable",
     )
+    p.add_argument("--protocol", choices=("tcp", "tls"), default="tcp", help="Zenoh link protocol")
+    p.add_argument(
+        "--zenoh-config-dir",
+        default=None,
+        metavar="DIR",
+        help="each service loads DIR/<service>.json5 (the rendered configs of deploy/zenoh: mTLS, ACL)",
+    )
     p.add_argument("--dry-run", action="store_true", help="print the exact commands and exit")
 
 
@@ -94,6 +101,8 @@ def _cmd_up(args) -> int:
         listen_host=args.listen_host,
         peers=tuple(args.peer),
         ports=_port_range(args.port_base, only),
+        protocol=args.protocol,
+        zenoh_config_dir=args.zenoh_config_dir,
     )
     if args.dry_run:
         for command in commands:

@@ -72,13 +72,18 @@ def plan(
     python: str = sys.executable,
     listen_host: str = "127.0.0.1",
     peers: tuple[str, ...] = (),
+    protocol: str = "tcp",
+    zenoh_config_dir: str | None = None,
 ) -> list[ServiceCommand]:
     """The exact commands ``up`` runs. ``service_args`` adds flags to named services.
 
     For one host of a multi-host deployment, ``listen_host`` is the address the other hosts reach
     this one on (with fixed ``ports``) and ``peers`` the other hosts' endpoints, which every child
-    dials as well.
+    dials as well. For the secured deployment (``deploy/zenoh``), ``protocol`` is ``tls`` and each
+    child loads its own identity's config, ``<zenoh_config_dir>/<service>.json5``.
     """
+    if protocol not in ("tcp", "tls"):
+        raise ConfigError(f"protocol {protocol!r}: use tcp or tls")
     wanted = only or tuple(s for s in PIPELINE_ORDER if s != "recorder" or record)
     unknown = [s for s in wanted if s not in PIPELINE_ORDER]
     if unknown:
@@ -87,7 +92,7 @@ def plan(
         raise ConfigError("the recorder needs --record FILE")
     names = [s for s in PIPELINE_ORDER if s in wanted]
     ports = ports or free_ports(len(names))
-    endpoints = {name: f"tcp/{listen_host}:{port}" for name, port in zip(names, ports, strict=False)}
+    endpoints = {name: f"{protocol}/{listen_host}:{port}" for name, port in zip(names, ports, strict=False)}
     commands = []
     for name in names:
         argv = [
@@ -112,6 +117,11 @@ def plan(
             argv += ["--connect", endpoints[other]]
         for peer in peers:
             argv += ["--connect", peer]
+        if zenoh_config_dir:
+            config = Path(zenoh_config_dir) / f"{name}.json5"
+            if not config.is_file():
+                raise ConfigError(f"no Zenoh config for {name}: {config} (deploy/zenoh/README.md makes them)")
+            argv += ["--config", str(config)]
         if name == "source":
             argv += ["--source", source, *source_args]
             others = [n for n in names if n != "source"]

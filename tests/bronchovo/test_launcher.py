@@ -43,3 +43,16 @@ def test_service_args_reach_only_their_service():
 def test_bad_selections_are_config_errors(only, record, match):
     with pytest.raises(ConfigError, match=match):
         plan("images:x", only, record)
+
+
+def test_the_secured_plan_links_over_tls_and_gives_each_service_its_own_identity(tmp_path):
+    for name in ("source", "observer"):
+        (tmp_path / f"{name}.json5").write_text("{}")
+    source, observer = plan(
+        "images:x", ("source", "observer"), None, ports=[1, 2], protocol="tls", zenoh_config_dir=str(tmp_path)
+    )
+    assert source.listen == "tls/127.0.0.1:1" and "tls/127.0.0.1:1" in observer.argv
+    assert source.argv[source.argv.index("--config") + 1] == str(tmp_path / "source.json5")
+    assert observer.argv[observer.argv.index("--config") + 1] == str(tmp_path / "observer.json5")
+    with pytest.raises(ConfigError, match="no Zenoh config for detector"):
+        plan("images:x", ("detector",), None, ports=[1], protocol="tls", zenoh_config_dir=str(tmp_path))
