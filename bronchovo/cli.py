@@ -24,7 +24,9 @@ def _add_up(sub) -> None:
         formatter_class=argparse.ArgumentDefaultsHelpFormatter,
     )
     p.add_argument(
-        "--source", required=True, help="sim:SEED | images:DIR | video:FILE | camera:INDEX | mcap:FILE"
+        "--source",
+        default=None,
+        help="sim:SEED | images:DIR | video:FILE | camera:INDEX | mcap:FILE (when the source runs here)",
     )
     p.add_argument("--sim-duration", type=float, default=None, help="for sim: seconds of fly-through")
     p.add_argument("--only", default=None, help=f"comma-separated subset of {','.join(PIPELINE_ORDER)}")

@@ -60,7 +60,7 @@ def free_ports(n: int) -> list[int]:
 
 
 def plan(
-    source: str,
+    source: str | None,
     only: tuple[str, ...] | None,
     record: str | None,
     *,
@@ -91,6 +91,8 @@ def plan(
     if "recorder" in wanted and not record:
         raise ConfigError("the recorder needs --record FILE")
     names = [s for s in PIPELINE_ORDER if s in wanted]
+    if "source" in names and not source:
+        raise ConfigError("the source needs --source SPEC (or leave it out with --only)")
     ports = ports or free_ports(len(names))
     endpoints = {name: f"{protocol}/{listen_host}:{port}" for name, port in zip(names, ports, strict=False)}
     commands = []
