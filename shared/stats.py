@@ -1,4 +1,9 @@
-"""Per-stream counters that every service keeps and serves: received, dropped, errors, latency."""
+"""Per-stream counters that every service keeps and serves: received, dropped, errors, latency.
+
+A service's core keeps counters of its own (the depth join's duplicates, the VO's late frames, the
+observer's join): ``stats.attach("join", core.counters)`` serves them in the same snapshot, under
+``counters``, so that ``/health`` (which gathers every service's snapshot) shows them too.
+"""
 
 from __future__ import annotations
 
@@ -6,6 +11,7 @@ import collections
 import dataclasses
 import threading
 import time
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -58,7 +64,14 @@ class ServiceStats:
         self.service = service
         self.started_ns = time.time_ns()
         self._streams: dict[str, StreamCounters] = collections.defaultdict(StreamCounters)
+        self._attached: dict[str, Any] = {}
         self._lock = threading.Lock()
+
+    def attach(self, name: str, counters: Any | Callable[[], dict]) -> None:
+        """Serve a core's own counters under ``counters.<name>``: a dataclass of numbers (read at each
+        snapshot, so it stays live), or a callable that returns a dict."""
+        with self._lock:
+            self._attached[name] = counters
 
     def received(self, stream: str, stamp_ns: int | None = None, now_ns: int | None = None) -> None:
         with self._lock:
@@ -91,8 +104,18 @@ class ServiceStats:
 
     def snapshot(self) -> dict[str, Any]:
         with self._lock:
-            return {
+            out = {
                 "service": self.service,
                 "uptime_s": (time.time_ns() - self.started_ns) / 1e9,
                 "streams": {name: c.snapshot() for name, c in sorted(self._streams.items())},
             }
+            attached = dict(self._attached)
+        if attached:  # read outside the lock: a callable may take its own
+            out["counters"] = {name: _plain(c) for name, c in sorted(attached.items())}
+        return out
+
+
+def _plain(counters: Any) -> dict:
+    if dataclasses.is_dataclass(counters):
+        return dataclasses.asdict(counters)
+    return dict(counters() if callable(counters) else counters)

@@ -75,3 +75,17 @@ def test_a_jpeg_is_refused_at_decode_when_its_header_disagrees_with_the_frame():
         Frame(0, 1, good.width + 1, good.height, FrameEncoding.JPEG, good.data, good.K)
     with pytest.raises(ValueError, match="not a JPEG"):
         Frame(0, 1, good.width, good.height, FrameEncoding.JPEG, b"\xff\xd8 not a jpeg", good.K)
+
+
+def test_a_cores_own_counters_are_served_with_the_streams():
+    from services.depth.core import JoinCounters
+
+    bus = FakeBus("depth")
+    counters = JoinCounters()
+    bus.stats.attach("join", counters)
+    bus.stats.attach("extra", lambda: {"n": 3})
+    counters.duplicates += 2  # live: read at each snapshot
+    snapshot = bus.cluster_health()["depth"]["stats"]
+    assert snapshot["counters"]["join"]["duplicates"] == 2
+    assert snapshot["counters"]["extra"] == {"n": 3}
+    assert "counters" not in FakeBus("other").snapshot()
