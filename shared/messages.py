@@ -176,9 +176,23 @@ def jpeg_size(data: bytes) -> tuple[int, int] | None:
     return None
 
 
+# Intrinsics no camera has: beyond these, K^-1 and the rays through it overflow or lose all precision.
+MIN_FOCAL_PX, MAX_FOCAL_PX, MAX_OFFSET_PX = 1e-3, 1e6, 1e6
+
+
 def _check_K(K: np.ndarray) -> None:
     check(K[2, 0] == 0 and K[2, 1] == 0 and K[2, 2] == 1, "K", "last row must be [0, 0, 1]")
     check(K[0, 0] > 0 and K[1, 1] > 0, "K", "focal lengths must be positive")
+    check(
+        MIN_FOCAL_PX <= K[0, 0] <= MAX_FOCAL_PX and MIN_FOCAL_PX <= K[1, 1] <= MAX_FOCAL_PX,
+        "K",
+        f"focal lengths must lie in [{MIN_FOCAL_PX}, {MAX_FOCAL_PX:g}] px",
+    )
+    check(
+        bool(np.all(np.abs([K[0, 1], K[0, 2], K[1, 2]]) <= MAX_OFFSET_PX)),
+        "K",
+        f"skew and principal point must lie within {MAX_OFFSET_PX:g} px",
+    )
 
 
 def _check_rotation(R: np.ndarray, name: str) -> None:

@@ -225,3 +225,14 @@ def test_a_rotation_block_of_huge_entries_is_refused_without_overflow():
     T[:3, :3] *= 1e300
     raw["T_world_cam"] = codec.Array(("float64",), (4, 4)).encode(T)
     assert _error(TruthPose, raw).field == "T_world_cam"  # and no RuntimeWarning (warnings are errors)
+
+
+@pytest.mark.parametrize(
+    "entry, value", [((0, 0), 5e-324), ((1, 1), 1e300), ((0, 2), -1e300), ((0, 1), 1e7), ((1, 1), 1e-4)]
+)
+def test_intrinsics_no_camera_has_are_refused(entry, value):
+    raw = _raw(every_message()[0])
+    K = every_message()[0].K.copy()
+    K[entry] = value
+    raw["K"] = codec.Array(("float64",), (3, 3)).encode(K)
+    assert _error(Frame, raw).field == "K"

@@ -76,9 +76,10 @@ def test_the_service_publishes_depth_and_heading_on_a_fake_bus():
 
 def _frame_at(seq: int, stamp_ns: int, K=None) -> Frame:
     frame = _frame(seq)
-    return Frame(
-        seq, stamp_ns, frame.width, frame.height, frame.encoding, frame.data, frame.K if K is None else K
-    )
+    frame = Frame(seq, stamp_ns, frame.width, frame.height, frame.encoding, frame.data, frame.K)
+    if K is not None:  # past the message's own checks: the core must not rely on them alone
+        object.__setattr__(frame, "K", K)
+    return frame
 
 
 def _tracks_at(seq: int, stamp_ns: int, width: int = 64, height: int = 48) -> LumenTracks:
@@ -126,7 +127,7 @@ def test_lumens_of_another_image_size_give_an_invalid_heading():
 
 
 def test_rays_that_are_not_finite_give_an_invalid_heading_not_an_exception():
-    K = np.diag([5e-324, 5e-324, 1.0])  # passes the message's checks; K^-1 overflows
+    K = np.diag([5e-324, 5e-324, 1.0])  # K^-1 overflows (decode refuses such a K now, too)
     core = DepthCore(_depth)
     core.update_frame(_frame_at(6, 1006, K=K))
     heading = core.update_lumens(_tracks_at(6, 1006))
