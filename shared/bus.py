@@ -220,12 +220,10 @@ class ZenohBus(BusBase):
         for reply in self.session.get(self.keys.latest(stream), timeout=timeout):
             if reply.ok is None:
                 continue
-            try:
-                return decode(stream, reply.ok.payload.to_bytes())
-            except MessageError as exc:
-                log.warning(
-                    "%s: unreadable answer to a query for the latest %s: %s", self.service, stream, exc
-                )
+            answer = Received(str(reply.ok.key_expr), reply.ok.payload.to_bytes(), time.time_ns())
+            message = self._decode(stream, answer)  # a bad answer is counted and logged like a bad message
+            if message is not None:
+                return message
         return None
 
     def cluster_health(self, timeout: float = 0.5) -> dict[str, dict]:

@@ -65,9 +65,16 @@ class FakeBus(BusBase):
         self.latest_providers = getattr(self, "latest_providers", {}) | {stream: latest}
 
     def query_latest(self, stream: Stream, timeout: float = 1.0) -> Message | None:
-        """What a test put in ``latest_providers`` (another service's ``serve_latest``), else None."""
+        """What a test put in ``latest_providers`` (another service's ``serve_latest``), else None.
+
+        The answer goes over the wire format, as the real one does, and a bad one is counted and
+        dropped like any bad message.
+        """
         provider = getattr(self, "latest_providers", {}).get(stream)
-        return None if provider is None else provider()
+        message = None if provider is None else provider()
+        if message is None:
+            return None
+        return self._decode(stream, Received(self.keys.latest(stream), message.to_msgpack(), time.time_ns()))
 
     def sent_messages(self, stream: Stream) -> list[Message]:
         from shared.messages import decode

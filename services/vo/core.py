@@ -52,6 +52,7 @@ log = logging.getLogger(__name__)
 DEPTH_WINDOW = 8  # depth maps kept, by seq
 DEPTH_LAG = 3  # how many frames older than wanted a depth map may be
 RESTART_SEQS = 64  # a frame this many seqs from the last belongs to another run
+MAX_START_MM = 1e6  # a fused position this far out is no place to resume from (the observer's own bound)
 
 
 @dataclasses.dataclass
@@ -96,8 +97,17 @@ class VoCore:
         self._K = None
 
     def start_from(self, T_world_cam: np.ndarray) -> None:
-        """Start the next VO at this pose instead of the origin (a restart, continuing the fused pose)."""
-        self._start = np.array(T_world_cam, dtype=np.float64)
+        """Start the next VO at this pose instead of the origin (a restart, continuing the fused pose).
+
+        A pose that is not rigid, or farther out than ``MAX_START_MM``, is not one to continue from
+        (counted ``invalid``): the VO starts at the origin, as on a cold start.
+        """
+        T = np.array(T_world_cam, dtype=np.float64)
+        if not is_rigid(T) or np.abs(T[:3, 3]).max() > MAX_START_MM:
+            self.counters.invalid += 1
+            log.warning("vo: not resuming from a pose at %s: no tip is there", T[:3, 3])
+            return
+        self._start = T
 
     def update_depth(self, depth: DepthMap) -> None:
         depth_mm = depth.depth_mm()

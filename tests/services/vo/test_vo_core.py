@@ -147,3 +147,15 @@ def test_an_estimate_that_is_not_a_rigid_pose_is_not_published(sim_run, monkeypa
     pose, _ = core.update_frame(sim_run.frames[8])
     assert pose.state is TrackingState.LOST and np.allclose(pose.T_world_cam, good.T_world_cam)
     assert core.counters.invalid == 1
+
+
+def test_a_start_pose_no_tip_can_have_is_refused(sim_run):
+    core = VoCore()
+    far = np.eye(4)
+    far[:3, 3] = [1e300, 0, 0]
+    core.start_from(far)
+    not_rigid = np.eye(4) * 2
+    core.start_from(not_rigid)
+    assert core.counters.invalid == 2
+    pose, _ = core.update_frame(sim_run.frames[0])
+    assert np.allclose(pose.T_world_cam[:3, 3], 0)  # at the origin, as on a cold start
