@@ -8,8 +8,11 @@ negative, zero or huge.
 
 from __future__ import annotations
 
+import time
+
 import cv2
 import numpy as np
+import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
@@ -104,8 +107,9 @@ def assert_sane_after_clean_run(published) -> None:
     assert [p.seq - CLEAN_SEQ for p in poses] == list(range(len(CLEAN_IMAGES)))
     tracked = [p for p in poses if p.state is TrackingState.TRACKING]
     assert len(tracked) >= 5, [p.state.value for p in poses]
-    # the camera moves forward: along its z, the world's x (the paper's body frame)
-    assert tracked[-1].T_world_cam[0, 3] > tracked[0].T_world_cam[0, 3]
+    # the camera moves as the scene says, mostly forward along its z: seen in the world, wherever it started
+    moved = tracked[-1].T_world_cam[:3, 3] - tracked[0].T_world_cam[:3, 3]
+    assert moved @ (tracked[0].T_world_cam[:3, :3] @ [0.8, 0.3, 1.5]) > 0, moved
     cues = [m for m in published.get(Stream.LOOMING, []) if CLEAN_SEQ < m.seq < CLEAN_SEQ + len(CLEAN_IMAGES)]
     assert len(cues) >= len(CLEAN_IMAGES) - 2 and all(c.valid for c in cues)
     assert np.median([c.rho_dot_median for c in cues]) > 0  # insertion looms outward
@@ -129,3 +133,26 @@ def test_the_clean_run_alone_is_tracked():
     bus = FakeBus("vo")
     run_clean(bus, VoCore())
     assert_sane_after_clean_run(check_published_decode(bus))
+
+
+now_stamps = st.integers(-(10**9), 10**9).map(lambda d: time.time_ns() + d)  # this run's, to the VO
+
+
+# services/vo/service.py logs np.round(state.p_hat, 1), which overflows (a RuntimeWarning, harmless in
+# the service) for a position near 1.8e308: reported; only that warning is let through, and only here.
+@pytest.mark.filterwarnings("ignore:overflow encountered in multiply:RuntimeWarning")
+@fuzz_settings(40, deadline_ms=6000)
+@given(state=hs.fused_states(stamp=now_stamps), served=st.booleans())
+@counted("vo/state (resume query)")
+def test_a_restarted_vo_resumes_from_any_fused_state_it_is_served_and_still_tracks(state, served):
+    from services.vo.service import resume_from_fused_pose
+
+    bus, core = FakeBus("vo"), VoCore()
+    if served:
+        bus.serve_latest(Stream.STATE, lambda: state)
+    resume_from_fused_pose(bus, core)
+    run_clean(bus, core)
+    published = check_published_decode(bus)
+    assert_sane_after_clean_run(published)
+    start = published[Stream.VO][0].T_world_cam[:3, 3]
+    assert np.abs(start).max() <= 1e6  # never resumed from a place no tip can be
