@@ -10,7 +10,12 @@ from shared.messages import Frame, LumenTrack, LumenTracks
 
 
 class DetectorCore:
-    """``update(frame) -> LumenTracks``: detect, then SORT, every frame (even with no detections)."""
+    """``update(frame) -> LumenTracks``: detect, then SORT, every frame (even with no detections).
+
+    Frames are tracked in the order they arrive; seqs and stamps are only copied (SORT steps per
+    frame, not per unit of time). A repeated frame is tracked again and gives a second lumens
+    message of its seq, which the depth join drops as a duplicate.
+    """
 
     def __init__(self, detector: LumenDetector, sort: SortParams | None = None) -> None:
         self.detector = detector
