@@ -21,7 +21,9 @@ which ``/health`` shows under ``observer.join``):
   of the last step), or at an older seq but with a newer stamp than the last
   step (a restarted source), is *held*. Held messages become a new run once
   they confirm each other: two inputs for one seq, or ``CONFIRM_SEQS`` seqs
-  within ``RESTART_SEQS`` of each other. Behind, the estimate then starts over
+  within ``RESTART_SEQS`` of each other, all stamped after the last step (so
+  one input lagging far behind, its stamps old, never confirms a restart).
+  Behind, the estimate then starts over
   (``restarts``: a looping or restarted source); ahead, the run jumps
   (``jumps``: the pipeline stalled). A held message that is not confirmed
   within ``HOLD_S`` is dropped as ``stale``, so one stray message (a replayed
@@ -99,7 +101,9 @@ SpeedCue = Literal["speed_mm_s", "rho_dot_median", "rho_rate_median"]
 INPUTS = ("vo", "heading", "looming")
 PENDING_MAX = 256  # seqs waiting for their join; beyond this the oldest is stepped at once
 RESTART_SEQS = 64  # a message this many seqs from the last step belongs to another run, not this one
-CONFIRM_SEQS = 3  # held seqs (near each other) that confirm a new run; or two inputs of one seq
+CONFIRM_SEQS = (
+    3  # held seqs (near each other, stamped later) that confirm a new run; or two inputs of one seq
+)
 HOLD_S = 1.0  # wall time a held message waits for its run to be confirmed
 HOLD_MAX = 32  # held messages kept at most
 STEPPED_MEMORY = 2 * RESTART_SEQS  # stepped seqs whose inputs are remembered, to tell duplicates from late
@@ -224,7 +228,8 @@ class ObserverCore:
             self.counters.stale += 1
         run = [(t, f, m) for t, f, m in self._held if abs(m.seq - message.seq) <= RESTART_SEQS]
         same_seq = {f for _, f, m in run if m.seq == message.seq}
-        if len(same_seq) < 2 and len({m.seq for _, _, m in run}) < CONFIRM_SEQS:
+        newer = [m for _, _, m in run if m.stamp_ns > self._last_stamp_ns]
+        if len(same_seq) < 2 and len({m.seq for m in newer}) < CONFIRM_SEQS:
             return self.poll(now_s)
         self._held = [h for h in self._held if all(h is not r for r in run)]
         self.counters.stale += len(self._held)  # of yet another run: dropped with this one's start

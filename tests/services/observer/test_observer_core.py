@@ -287,3 +287,19 @@ def test_an_estimate_starts_at_its_first_position_measurement():
     core = ObserverCore(ObserverConfig())
     out = _run(core, _frame_messages(100, stamp_ns=10**9, p=(40.0, -3.0, 2.0)))
     np.testing.assert_allclose(out[-1].p_hat, (40.0, -3.0, 2.0), atol=0.5)
+
+
+def test_one_input_lagging_far_behind_never_restarts_the_estimate():
+    clock = Clock()
+    core = ObserverCore(clock=clock)
+    for seq in range(200, 300):
+        clock.now += 0.1
+        _run(core, _frame_messages(seq, p=(seq * 0.1, 0, 0)))
+    for seq in range(100, 110):  # a stalled publisher's backlog: old seqs, old stamps, one input
+        clock.now += 0.1
+        assert core.update(_heading(seq)) == []
+    (state,) = _run(core, _frame_messages(300, p=(30.0, 0, 0)))
+    assert state.seq == 300 and np.linalg.norm(state.p_hat - [30.0, 0, 0]) < 5.0
+    clock.now += 2.0
+    core.poll()
+    assert core.counters.restarts == 0 and core.counters.stale == 10
