@@ -204,7 +204,7 @@ def fused_positions(recordings: list[Path]) -> list[tuple[int, int, np.ndarray]]
 def max_step_mm(
     states: list[tuple[int, int, np.ndarray]], result: dict, after_s: float = 3.0
 ) -> float | None:
-    """The largest jump of the fused position between consecutive states, from the kill until
+    """The largest jump of the fused position per frame between recorded states, from the kill until
     ``after_s`` after the pipeline resumed: a restart must not move the estimate (a source restart
     is a new fly-through, so it is not asked)."""
     if result["resumed_s"] is None:
@@ -212,7 +212,12 @@ def max_step_mm(
     t0 = result["killed_wall_ns"]
     t1 = t0 + int((result["resumed_s"] + after_s) * 1e9)
     window = [r for r in states if t0 <= r[0] <= t1]
-    steps = [float(np.linalg.norm(b[2] - a[2])) for a, b in zip(window, window[1:], strict=False)]
+    # Per frame: across a gap (the observer's or the recorder's own outage) the tip really moved.
+    steps = [
+        float(np.linalg.norm(b[2] - a[2])) / (b[1] - a[1])
+        for a, b in zip(window, window[1:], strict=False)
+        if b[1] > a[1]
+    ]
     return max(steps, default=0.0)
 
 
@@ -227,7 +232,7 @@ def main(victims: tuple[str, ...], seed: int, json_path: str | None) -> int:
     report = run_drill(victims, seed)
     print(
         "| victim | /pose noticed (s) | respawned (s) | alive again (s) | resumed after alive (s) | "
-        "kill to resumed (s) | largest fused step (mm) | statuses while down |"
+        "kill to resumed (s) | largest fused step (mm/frame) | statuses while down |"
     )
     print("| --- | --- | --- | --- | --- | --- | --- | --- |")
     for r in report["victims"]:

@@ -47,6 +47,9 @@ def test_the_killed_recorders_file_is_readable_and_the_new_one_is_separate(drill
     assert len(drill["recordings"]) == 2, drill["recordings"]
 
 
-def test_a_restarted_vo_continues_from_the_fused_pose(drill):
-    r = _victim(drill, "vo")
-    assert r["max_state_step_mm"] < 5.0, f"the fused position jumped {r['max_state_step_mm']:.1f} mm"
+@pytest.mark.parametrize("name", ("vo", "observer"))
+def test_a_restart_does_not_move_the_fused_pose(drill, name):
+    # A restarted VO resumes from the fused pose, a restarted observer from the VO's position; the
+    # tip moves about 1 mm per frame here, and either starting over at the origin jumps 10-40 mm.
+    step = _victim(drill, name)["max_state_step_mm"]
+    assert step < 5.0, f"after {name} restarted the fused position jumped {step:.1f} mm in one frame"
