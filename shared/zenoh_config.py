@@ -118,12 +118,22 @@ def keyspace_from(args: argparse.Namespace, env: Mapping[str, str] | None = None
     )
 
 
+# Zenoh allocates a link's transmit batches lazily, on its first message. A large message (a raw
+# frame spans several 64 KB batches) published with CongestionControl.DROP onto a link that has
+# not sent yet can then run out of its wait budget on a loaded machine and be dropped: seen as the
+# recorder missing frame 0 while detector and depth, whose links had warmed up, got it. The
+# batches are allocated when the link opens instead (about 1 MB per link); --cfg can still choose.
+TX_ALLOCATION_KEY = "transport/link/tx/queue/allocation/mode"
+
+
 def build_zenoh_config(settings: Mapping[str, Any]):
     """A zenoh.Config from :func:`zenoh_settings` output."""
     import zenoh  # imported here so the settings logic stays testable without zenoh
 
     try:
         conf = zenoh.Config.from_file(settings["config_file"]) if settings["config_file"] else zenoh.Config()
+        if json.loads(conf.get_json(TX_ALLOCATION_KEY)) == "lazy":
+            conf.insert_json5(TX_ALLOCATION_KEY, json.dumps("init"))
         conf.insert_json5("mode", json.dumps(settings["mode"]))
         conf.insert_json5("scouting/multicast/enabled", json.dumps(settings["multicast"]))
         if settings["connect"]:

@@ -77,3 +77,12 @@ def test_build_config_applies_settings():
     assert conf.get_json("scouting/multicast/enabled") == "false"
     with pytest.raises(ConfigError):
         build_zenoh_config(settings | {"cfg": [("not/a/real/key", "1")]})
+
+
+def test_transmit_batches_are_allocated_when_a_link_opens_unless_a_flag_says_otherwise():
+    from shared.zenoh_config import TX_ALLOCATION_KEY, build_zenoh_config
+
+    conf = build_zenoh_config(zenoh_settings(_args(), env={}))
+    assert conf.get_json(TX_ALLOCATION_KEY) == '"init"'
+    settings = zenoh_settings(_args("--cfg", f'{TX_ALLOCATION_KEY}:"lazy"'), env={})
+    assert build_zenoh_config(settings).get_json(TX_ALLOCATION_KEY) == '"lazy"'
