@@ -36,9 +36,13 @@ which ``/health`` shows under ``observer.join``):
   later step would otherwise integrate nothing) and one in the past cannot
   make it coast. A stamp equal to the previous one integrates nothing;
 - a measurement that is not finite, or beyond ``MAX_MEASUREMENT`` (1 km, or
-  1 km/s: no VO or looming cue means that), is ``invalid`` and left out of
-  its step; should the estimate itself ever stop being finite, it is started
-  afresh (``diverged``) and that step publishes nothing.
+  1 km/s: no VO or looming cue means that), or a heading behind the camera
+  (``d_cam`` z <= 0: every ray through the image has z > 0, so every
+  vanishing direction does), is ``invalid`` and left out of its step. (One
+  such heading once set the estimate exactly opposite the true direction,
+  where the gradient law has no gradient, and it never turned back); should
+  the estimate itself ever stop being finite, it is started afresh
+  (``diverged``) and that step publishes nothing.
 
 Measurements (the paper's ``p_m``, ``d_m``, ``v_tilde``):
 
@@ -323,7 +327,10 @@ class ObserverCore:
             R_world_cam = self._R_last_vo = p.vo.T_world_cam[:3, :3]
         d_m = None
         if p.heading is not None and p.heading.valid:
-            d_m = (R_world_cam if R_world_cam is not None else self._R_last_vo) @ p.heading.d_cam
+            if p.heading.d_cam[2] > 0:
+                d_m = (R_world_cam if R_world_cam is not None else self._R_last_vo) @ p.heading.d_cam
+            else:  # behind the camera: no ray through the image has z <= 0, so no vanishing point does
+                c.invalid += 1
         v_tilde = None
         if p.looming is not None and p.looming.valid:
             v_tilde = getattr(p.looming, self.config.speed_cue)

@@ -303,3 +303,14 @@ def test_one_input_lagging_far_behind_never_restarts_the_estimate():
     clock.now += 2.0
     core.poll()
     assert core.counters.restarts == 0 and core.counters.stale == 10
+
+
+def test_a_heading_behind_the_camera_is_invalid_and_cannot_trap_the_estimate_backwards():
+    core = ObserverCore(clock=Clock())
+    # d_cam (0, 0, -1) once initialised d_hat at exactly -x, the antipode of every later heading,
+    # where the gradient law has no gradient: it stayed there.
+    (state,) = _run(core, [_vo(0), _heading(0, d_cam=(0.0, 0.0, -1.0)), _looming(0)])
+    assert core.counters.invalid == 1
+    for seq in range(1, 20):
+        (state,) = _run(core, _frame_messages(seq, p=(seq * 0.5, 0, 0)))
+    assert state.d_hat @ [1.0, 0, 0] > np.cos(np.radians(2))
