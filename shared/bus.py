@@ -7,6 +7,7 @@ this surface only: receive, decode, update, encode, put.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 import logging
@@ -91,6 +92,8 @@ class Bus(Protocol):
 
     def sync_dropped(self) -> None: ...
 
+    def guard(self, stream: Stream, seq: int) -> contextlib.AbstractContextManager: ...
+
     def subscribe(self, stream: Stream, capacity: int | None = None) -> Inbox: ...
 
     def wait(self, timeout: float) -> bool: ...
@@ -161,6 +164,19 @@ class BusBase:
         n = self.stats.decode_error(stream.value)
         if n <= LOG_FIRST or n % LOG_EVERY == 0:
             log.warning("%s: dropped bad message #%d on %s: %s", self.service, n, item.key, exc)
+
+    @contextlib.contextmanager
+    def guard(self, stream: Stream, seq: int):
+        """Run a core's update on one decoded message; if it raises, count it (``update_errors``),
+        log it (rate-limited, with the trace the first time) and go on: the fuzzer's fixes keep the
+        cores from raising, and this keeps a service up for what no fuzzer found."""
+        try:
+            yield
+        except Exception as exc:
+            n = self.stats.update_error(stream.value)
+            if n <= LOG_FIRST or n % LOG_EVERY == 0:
+                log.error("%s: update failed on %s %d (#%d): %s", self.service, stream.value, seq, n, exc,
+                          exc_info=n == 1)  # fmt: skip
 
     def sync_dropped(self) -> None:
         for name, inbox in self._inboxes.items():

@@ -27,6 +27,7 @@ class StreamCounters:
     published: int = 0
     dropped: int = 0
     decode_errors: int = 0
+    update_errors: int = 0  # messages that decoded but made the service's core raise
     latencies_ms: collections.deque = dataclasses.field(
         default_factory=lambda: collections.deque(maxlen=LATENCY_WINDOW)
     )
@@ -49,6 +50,7 @@ class StreamCounters:
             "published": self.published,
             "dropped": self.dropped,
             "decode_errors": self.decode_errors,
+            "update_errors": self.update_errors,
             "rate_hz": self.rate_hz(time.monotonic()),
         }
         if lat.size:
@@ -87,6 +89,12 @@ class ServiceStats:
             c = self._streams[stream]
             c.published += 1
             c.recent_s.append(time.monotonic())
+
+    def update_error(self, stream: str) -> int:
+        with self._lock:
+            c = self._streams[stream]
+            c.update_errors += 1
+            return c.update_errors
 
     def decode_error(self, stream: str) -> int:
         with self._lock:

@@ -18,4 +18,5 @@ def run(bus: Bus, core: DetectorCore, stop: threading.Event) -> None:
             continue
         frame = bus.decode_frame(item)
         if frame is not None:
-            bus.publish(Stream.LUMENS, core.update(frame))
+            with bus.guard(Stream.FRAME, frame.seq):
+                bus.publish(Stream.LUMENS, core.update(frame))

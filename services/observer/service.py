@@ -38,6 +38,7 @@ def health_report(bus: Bus, core: ObserverCore, trajectory: TrajectoryLog) -> di
 def run(bus: Bus, core: ObserverCore, trajectory: TrajectoryLog, stop: threading.Event) -> None:
     inboxes = {stream: bus.subscribe(stream) for stream in INPUT_STREAMS}
     bus.serve_latest(Stream.STATE, trajectory.latest)
+    bus.stats.attach("join", core.counters)
     bus.announce()
     while not stop.is_set():
         busy = False
@@ -46,7 +47,8 @@ def run(bus: Bus, core: ObserverCore, trajectory: TrajectoryLog, stop: threading
                 busy = True
                 message = bus.decode(stream, item)
                 if message is not None:
-                    _publish(bus, trajectory, core.update(message))
+                    with bus.guard(stream, message.seq):
+                        _publish(bus, trajectory, core.update(message))
         _publish(bus, trajectory, core.poll())
         if not busy:
             bus.wait(POLL_S)

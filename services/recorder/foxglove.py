@@ -56,8 +56,16 @@ class FoxgloveMessage:
     payload: bytes
 
 
+# Foxglove's Timestamp.sec is a uint32 (until 2106); our stamps are int64 ns, valid far beyond.
+_MAX_SEC = 2**32 - 1
+
+
 def _stamp(stamp_ns: int) -> fg.Timestamp:
-    return fg.Timestamp(sec=stamp_ns // 1_000_000_000, nsec=stamp_ns % 1_000_000_000)
+    """The stamp as Foxglove's; one past its range is clamped (the raw message keeps the exact one)."""
+    sec, nsec = divmod(stamp_ns, 1_000_000_000)
+    return (
+        fg.Timestamp(sec=_MAX_SEC, nsec=999_999_999) if sec > _MAX_SEC else fg.Timestamp(sec=sec, nsec=nsec)
+    )
 
 
 def _encode(topic: str, message) -> FoxgloveMessage:

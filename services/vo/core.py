@@ -96,6 +96,12 @@ class VoCore:
         """Forget the camera: the next frame starts a new VO and looming pair."""
         self._K = None
 
+    def restart_here(self) -> None:
+        """Start over on the next frame (a new map) at the last pose, not at the origin."""
+        if self._prev is not None:
+            self.start_from(self._prev[1].T_world_cam)
+        self.reset()
+
     def start_from(self, T_world_cam: np.ndarray) -> None:
         """Start the next VO at this pose instead of the origin (a restart, continuing the fused pose).
 

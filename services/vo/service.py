@@ -43,11 +43,13 @@ def run(bus: Bus, core: VoCore, stop: threading.Event) -> None:
     frames = bus.subscribe(Stream.FRAME)
     depths = bus.subscribe(Stream.DEPTH)
     resume_from_fused_pose(bus, core)
+    bus.stats.attach("vo", core.counters)
     bus.announce()
     while not stop.is_set():
         while (item := depths.pop()) is not None:
             if (depth := bus.decode(Stream.DEPTH, item)) is not None:
-                core.update_depth(depth)
+                with bus.guard(Stream.DEPTH, depth.seq):
+                    core.update_depth(depth)
         item = frames.pop()
         if item is None:
             bus.wait(0.1)  # sleep only when there is nothing left to do
@@ -55,13 +57,14 @@ def run(bus: Bus, core: VoCore, stop: threading.Event) -> None:
         frame = bus.decode_frame(item)
         if frame is None:
             continue
-        try:
-            pose, looming = core.update_frame(frame)
-        except cv2.error as exc:  # e.g. a frame of another size with the same K: start the VO over
-            log.warning("vo: frame %d broke the VO (%s); restarting it", frame.seq, exc)
-            bus.stats.decode_error(Stream.FRAME.value)
-            core.reset()
-            continue
-        bus.publish(Stream.VO, pose)
-        if looming is not None:
-            bus.publish(Stream.LOOMING, looming)
+        with bus.guard(Stream.FRAME, frame.seq):
+            try:
+                pose, looming = core.update_frame(frame)
+            except cv2.error:
+                # OpenCV refused this frame's geometry: the next frame starts a new map, at the pose
+                # the VO had reached (not the origin), and the guard counts and logs the failure.
+                core.restart_here()
+                raise
+            bus.publish(Stream.VO, pose)
+            if looming is not None:
+                bus.publish(Stream.LOOMING, looming)

@@ -18,7 +18,7 @@ from hypothesis import strategies as st
 from services.recorder.reading import iter_recorded
 from services.recorder.service import RecorderConfig, run
 from shared.fake_bus import FakeBus
-from shared.messages import Stream, decode
+from shared.messages import Stream
 from tests.fuzz import strategies as hs
 from tests.fuzz.harness import LogCapture, bus_logs, counted, expected_logged, fuzz_settings, verdict
 from tests.helpers import wait_until
@@ -77,17 +77,10 @@ def test_the_recorder_survives_hostile_input_and_records_every_good_message(tmp_
         thread.join(10.0)
         assert not thread.is_alive()
         assert len(logs.warnings()) == expected_logs
-        # Known (services/recorder/foxglove.py, reported): a Foxglove Timestamp's seconds are uint32,
-        # so a message stamped 2**32 s or later has no view, and each one logs a traceback. Any other
-        # failure is a finding.
-        beyond = {
-            f"of {stream.value} {decode(stream, payload).seq}"
-            for stream, payload in good
-            if decode(stream, payload).stamp_ns >= 2**32 * 10**9
-        }
+        # Every valid message gets its Foxglove views (stamps past Foxglove's uint32 seconds are
+        # clamped there); a view that fails is a finding.
         failures = [r.getMessage() for r in recorder_logs.records if r.exc_info]
-        unexplained = [f for f in failures if not any(f.endswith(b) for b in beyond)]
-        assert not unexplained, unexplained[:3]
+        assert not failures, failures[:3]
 
     recorded = [(stream, payload) for _, stream, payload, _, _ in iter_recorded(out) if stream is not None]
     assert recorded == good

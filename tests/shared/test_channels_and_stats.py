@@ -89,3 +89,18 @@ def test_a_cores_own_counters_are_served_with_the_streams():
     assert snapshot["counters"]["join"]["duplicates"] == 2
     assert snapshot["counters"]["extra"] == {"n": 3}
     assert "counters" not in FakeBus("other").snapshot()
+
+
+def test_a_core_that_raises_is_counted_logged_and_the_service_goes_on(caplog):
+    from shared.fake_bus import FakeBus
+    from shared.messages import Stream
+
+    bus = FakeBus("depth")
+    for seq in range(3):
+        with bus.guard(Stream.FRAME, seq):
+            raise ValueError("a case no fuzzer found")
+    with bus.guard(Stream.FRAME, 3):
+        pass  # a good message afterwards goes through untouched
+    assert bus.stats.snapshot()["streams"]["frame"]["update_errors"] == 3
+    errors = [r for r in caplog.records if "update failed on frame" in r.getMessage()]
+    assert len(errors) == 3 and errors[0].exc_info and not errors[1].exc_info
