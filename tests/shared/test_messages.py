@@ -24,6 +24,7 @@ from shared.messages import (
     parse_streams,
     to_plain,
 )
+from tests.fuzz.strategies import msgpack_values  # nested msgpack-able values
 from tests.helpers import every_message
 
 
@@ -153,24 +154,6 @@ def test_parse_streams():
         parse_streams("frame,nope")
 
 
-# msgpack-able values, nested; the fuzzer mixes them with valid messages' maps.
-_leaves = st.one_of(
-    st.none(),
-    st.booleans(),
-    st.integers(-(2**63), 2**64 - 1),
-    st.floats(),
-    st.text(max_size=20),
-    st.binary(max_size=64),
-)
-_values = st.recursive(
-    _leaves,
-    lambda inner: st.one_of(
-        st.lists(inner, max_size=4), st.dictionaries(st.text(max_size=8), inner, max_size=4)
-    ),
-    max_leaves=12,
-)
-
-
 @settings(max_examples=300, deadline=None)
 @given(payload=st.binary(max_size=256), stream=st.sampled_from(list(Stream)))
 def test_random_bytes_raise_only_message_error(payload, stream):
@@ -184,15 +167,18 @@ def test_mutated_maps_raise_only_message_error(index, data):
     message = every_message()[index]
     raw = _raw(message)
     key = data.draw(st.sampled_from(sorted(raw)))
-    raw[key] = data.draw(_values)
+    raw[key] = data.draw(msgpack_values)
     if data.draw(st.booleans()):
-        raw[data.draw(st.text(max_size=8))] = data.draw(_values)
+        raw[data.draw(st.text(max_size=8))] = data.draw(msgpack_values)
     with contextlib.suppress(MessageError):
         decode(message.STREAM, _pack(raw))
 
 
 @settings(max_examples=200, deadline=None)
-@given(raw=st.dictionaries(st.text(max_size=10), _values, max_size=8), stream=st.sampled_from(list(Stream)))
+@given(
+    raw=st.dictionaries(st.text(max_size=10), msgpack_values, max_size=8),
+    stream=st.sampled_from(list(Stream)),
+)
 def test_random_maps_raise_only_message_error(raw, stream):
     raw.setdefault("schema", SCHEMA_VERSION)
     raw.setdefault("type", MESSAGE_TYPES[stream].__name__)
