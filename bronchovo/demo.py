@@ -97,7 +97,7 @@ class RestWatcher:
     def _run(self) -> None:
         import httpx
 
-        from bronchovo.health import auth_headers
+        from shared.api_token import auth_headers
 
         started = time.monotonic()
         while not self._stop.wait(self.every_s):

@@ -3,23 +3,20 @@
 A service is alive when its liveliness token is on the bus (``<prefix>/<scope>/alive/<name>``,
 declared once its subscribers are): that covers the services that serve no HTTP. With ``--rest``
 the observer's ``/health`` must also answer 200; the bearer token, if the deployment set one, is
-read the way the observer reads it (``BRONCHOVO_API_TOKEN_FILE`` or ``BRONCHOVO_API_TOKEN``).
+read the way the observer reads it (:mod:`shared.api_token`).
 Exit 0 when everything named is up, 1 otherwise, with one line saying what is missing.
 """
 
 from __future__ import annotations
 
 import argparse
-import os
 import time
 import urllib.error
 import urllib.request
 
+from shared.api_token import auth_headers
 from shared.errors import ConfigError
 from shared.zenoh_config import add_zenoh_arguments, build_zenoh_config, keyspace_from, zenoh_settings
-
-TOKEN_FILE_ENV = "BRONCHOVO_API_TOKEN_FILE"
-TOKEN_ENV = "BRONCHOVO_API_TOKEN"
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -27,27 +24,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--rest", default=None, metavar="URL", help="also GET this URL; it must answer 200")
     parser.add_argument("--timeout", type=float, default=3.0, metavar="S", help="how long to keep trying")
     add_zenoh_arguments(parser)
-
-
-def api_token(env=os.environ) -> str | None:
-    """The REST bearer token from the environment: a file (a container secret) or the value itself."""
-    path = env.get(TOKEN_FILE_ENV)
-    if path:
-        try:
-            with open(path, encoding="utf-8") as f:
-                token = f.read().strip()
-        except OSError as exc:
-            raise ConfigError(f"{TOKEN_FILE_ENV}={path}: {exc.strerror}") from None
-        if not token:
-            raise ConfigError(f"{TOKEN_FILE_ENV}={path}: the file is empty")
-        return token
-    return env.get(TOKEN_ENV) or None
-
-
-def auth_headers() -> dict[str, str]:
-    """The Authorization header for the observer's REST API, if the environment names a token."""
-    token = api_token()
-    return {"Authorization": f"Bearer {token}"} if token else {}
 
 
 def missing_services(args: argparse.Namespace, deadline: float) -> list[str]:

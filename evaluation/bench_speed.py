@@ -23,8 +23,8 @@ from pathlib import Path
 import numpy as np
 
 from bronchovo import launcher
-from bronchovo.health import auth_headers
 from services.recorder.reading import iter_recorded
+from shared.api_token import auth_headers
 from shared.messages import Stream
 
 SEED = 300  # an evaluation seed

@@ -48,7 +48,7 @@ class PoseProbe:
         import httpx
 
         next_health = 0.0
-        from bronchovo.health import auth_headers
+        from shared.api_token import auth_headers
 
         with httpx.Client(timeout=1.0, headers=auth_headers()) as client:
             while not self._stop.wait(PROBE_EVERY_S):

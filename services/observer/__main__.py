@@ -9,25 +9,19 @@ from __future__ import annotations
 
 import ipaddress
 import logging
-import os
-import re
 import sys
 import typing
 from collections.abc import Mapping
-from pathlib import Path
 
 from services.observer.core import ObserverConfig, ObserverCore, SpeedCue, TrajectoryLog
 from services.observer.estimator import PRESETS, ObserverGains
 from services.observer.service import RestServer, health_report, run
+from shared.api_token import TOKEN_ENV
+from shared.api_token import api_token as read_api_token
 from shared.errors import ConfigError
 from shared.service import serve, service_parser
 
 log = logging.getLogger("services.observer")
-
-TOKEN_ENV = {"file": "BRONCHOVO_API_TOKEN_FILE", "value": "BRONCHOVO_API_TOKEN"}
-MIN_TOKEN_CHARS = 16
-# RFC 6750's b64token: what can follow "Bearer " in an Authorization header.
-_TOKEN = re.compile(r"^[A-Za-z0-9\-._~+/]+=*$")
 
 
 def build_parser():
@@ -59,25 +53,7 @@ def build_parser():
 
 def api_token(args, env: Mapping[str, str] | None = None) -> str | None:
     """The REST bearer token from --http-token-file, then the environment; None if none is set."""
-    env = os.environ if env is None else env
-    path = args.http_token_file or env.get(TOKEN_ENV["file"]) or None
-    if path:
-        try:
-            token = Path(path).read_text().strip()
-        except (OSError, UnicodeDecodeError) as exc:
-            raise ConfigError(f"API token file {path}: {getattr(exc, 'strerror', None) or exc}") from None
-        where = f"file {path}"
-    else:
-        token = env.get(TOKEN_ENV["value"], "").strip()
-        if not token:
-            return None
-        where = TOKEN_ENV["value"]
-    if len(token) < MIN_TOKEN_CHARS or not _TOKEN.match(token):
-        raise ConfigError(
-            f"API token from {where}: use at least {MIN_TOKEN_CHARS} characters of A-Z a-z 0-9 -._~+/ "
-            "(e.g. openssl rand -hex 32)"
-        )
-    return token
+    return read_api_token(args.http_token_file, env)
 
 
 def is_loopback(host: str) -> bool:
