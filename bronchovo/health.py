@@ -29,17 +29,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def missing_services(args: argparse.Namespace, deadline: float) -> list[str]:
     import zenoh
 
-    keys = keyspace_from(args)
-    wanted = set(args.services)
+    from shared.bus import wait_alive
+
     with zenoh.open(build_zenoh_config(zenoh_settings(args))) as session:
-        while True:
-            remaining = max(0.2, deadline - time.monotonic())
-            replies = session.liveliness().get(keys.alive_all(), timeout=min(1.0, remaining))
-            seen = {str(r.ok.key_expr).rsplit("/", 1)[-1] for r in replies if r.ok is not None}
-            missing = sorted(wanted - seen)
-            if not missing or time.monotonic() >= deadline:
-                return missing
-            time.sleep(0.1)
+        return wait_alive(session, keyspace_from(args), args.services, deadline - time.monotonic())
 
 
 def rest_problem(url: str, deadline: float) -> str | None:

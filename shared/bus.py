@@ -111,6 +111,26 @@ class Bus(Protocol):
     def prepare(self, streams: tuple[Stream, ...]) -> None: ...
 
 
+def alive_services(session, keys: KeySpace, timeout: float = 1.0) -> set[str]:
+    """The services of a scope whose liveliness token a zenoh session sees."""
+    replies = session.liveliness().get(keys.alive_all(), timeout=timeout)
+    return {str(r.ok.key_expr).rsplit("/", 1)[-1] for r in replies if r.ok is not None}
+
+
+def wait_alive(
+    session, keys: KeySpace, services, timeout: float, stop: threading.Event | None = None
+) -> list[str]:
+    """Wait until every named service is alive; the ones still missing at the timeout (or the stop)."""
+    stop = stop or threading.Event()
+    deadline = time.monotonic() + timeout
+    while True:
+        remaining = deadline - time.monotonic()
+        missing = sorted(set(services) - alive_services(session, keys, min(1.0, max(0.2, remaining))))
+        if not missing or stop.is_set() or time.monotonic() >= deadline:
+            return missing
+        stop.wait(0.05)
+
+
 class BusBase:
     """Decoding and counting shared by the real and the fake bus."""
 
@@ -203,17 +223,11 @@ class ZenohBus(BusBase):
         self._declared.append(self.session.liveliness().declare_token(self.keys.alive(self.service)))
 
     def alive_services(self) -> set[str]:
-        replies = self.session.liveliness().get(self.keys.alive_all(), timeout=1.0)
-        return {str(r.ok.key_expr).rsplit("/", 1)[-1] for r in replies if r.ok is not None}
+        return alive_services(self.session, self.keys)
 
     def wait_for(self, services: tuple[str, ...], timeout: float, stop: threading.Event) -> list[str]:
         """Wait until every named service is alive; the ones still missing at the timeout."""
-        deadline = time.monotonic() + timeout
-        while True:
-            missing = sorted(set(services) - self.alive_services())
-            if not missing or stop.is_set() or time.monotonic() >= deadline:
-                return missing
-            stop.wait(0.05)
+        return wait_alive(self.session, self.keys, services, timeout, stop)
 
     def serve_latest(self, stream: Stream, latest: Callable[[], Message | None]) -> None:
         """Answer queries on ``keys.latest(stream)`` with ``latest()``, for clients that ask, not subscribe.
