@@ -161,18 +161,30 @@ class RestartPolicy:
 NO_RESTART = RestartPolicy(enabled=False)
 
 
+def stop_process(process: subprocess.Popen, name: str, timeout: float = STOP_TIMEOUT_S) -> int:
+    """SIGINT (a service's clean stop), then SIGKILL after ``timeout``; the exit code."""
+    if process.poll() is None:
+        process.send_signal(signal.SIGINT)
+        try:
+            process.wait(timeout)
+        except subprocess.TimeoutExpired:
+            log.warning("%s did not stop in %.0f s; killing it", name, timeout)
+            process.kill()
+            process.wait()
+    return process.returncode
+
+
 class Child:
     def __init__(self, command: ServiceCommand, log_dir: Path) -> None:
         self.command = command
         self.log_path = log_dir / f"{command.name}.log"
         self._log = open(self.log_path, "wb")  # noqa: SIM115 - closed in close()
-        self.reported = False
         self.crashes = 0  # in this run
         self.crashes_in_a_row = 0  # since it last stayed up stable_after_s
-        self.restart_at: float | None = None  # when a crashed child is due to start again
         self.spawn()
 
     def spawn(self) -> None:
+        """Start the process (again): not yet reported, not waiting for a restart."""
         self.process = subprocess.Popen(
             self.command.argv,
             stdout=self._log,
@@ -182,7 +194,7 @@ class Child:
         )
         self.started_at = time.monotonic()
         self.reported = False
-        self.restart_at = None
+        self.restart_at: float | None = None  # when a crashed child is due to start again
 
     @property
     def name(self) -> str:
@@ -194,15 +206,7 @@ class Child:
         return "\n".join(lines)
 
     def stop(self, timeout: float = STOP_TIMEOUT_S) -> int:
-        if self.process.poll() is None:
-            self.process.send_signal(signal.SIGINT)
-            try:
-                self.process.wait(timeout)
-            except subprocess.TimeoutExpired:
-                log.warning("%s did not stop in %.0f s; killing it", self.name, timeout)
-                self.process.kill()
-                self.process.wait()
-        return self.process.returncode
+        return stop_process(self.process, self.name, timeout)
 
     def close(self) -> None:
         self._log.close()

@@ -31,6 +31,7 @@ import time
 from collections.abc import Iterator
 from pathlib import Path
 
+from bronchovo.launcher import stop_process
 from evaluation.probes import Probe, read_probe_file, steady_ok
 
 # As in compose.yaml and deploy/zenoh: the video comes in on the cart (the scope's video tower),
@@ -271,17 +272,6 @@ def start_hosts(hosts: Hosts, work: Path, seed: int, scope: str):
     return relay, perception, cart
 
 
-def _stop(process: subprocess.Popen) -> int:
-    if process.poll() is None:
-        process.send_signal(signal.SIGINT)
-        try:
-            process.wait(30)
-        except subprocess.TimeoutExpired:
-            os.killpg(process.pid, signal.SIGKILL)
-            process.wait()
-    return process.returncode
-
-
 def _phase(probes: list[Probe], t0: float, t1: float) -> dict:
     inside = [p for p in probes if t0 <= p.t < t1]
     ok = [p for p in inside if p.code == 200]
@@ -382,9 +372,8 @@ def run(
             probe.send_signal(signal.SIGINT)
             probe.wait(10)
             report["exit_codes"] = {
-                "perception": _stop(perception),
-                "cart": _stop(cart),
-                "relay": _stop(relay),
+                name: stop_process(process, name, timeout=30.0)
+                for name, process in (("perception", perception), ("cart", cart), ("relay", relay))
             }
     probes, health = read_probe_file(probe_file)
     report["phases"] = {

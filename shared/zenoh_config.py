@@ -120,9 +120,10 @@ def keyspace_from(args: argparse.Namespace, env: Mapping[str, str] | None = None
 
 # Zenoh allocates a link's transmit batches lazily, on its first message. A large message (a raw
 # frame spans several 64 KB batches) published with CongestionControl.DROP onto a link that has
-# not sent yet can then run out of its wait budget on a loaded machine and be dropped: seen as the
-# recorder missing frame 0 while detector and depth, whose links had warmed up, got it. The
-# batches are allocated when the link opens instead (about 1 MB per link); --cfg can still choose.
+# not sent yet can then run out of its wait budget on a loaded machine and be dropped. That is the
+# likely cause, not a proven one (it could not be reproduced on demand), of the recorder missing
+# frame 0 in suite runs on a heavily loaded machine while detector and depth got it. The batches
+# are allocated when the link opens instead (about 1 MB per link); --cfg can still choose.
 TX_ALLOCATION_KEY = "transport/link/tx/queue/allocation/mode"
 
 
