@@ -31,7 +31,7 @@ from pathlib import Path
 import numpy as np
 
 from bronchovo import launcher
-from evaluation.probes import PoseProbe, steady_ok
+from evaluation.probes import PoseProbe, poll_until, steady_ok
 from services.recorder.reading import iter_recorded
 from shared.keys import KeySpace
 
@@ -65,16 +65,6 @@ class AliveWatch:
         self._subscriber.undeclare()
 
 
-def _wait(predicate, timeout_s: float, every_s: float = 0.05):
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        value = predicate()
-        if value:
-            return value
-        time.sleep(every_s)
-    return None
-
-
 def kill_and_watch(
     victim: str,
     pids: dict[str, int],
@@ -90,9 +80,11 @@ def kill_and_watch(
     os.kill(pids[victim], signal.SIGKILL)
     result: dict = {"victim": victim, "killed_wall_ns": wall_kill_ns}
 
-    respawn = _wait(lambda: next((t for t in spawned.get(victim, []) if t >= t_kill), None), timeout_s)
-    back = _wait(lambda: alive.first_after(victim, t_kill), timeout_s)
-    resumed = _wait(lambda: steady_ok(probe.probes, back or t_kill, last_seq), timeout_s) if back else None
+    respawn = poll_until(lambda: next((t for t in spawned.get(victim, []) if t >= t_kill), None), timeout_s)
+    back = poll_until(lambda: alive.first_after(victim, t_kill), timeout_s)
+    resumed = (
+        poll_until(lambda: steady_ok(probe.probes, back or t_kill, last_seq), timeout_s) if back else None
+    )
     during = probe.since(t_kill)
     upto = [p for p in during if resumed is None or p.t <= resumed]
     noticed = next((p.t for p in upto if p.code == 0 or p.status in NOT_OK), None)
@@ -165,7 +157,7 @@ def run_drill(
         supervisor.start()
         probe.start()
         try:
-            warm = _wait(lambda: steady_ok(probe.probes, 0.0, None, n=10), 180.0, 0.2)
+            warm = poll_until(lambda: steady_ok(probe.probes, 0.0, None, n=10), 180.0, 0.2)
             if warm is None:
                 raise RuntimeError(f"the pipeline never reached status ok; logs in {work_dir / 'logs'}")
             for victim in victims:

@@ -81,6 +81,17 @@ class PoseProbe:
         self._thread.join(5.0)
 
 
+def poll_until(predicate, timeout_s: float, every_s: float = 0.05):
+    """``predicate()``'s first truthy value within ``timeout_s``, else None."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        value = predicate()
+        if value:
+            return value
+        time.sleep(every_s)
+    return None
+
+
 def steady_ok(probes: list[Probe], after: float, newer_than: int | None, n: int = 3) -> float | None:
     """When ``n`` answers in a row after ``after`` were ``ok`` on a seq other than ``newer_than``."""
     run: list[Probe] = []

@@ -32,7 +32,7 @@ from collections.abc import Iterator
 from pathlib import Path
 
 from bronchovo.launcher import stop_process
-from evaluation.probes import Probe, read_probe_file, steady_ok
+from evaluation.probes import Probe, poll_until, read_probe_file, steady_ok
 
 # As in compose.yaml and deploy/zenoh: the video comes in on the cart (the scope's video tower),
 # perception runs on the GPU box, and the fused pose is served where the bronchoscopist is.
@@ -308,14 +308,12 @@ def _health_at(health: list[tuple[float, dict]], t: float) -> dict | None:
 
 
 def _wait_ok(probe_file: Path, after: float, newer_than: int | None, timeout_s: float) -> float | None:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if probe_file.exists():
-            t = steady_ok(read_probe_file(probe_file)[0], after, newer_than, n=5)
-            if t is not None:
-                return t
-        time.sleep(0.2)
-    return None
+    def ok_since() -> float | None:
+        return (
+            steady_ok(read_probe_file(probe_file)[0], after, newer_than, n=5) if probe_file.exists() else None
+        )
+
+    return poll_until(ok_since, timeout_s, every_s=0.2)
 
 
 def _restarts(work: Path) -> int:
