@@ -154,6 +154,12 @@ def _stats(session, keys: KeySpace, service: str) -> dict:
     return json.loads(replies[0].ok.payload.to_bytes())
 
 
+def _recorded_frames(session, keys: KeySpace) -> dict:
+    """The recorder's frame counters; empty until its first frame, good or bad, has arrived (a wait
+    must not die of that)."""
+    return _stats(session, keys, "recorder")["streams"].get("frame", {})
+
+
 def test_bad_input_is_counted_and_nothing_dies(live_pair):
     bus, session = live_pair["bus"], live_pair["session"]
     wrong_version = every_message()[0].to_msgpack()
@@ -161,11 +167,9 @@ def test_bad_input_is_counted_and_nothing_dies(live_pair):
     raw["schema"] = SCHEMA_VERSION + 7
     for payload in (b"\xc1garbage", b"", msgpack.packb(raw), msgpack.packb({"schema": 1, "type": "Frame"})):
         bus.publish_bytes(Stream.FRAME, payload)
-    assert wait_until(lambda: _stats(session, bus.keys, "recorder")["streams"]["frame"]["decode_errors"] == 4)
-    before = _stats(session, bus.keys, "recorder")["streams"]["frame"]["received"]
-    assert wait_until(
-        lambda: _stats(session, bus.keys, "recorder")["streams"]["frame"]["received"] > before + 3
-    )
+    assert wait_until(lambda: _recorded_frames(session, bus.keys).get("decode_errors") == 4)
+    before = _recorded_frames(session, bus.keys)["received"]
+    assert wait_until(lambda: _recorded_frames(session, bus.keys)["received"] > before + 3)
     assert live_pair["source"].poll() is None and live_pair["recorder"].poll() is None
     log = (live_pair["logs"] / "recorder.log").read_text()
     assert "frame.schema: version 8" in log
