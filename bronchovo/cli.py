@@ -7,9 +7,10 @@ import json
 import logging
 import sys
 import threading
+from pathlib import Path
 
 from shared.camera import parse_size
-from shared.errors import BronchovoError
+from shared.errors import EXIT_CONFIG, BronchovoError, ConfigError
 from shared.service import install_stop_handlers, setup_logging
 
 log = logging.getLogger("bronchovo")
@@ -110,6 +111,17 @@ def _cmd_up(args) -> int:
         for command in commands:
             print(command.shell())
         return 0
+    from bronchovo.preflight import check_up
+
+    record_folder = {"the recording's folder": str(Path(args.record).parent)} if args.record else {}
+    check_up(
+        [c.name for c in commands],
+        args.source,
+        http_port=args.http_port,
+        listen_host=args.listen_host,
+        ports=_port_range(args.port_base, only),
+        folders=record_folder,
+    )
     stop = threading.Event()
     install_stop_handlers(stop)
     restart = launcher.NO_RESTART if args.no_restart else launcher.RestartPolicy()
@@ -487,7 +499,6 @@ def _add_train(sub) -> None:
 
 def _cmd_train(args) -> int:
     import shutil
-    from pathlib import Path
 
     if args.train_verb == "depth":
         from services.depth.network import DepthTrainParams, train_depth
@@ -547,7 +558,6 @@ def _cmd_train(args) -> int:
 
 
 def _cmd_demo(args) -> int:
-    from pathlib import Path
 
     from bronchovo.demo import run_demo
 
@@ -666,6 +676,9 @@ def main(argv: list[str] | None = None) -> int:
     command = COMMANDS[args.verb]
     try:
         return command(args)
+    except ConfigError as exc:
+        log.error("configuration error: %s", exc)
+        return EXIT_CONFIG
     except BronchovoError as exc:
         log.error("%s", exc)
         return 1

@@ -3,9 +3,10 @@
 Each child listens on its own loopback port and connects to the port of
 every child before it (explicit endpoints, multicast scouting off), one link
 per pair, so the mesh needs no router and no discovery. The run ends when a finite source finishes, when
-``--duration`` has passed, on Ctrl-C, or when every child has exited; the
-children are then stopped in pipeline order so the recorder gets the last
-messages.
+``--duration`` has passed, on Ctrl-C, when every child has exited, or when a
+child stops with a configuration error (exit status ``EXIT_CONFIG``: a missing
+file, a busy port), which no restart can mend; the children are then stopped in
+pipeline order so the recorder gets the last messages.
 """
 
 from __future__ import annotations
@@ -24,7 +25,7 @@ import time
 from collections.abc import Callable
 from pathlib import Path
 
-from shared.errors import ConfigError
+from shared.errors import EXIT_CONFIG, ConfigError
 
 log = logging.getLogger(__name__)
 
@@ -195,6 +196,7 @@ class Child:
         self.started_at = time.monotonic()
         self.reported = False
         self.restart_at: float | None = None  # when a crashed child is due to start again
+        self.config_error: str | None = None  # its one line, when it stopped with EXIT_CONFIG
 
     @property
     def name(self) -> str:
@@ -204,6 +206,12 @@ class Child:
         self._log.flush()
         lines = collections.deque(self.log_path.read_text(errors="replace").splitlines(), maxlen=n)
         return "\n".join(lines)
+
+    def error_line(self) -> str:
+        """The last ERROR line of its log (the service's one line for a known error), or its tail."""
+        lines = self.tail(LOG_TAIL_LINES).splitlines()
+        errors = [line for line in lines if " ERROR " in line]
+        return (errors or lines or ["(no output)"])[-1]
 
     def stop(self, timeout: float = STOP_TIMEOUT_S) -> int:
         return stop_process(self.process, self.name, timeout)
@@ -233,6 +241,10 @@ def _supervise(child: Child, policy: RestartPolicy, on_spawn: Callable[[str, int
     if code == 0:
         log.info("%s finished", child.name)
         return False
+    if code == EXIT_CONFIG:  # not a crash: the same command would fail the same way
+        child.config_error = child.error_line()
+        log.error("%s stopped on a configuration error, not restarted: %s", child.name, child.config_error)
+        return True
     child.crashes += 1
     child.crashes_in_a_row += 1
     how = f"was killed by {signal.Signals(-code).name}" if code < 0 else f"exited with code {code}"
@@ -255,7 +267,8 @@ def run(
     restart: RestartPolicy = NO_RESTART,
     on_spawn: Callable[[str, int], None] | None = None,
 ) -> int:
-    """Start, supervise and stop the children; 0 if every child ended cleanly and none crashed.
+    """Start, supervise and stop the children; 0 if every child ended cleanly and none crashed,
+    ``EXIT_CONFIG`` if one stopped on a configuration error, 1 otherwise.
 
     ``started`` is called once with each child's pid, for a caller that watches them;
     ``on_spawn(name, pid)`` on every restart under ``restart``'s policy.
@@ -273,6 +286,8 @@ def run(
         while not stop.is_set():
             for child in children:
                 failed |= _supervise(child, restart, on_spawn)
+            if any(c.config_error for c in children):
+                break
             source = next((c for c in children if c.name == "source"), None)
             if source is not None and source.reported and source.restart_at is None:
                 stop.wait(FINISH_GRACE_S)
@@ -290,4 +305,6 @@ def run(
                 failed = True
                 log.error("%s exited with code %d on stop; last lines:\n%s", child.name, code, child.tail())
             child.close()
+    if any(c.config_error for c in children):
+        return EXIT_CONFIG
     return 1 if failed else 0

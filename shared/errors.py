@@ -2,6 +2,11 @@
 
 from __future__ import annotations
 
+# The exit status of a process stopped by a ConfigError (sysexits.h's EX_CONFIG). It is not 1 so
+# that a supervisor can tell "fix the command line" from a crash: the launcher restarts a crash,
+# never this, since no restart mends a missing file or a busy port.
+EXIT_CONFIG = 78
+
 
 class BronchovoError(Exception):
     """Base of every error that bronchovo raises on purpose.

@@ -10,3 +10,11 @@ REPO_MODELS = Path(__file__).resolve().parents[1] / "models"
 
 def models_dir() -> Path:
     return Path(os.environ.get("BRONCHOVO_MODELS") or REPO_MODELS)
+
+
+# The shipped weights each perception service loads unless given --weights (models/README.md).
+DEFAULT_WEIGHT_FILES = {"detector": "lumen_yolov8n.onnx", "depth": "depth_unet.pt"}
+
+
+def default_weights(service: str) -> Path:
+    return models_dir() / DEFAULT_WEIGHT_FILES[service]

@@ -14,7 +14,7 @@ import signal
 import threading
 from collections.abc import Callable
 
-from shared.errors import BronchovoError
+from shared.errors import EXIT_CONFIG, BronchovoError, ConfigError
 from shared.zenoh_config import add_zenoh_arguments, build_zenoh_config, keyspace_from, zenoh_settings
 
 log = logging.getLogger(__name__)
@@ -51,7 +51,8 @@ def install_stop_handlers(stop: threading.Event) -> None:
 def serve(name: str, args: argparse.Namespace, make_run: Callable[[], Callable[..., None]]) -> int:
     """Build the run from the flags, open the session and the bus, call ``run(bus, stop)``.
 
-    Returns the exit status: 0 on a clean stop, 1 on a known error (one log line).
+    Returns the exit status: 0 on a clean stop, :data:`~shared.errors.EXIT_CONFIG` on a
+    configuration error and 1 on any other known error (each one log line).
     """
     import zenoh
 
@@ -81,6 +82,9 @@ def serve(name: str, args: argparse.Namespace, make_run: Callable[[], Callable[.
             finally:
                 log.info("%s: final counters %s", name, bus.snapshot()["streams"])
                 bus.close()
+    except ConfigError as exc:
+        log.error("%s: configuration error: %s", name, exc)
+        return EXIT_CONFIG
     except BronchovoError as exc:
         log.error("%s: %s", name, exc)
         return 1

@@ -8,11 +8,11 @@ import sys
 from services.depth.core import DepthCore
 from services.depth.service import run
 from shared.messages import DepthEncoding
-from shared.paths import models_dir
+from shared.paths import default_weights
 from shared.service import serve, service_parser
 from shared.torch_device import DEVICE_CHOICES_HELP
 
-DEFAULT_WEIGHTS = models_dir() / "depth_unet.pt"
+DEFAULT_WEIGHTS = default_weights("depth")
 
 
 def build_parser():

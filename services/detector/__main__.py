@@ -8,11 +8,11 @@ from services.detector.core import DetectorCore
 from services.detector.model import DetectorParams, LumenDetector
 from services.detector.service import run
 from services.detector.sort import SortParams
-from shared.paths import models_dir
+from shared.paths import default_weights
 from shared.service import serve, service_parser
 from shared.torch_device import DEVICE_CHOICES_HELP
 
-DEFAULT_WEIGHTS = models_dir() / "lumen_yolov8n.onnx"
+DEFAULT_WEIGHTS = default_weights("detector")
 
 
 def build_parser():

@@ -43,30 +43,47 @@ class SourceConfig:
     linger_s: float = 0.5  # after the last frame, so the transport can deliver it
 
 
-def open_reader(
-    spec: str, rate: Rate, replay_streams: tuple[Stream, ...], sim: SimSourceOptions = SimSourceOptions()
-) -> Iterator:
+def parse_spec(spec: str) -> tuple[str, str | int]:
+    """``KIND:ARG`` -> (kind, arg), the seed or camera index as an int; a ConfigError otherwise."""
     kind, sep, arg = spec.partition(":")
     if not sep or not arg:
         raise ConfigError(f"--source {spec!r}: expected {SPEC_HELP}")
-    if kind == "sim":
+    if kind not in ("sim", "images", "video", "camera", "mcap"):
+        raise ConfigError(f"--source {spec!r}: unknown kind {kind!r}; expected {SPEC_HELP}")
+    if kind in ("sim", "camera"):
         try:
-            seed = int(arg)
+            return kind, int(arg)
         except ValueError:
-            raise ConfigError(f"--source {spec!r}: the simulator seed must be an integer") from None
-        return readers.simulation(seed, sim.duration_s, sim.fps, sim.size, sim.randomize)
+            what = "the simulator seed" if kind == "sim" else "camera index"
+            raise ConfigError(f"--source {spec!r}: {what} must be an integer") from None
+    return kind, arg
+
+
+def check_spec(spec: str) -> None:
+    """What can be checked of a spec before anything starts: its form, and that its file or folder
+    is there and readable. A camera or the simulator is opened only by the run itself (grabbing the
+    device, or building the airway, is the slow part of starting)."""
+    kind, _arg = parse_spec(spec)
+    if kind in ("images", "video", "mcap"):
+        reader = open_reader(spec, Rate("orig"), (Stream.FRAME,))
+        close = getattr(reader, "close", None)
+        if close is not None:
+            close()
+
+
+def open_reader(
+    spec: str, rate: Rate, replay_streams: tuple[Stream, ...], sim: SimSourceOptions = SimSourceOptions()
+) -> Iterator:
+    kind, arg = parse_spec(spec)
+    if kind == "sim":
+        return readers.simulation(arg, sim.duration_s, sim.fps, sim.size, sim.randomize)
     if kind == "images":
         return readers.image_folder(arg, rate.fps if rate.mode == "fixed" else IMAGE_FOLDER_FPS)
     if kind == "video":
         return readers.video_file(arg)
     if kind == "camera":
-        try:
-            return readers.camera(int(arg))
-        except ValueError:
-            raise ConfigError(f"--source {spec!r}: camera index must be an integer") from None
-    if kind == "mcap":
-        return readers.mcap_recording(arg, replay_streams)
-    raise ConfigError(f"--source {spec!r}: unknown kind {kind!r}; expected {SPEC_HELP}")
+        return readers.camera(arg)
+    return readers.mcap_recording(arg, replay_streams)
 
 
 def _media_time(item) -> float:

@@ -9,6 +9,7 @@ import time
 import pytest
 
 from bronchovo.launcher import NO_RESTART, RestartPolicy, ServiceCommand, run
+from shared.errors import EXIT_CONFIG
 
 
 def _command(name: str, code: str) -> ServiceCommand:
@@ -82,3 +83,21 @@ def test_without_restarts_a_dead_child_stays_dead(policy):
     thread.join(30)
     assert result["code"] == 1
     assert len(spawns) == 1
+
+
+def test_a_configuration_error_is_not_restarted_and_ends_the_run_at_once(tmp_path):
+    spawns = []
+    bad = _command(
+        "source",
+        "import sys, time; print('2026 ERROR shared.service: source: configuration error: image folder not "
+        "found: /nope', flush=True); sys.exit(78)",
+    )
+    forever = _command("worker", "import time; time.sleep(60)")
+    started = time.monotonic()
+    stop, thread, result = _run_in_thread([bad, forever], RestartPolicy(first_delay_s=0.05), spawns)
+    thread.join(30)
+    assert not thread.is_alive()
+    # The worker would keep the run up for 60 s; a configuration error ends it at once.
+    assert time.monotonic() - started < 30, "the run must end when a child reports a configuration error"
+    assert result["code"] == EXIT_CONFIG
+    assert [name for name, _, _ in spawns] == ["source", "worker"], "nothing is restarted"

@@ -15,6 +15,7 @@ from bronchovo.launcher import free_ports
 from evaluation.loopback import open_session
 from services.recorder.reading import iter_recorded
 from shared.bus import ZenohBus
+from shared.errors import EXIT_CONFIG
 from shared.keys import KeySpace
 from shared.messages import SCHEMA_VERSION, Frame, FrameEncoding, Stream
 from tests.helpers import (
@@ -81,11 +82,22 @@ def test_record_info_reads_the_recording(recorded):
     assert info["channels"]["bronchovo/default/frame"]["rate_hz"] == pytest.approx(30, rel=0.3)
 
 
-def test_a_dead_child_is_reported_with_its_code_and_log(tmp_path):
-    result = _up("--source", f"images:{tmp_path}/missing", "--only", "source", timeout=60)
-    assert result.returncode == 1
-    assert "source exited with code 1" in result.stderr
-    assert "image folder not found" in result.stderr
+def test_a_missing_image_folder_stops_up_before_any_service_starts(tmp_path):
+    result = _up("--source", f"images:{tmp_path}/missing", timeout=60)
+    assert result.returncode == EXIT_CONFIG
+    errors = [line for line in result.stderr.splitlines() if "ERROR" in line]
+    assert errors == [errors[0]] and f"image folder not found: {tmp_path}/missing" in errors[0]
+    assert "started" not in result.stderr  # the launcher never got as far as its children
+
+
+def test_a_child_stopped_by_a_configuration_error_is_not_restarted_and_ends_the_run(recorded):
+    paths, _out = recorded
+    # The rate is the source's own flag, checked when it starts, not by the launcher.
+    result = _up("--source", f"images:{paths[0].parent}", "--only", "source", "--rate", "fast", timeout=60)
+    assert result.returncode == EXIT_CONFIG
+    assert "source stopped on a configuration error, not restarted" in result.stderr
+    assert "--rate 'fast'" in result.stderr or "--rate fast" in result.stderr, result.stderr
+    assert "restarted (pid" not in result.stderr
 
 
 def test_dry_run_prints_the_commands(tmp_path):

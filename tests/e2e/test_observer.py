@@ -10,6 +10,7 @@ import pytest
 from bronchovo.launcher import free_ports
 from evaluation.loopback import open_session
 from shared.bus import ZenohBus
+from shared.errors import EXIT_CONFIG
 from shared.keys import KeySpace
 from shared.messages import FusedState, Stream
 from tests.helpers import start_service, wait_alive, wait_until
@@ -103,6 +104,6 @@ def test_a_busy_rest_port_is_one_clear_error(tmp_path):
             str(port),
             log_path=tmp_path / "observer.log",
         )
-        assert observer.wait(30) == 1
+        assert observer.wait(30) == EXIT_CONFIG
     log = (tmp_path / "observer.log").read_text()
     assert f"127.0.0.1:{port}" in log and "port in use" in log

@@ -5,6 +5,7 @@ import numpy as np
 import pytest
 
 from services.recorder.reading import iter_recorded
+from shared.errors import EXIT_CONFIG
 from shared.messages import Stream, decode
 from tests.helpers import run_cli
 
@@ -61,4 +62,4 @@ def test_a_live_run_and_its_replay_agree_and_replays_repeat(tmp_path):
 
 def test_replay_of_a_missing_file_names_it(tmp_path):
     r = run_cli("replay", str(tmp_path / "nope.mcap"), "--out", str(tmp_path / "x.mcap"))
-    assert r.returncode == 1 and "nope.mcap" in r.stderr
+    assert r.returncode == EXIT_CONFIG and "nope.mcap" in r.stderr

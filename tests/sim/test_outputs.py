@@ -3,6 +3,7 @@ import json
 import cv2
 import numpy as np
 
+from shared.errors import EXIT_CONFIG
 from shared.trajectory import read_tum
 from sim.outputs import depth_from_png
 from tests.helpers import run_cli
@@ -53,7 +54,7 @@ def test_sim_sequence_writes_every_output(tmp_path):
 
 def test_bad_sim_arguments_are_one_clear_error(tmp_path):
     result = run_cli("sim", "sequence", "--size", "big", "--out", str(tmp_path))
-    assert result.returncode == 1 and "expected WxH" in result.stderr
+    assert result.returncode == EXIT_CONFIG and "expected WxH" in result.stderr
 
 
 def test_sim_dataset_is_ultralytics_ready_with_depth_pairs(tmp_path):

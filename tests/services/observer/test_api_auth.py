@@ -13,7 +13,7 @@ import pytest
 from bronchovo.launcher import free_ports
 from services.observer.__main__ import TOKEN_ENV, api_token, build_parser, check_exposure, make_run
 from services.observer.core import ObserverCore, TrajectoryLog
-from shared.errors import ConfigError
+from shared.errors import EXIT_CONFIG, ConfigError
 from shared.fake_bus import FakeBus
 from tests.helpers import start_service, wait_until
 from tests.services.observer.test_api import _client
@@ -138,7 +138,7 @@ def test_make_run_refuses_before_anything_starts(monkeypatch):
     make_run(_args("--http-host", "0.0.0.0", "--http-no-auth"))
 
 
-def test_the_observer_process_exits_1_with_one_line_before_it_opens_a_session(tmp_path, monkeypatch):
+def test_an_open_rest_port_stops_the_observer_in_one_line_before_it_opens_a_session(tmp_path, monkeypatch):
     for name in TOKEN_ENV.values():
         monkeypatch.delenv(name, raising=False)
     log_path = tmp_path / "observer.log"
@@ -153,14 +153,14 @@ def test_the_observer_process_exits_1_with_one_line_before_it_opens_a_session(tm
         log_path=log_path,
     )
     try:
-        assert observer.wait(60) == 1
+        assert observer.wait(60) == EXIT_CONFIG
     finally:
         if observer.poll() is None:
             observer.kill()
             observer.wait(10)
     # One line, and not the runner's "peer mode, connect ..." that comes before the session opens.
     (line,) = log_path.read_text().splitlines()
-    assert "ERROR shared.service: observer: REST on 0.0.0.0 needs a bearer token" in line
+    assert "ERROR shared.service: observer: configuration error: REST on 0.0.0.0 needs a bearer token" in line
 
 
 def test_the_flags_reach_the_served_app(tmp_path: Path, monkeypatch):
