@@ -125,6 +125,16 @@ def keyspace_from(args: argparse.Namespace, env: Mapping[str, str] | None = None
 # frame 0 in suite runs on a heavily loaded machine while detector and depth got it. The batches
 # are allocated when the link opens instead (about 1 MB per link); --cfg can still choose.
 TX_ALLOCATION_KEY = "transport/link/tx/queue/allocation/mode"
+# With CongestionControl.DROP, Zenoh drops a message whose first fragment finds no free batch within
+# wait_before_drop, 1 ms by default. That is shorter than the time a loaded 2-core machine takes to
+# schedule the link's transmit task (Linux CFS slices are several ms): a frame was then dropped
+# with nothing congested, only busy (the recorder missing frame 0 of a 3 fps run, seen in suite runs
+# with other work on the machine). DROP is there for a consumer or network that cannot keep up, not
+# for a scheduling hiccup, so the wait is about one frame period at 30 fps: a stalled link still
+# drops instead of blocking the source. Zenoh's own default is replaced only where nothing chose.
+DROP_WAIT_KEY = "transport/link/tx/queue/congestion_control/drop/wait_before_drop"
+ZENOH_DEFAULT_DROP_WAIT_US = 1000
+DROP_WAIT_US = 30_000
 
 
 def build_zenoh_config(settings: Mapping[str, Any]):
@@ -135,6 +145,8 @@ def build_zenoh_config(settings: Mapping[str, Any]):
         conf = zenoh.Config.from_file(settings["config_file"]) if settings["config_file"] else zenoh.Config()
         if json.loads(conf.get_json(TX_ALLOCATION_KEY)) == "lazy":
             conf.insert_json5(TX_ALLOCATION_KEY, json.dumps("init"))
+        if json.loads(conf.get_json(DROP_WAIT_KEY)) == ZENOH_DEFAULT_DROP_WAIT_US:
+            conf.insert_json5(DROP_WAIT_KEY, json.dumps(DROP_WAIT_US))
         conf.insert_json5("mode", json.dumps(settings["mode"]))
         conf.insert_json5("scouting/multicast/enabled", json.dumps(settings["multicast"]))
         if settings["connect"]:

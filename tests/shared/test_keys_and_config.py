@@ -86,3 +86,16 @@ def test_transmit_batches_are_allocated_when_a_link_opens_unless_a_flag_says_oth
     assert conf.get_json(TX_ALLOCATION_KEY) == '"init"'
     settings = zenoh_settings(_args("--cfg", f'{TX_ALLOCATION_KEY}:"lazy"'), env={})
     assert build_zenoh_config(settings).get_json(TX_ALLOCATION_KEY) == '"lazy"'
+
+
+def test_a_dropping_publisher_waits_a_frame_period_not_a_millisecond_unless_told_otherwise(tmp_path):
+    from shared.zenoh_config import DROP_WAIT_KEY, build_zenoh_config
+
+    assert build_zenoh_config(zenoh_settings(_args(), env={})).get_json(DROP_WAIT_KEY) == "30000"
+    settings = zenoh_settings(_args("--cfg", f"{DROP_WAIT_KEY}:5000"), env={})
+    assert build_zenoh_config(settings).get_json(DROP_WAIT_KEY) == "5000"
+    chosen = tmp_path / "zenoh.json5"
+    drop = "{congestion_control: {drop: {wait_before_drop: 2000}}}"
+    chosen.write_text(f"{{transport: {{link: {{tx: {{queue: {drop}}}}}}}}}")
+    settings = zenoh_settings(_args("--config", str(chosen)), env={})
+    assert build_zenoh_config(settings).get_json(DROP_WAIT_KEY) == "2000"
