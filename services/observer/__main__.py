@@ -9,10 +9,13 @@ from __future__ import annotations
 
 import ipaddress
 import logging
+import os
 import sys
 import typing
 from collections.abc import Mapping
+from pathlib import Path
 
+from services.observer import checkpoint
 from services.observer.core import ObserverConfig, ObserverCore, SpeedCue, TrajectoryLog
 from services.observer.estimator import PRESETS, ObserverGains
 from services.observer.service import RestServer, health_report, run
@@ -48,7 +51,23 @@ def build_parser():
         action="store_true",
         help="serve REST without a token on a non-loopback --http-host (refused otherwise)",
     )
+    parser.add_argument(
+        "--checkpoint",
+        default=None,
+        metavar="FILE",
+        help=f"where the estimate is checkpointed and resumed from after a restart (env {checkpoint.ENV}; "
+        "default: one file per prefix and scope in the temp folder)",
+    )
+    parser.add_argument("--no-checkpoint", action="store_true", help="neither write nor resume a checkpoint")
     return parser
+
+
+def checkpoint_path(args, env: Mapping[str, str] | None = None) -> Path | None:
+    if args.no_checkpoint:
+        return None
+    env = os.environ if env is None else env
+    chosen = args.checkpoint or env.get(checkpoint.ENV)
+    return Path(chosen) if chosen else checkpoint.default_path(args.prefix, args.scope)
 
 
 def api_token(args, env: Mapping[str, str] | None = None) -> str | None:
@@ -96,15 +115,24 @@ def make_run(args):
     core = build_core(args)
     config = core.config
     trajectory = TrajectoryLog()
+    checkpoint_file = checkpoint_path(args)
+    writer = None
+    if checkpoint_file is not None:
+        if not checkpoint_file.parent.is_dir():
+            raise ConfigError(f"--checkpoint {checkpoint_file}: its folder does not exist")
+        snapshot = checkpoint.load(checkpoint_file)
+        if snapshot is not None:
+            core.offer_checkpoint(snapshot)
+        writer = checkpoint.CheckpointWriter(checkpoint_file)
 
     def run_with_rest(bus, stop):
         if args.no_http:
-            return run(bus, core, trajectory, stop)
+            return run(bus, core, trajectory, stop, writer)
         from services.observer.api import create_app
 
         app = create_app(
             trajectory,
-            lambda: health_report(bus, core, trajectory),
+            lambda: health_report(bus, core, trajectory, writer),
             stale_after_s=config.stale_after_s,
             lost_after_s=config.lost_after_s,
             token=token,
@@ -112,7 +140,7 @@ def make_run(args):
         if token:
             log.info("observer REST requires a bearer token")
         with RestServer(app, args.http_host, args.http_port):
-            run(bus, core, trajectory, stop)
+            run(bus, core, trajectory, stop, writer)
 
     return run_with_rest
 

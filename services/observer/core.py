@@ -163,6 +163,8 @@ class ObserverCore:
         self.latest: FusedState | None = None
         self._pending: dict[int, _Pending] = {}
         self._held: list[tuple[float, str, Message]] = []  # (arrival, input, message) of another run
+        self._offered: dict | None = None  # a checkpoint to take up at the first message, if it fits
+        self.resumed = False  # whether this core went on from a checkpoint
         self._start()
 
     def _start(self) -> None:
@@ -180,9 +182,76 @@ class ObserverCore:
         self._R_last_vo = self._R_world_cam  # the VO's world starts at the first camera, so do we
         self._d_hat = self._R_world_cam[:, 2]
 
+    def snapshot(self) -> dict:
+        """The estimate and what the next step needs of the last one, in plain values: a checkpoint.
+
+        The join (pending and held messages) is not kept: a restart loses those frames anyway.
+        """
+        return {
+            "observer": self.observer.state_dict(),
+            "positioned": self._positioned,
+            "last_seq": self._last_seq,
+            "last_stamp_ns": self._last_stamp_ns,
+            "last_stamp_s": self._last_stamp_s,
+            "time_offset_s": self._time_offset_s,
+            "last_usable_s": dict(self._last_usable_s),
+            "R_world_cam": self._R_world_cam.tolist(),
+            "R_last_vo": self._R_last_vo.tolist(),
+            "d_hat": np.asarray(self._d_hat).tolist(),
+            "latest": None if self.latest is None else self.latest.to_msgpack(),
+        }
+
+    def offer_checkpoint(self, snapshot: dict) -> None:
+        """Go on from ``snapshot`` if the first message that arrives belongs to its run (see
+        :meth:`_same_run`); otherwise start afresh as without one."""
+        self._offered = snapshot
+
+    @staticmethod
+    def _same_run(snapshot: dict, message: Message) -> bool:
+        """The run went on: a later seq, stamped after the checkpoint's last step by less than a
+        clock jump. A new run starts its seqs again (and a simulator its stamps), so it never
+        passes; neither does a late message of the old run, which a fresh subscriber does not get."""
+        gap_s = (message.stamp_ns - int(snapshot["last_stamp_ns"])) / 1e9
+        return message.seq > int(snapshot["last_seq"]) and 0 < gap_s <= MAX_STAMP_JUMP_S
+
+    def _take_up_offer(self, message: Message) -> None:
+        snapshot, self._offered = self._offered, None
+        try:
+            if not self._same_run(snapshot, message):
+                log.info("observer: the checkpoint is of another run (seq %d); starting afresh", message.seq)
+                return
+            self._restore(snapshot)
+        except (KeyError, TypeError, ValueError) as exc:  # a damaged checkpoint costs only itself
+            log.warning("observer: checkpoint not usable (%r); starting afresh", exc)
+            self._start()
+            return
+        self.resumed = True
+        log.warning("observer: resumed from the checkpoint at seq %d", self._last_seq)
+
+    def _restore(self, snapshot: dict) -> None:
+        def rotation(name: str) -> np.ndarray:
+            R = np.asarray(snapshot[name], dtype=np.float64).reshape(3, 3)
+            if not (np.isfinite(R).all() and np.allclose(R @ R.T, np.eye(3), atol=1e-6)):
+                raise ValueError(f"{name} is not a rotation")
+            return R
+
+        self.observer.load_state_dict(snapshot["observer"])
+        self._R_world_cam, self._R_last_vo = rotation("R_world_cam"), rotation("R_last_vo")
+        self._d_hat = np.asarray(snapshot["d_hat"], dtype=np.float64).reshape(3)
+        self._positioned = bool(snapshot["positioned"])
+        self._last_seq, self._last_stamp_ns = int(snapshot["last_seq"]), int(snapshot["last_stamp_ns"])
+        last_stamp_s = snapshot["last_stamp_s"]
+        self._last_stamp_s = None if last_stamp_s is None else float(last_stamp_s)
+        self._time_offset_s = float(snapshot["time_offset_s"])
+        self._last_usable_s = {str(k): float(v) for k, v in snapshot["last_usable_s"].items() if k in INPUTS}
+        if snapshot["latest"] is not None:
+            self.latest = FusedState.from_msgpack(snapshot["latest"])
+
     def update(self, message: Message, now_s: float | None = None) -> list[FusedState]:
         now_s = self.clock() if now_s is None else now_s
         field = {VoPose: "vo", Heading: "heading", Looming: "looming"}[type(message)]
+        if self._offered is not None:
+            self._take_up_offer(message)
         if self._other_run(message):
             return self._hold(field, message, now_s)
         out = self._accept(field, message, now_s)

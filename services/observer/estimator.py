@@ -43,6 +43,7 @@ floats, because it runs once per frame on the cart PC (see
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import math
 from typing import Literal
@@ -173,6 +174,36 @@ class HighGainObserver:
         self._ed = [0.0, 0.0, 0.0]  # low-passed orientation error (law-dependent, world frame)
         self._rv = 0.0
         self._fresh = [True, True, True]  # a filter restarts at its first sample
+
+    # Everything update() reads that __init__ does not set from its arguments: with these restored,
+    # the next update is the one the original would have made (the observer's checkpoint).
+    _STATE_FIELDS = ("p", "phi", "theta", "v", "kappa", "t", "initialised", "_ep", "_ed", "_rv", "_fresh")
+
+    def state_dict(self) -> dict:
+        """The estimate and the filters' memory, in plain floats and lists (msgpack or JSON)."""
+        return {name: copy.copy(getattr(self, name)) for name in self._STATE_FIELDS}
+
+    def load_state_dict(self, state: dict) -> None:
+        """Continue from :meth:`state_dict`'s output; a missing or malformed field raises ValueError."""
+        try:
+            p, ep, ed, fresh = ([float(x) for x in state[k]] for k in ("p", "_ep", "_ed", "_fresh"))
+            scalars = {k: float(state[k]) for k in ("phi", "theta", "v", "kappa", "_rv")}
+            t = None if state["t"] is None else float(state["t"])
+            initialised = bool(state["initialised"])
+        except (KeyError, TypeError, ValueError) as exc:
+            raise ValueError(f"observer state: {exc!r}") from None
+        values = [*p, *ep, *ed, *scalars.values(), *(() if t is None else (t,))]
+        if (
+            len(p) != 3
+            or len(ep) != 3
+            or len(ed) != 3
+            or len(fresh) != 3
+            or not all(map(math.isfinite, values))
+        ):
+            raise ValueError("observer state: p, _ep, _ed, _fresh must be finite 3-vectors")
+        self.p, self._ep, self._ed, self._fresh = p, ep, ed, [bool(f) for f in fresh]
+        self.phi, self.theta, self.v, self.kappa, self._rv = scalars.values()
+        self.t, self.initialised = t, initialised
 
     def update(self, t: float, p_m=None, d_m=None, v_tilde: float | None = None) -> ObserverState:
         t = float(t)

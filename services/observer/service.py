@@ -6,6 +6,7 @@ import logging
 import threading
 import time
 
+from services.observer.checkpoint import CheckpointWriter
 from services.observer.core import ObserverCore, TrajectoryLog, live_status
 from shared.bus import Bus
 from shared.errors import ConfigError
@@ -18,7 +19,9 @@ POLL_S = 0.02  # how often join timeouts are checked when nothing arrives
 REST_START_TIMEOUT_S = 10.0
 
 
-def health_report(bus: Bus, core: ObserverCore, trajectory: TrajectoryLog) -> dict:
+def health_report(
+    bus: Bus, core: ObserverCore, trajectory: TrajectoryLog, writer: CheckpointWriter | None = None
+) -> dict:
     latest = core.latest
     status = "initializing"
     if latest is not None:
@@ -30,12 +33,23 @@ def health_report(bus: Bus, core: ObserverCore, trajectory: TrajectoryLog) -> di
         "observer": {
             "status": status,
             "join": vars(core.counters).copy(),
+            "checkpoint": {
+                "path": None if writer is None else str(writer.path),
+                "resumed": core.resumed,
+                "write_errors": 0 if writer is None else writer.errors,
+            },
         },
         "services": bus.cluster_health(),
     }
 
 
-def run(bus: Bus, core: ObserverCore, trajectory: TrajectoryLog, stop: threading.Event) -> None:
+def run(
+    bus: Bus,
+    core: ObserverCore,
+    trajectory: TrajectoryLog,
+    stop: threading.Event,
+    checkpoint: CheckpointWriter | None = None,
+) -> None:
     inboxes = {stream: bus.subscribe(stream) for stream in INPUT_STREAMS}
     bus.serve_latest(Stream.STATE, trajectory.latest)
     bus.stats.attach("join", core.counters)
@@ -50,6 +64,8 @@ def run(bus: Bus, core: ObserverCore, trajectory: TrajectoryLog, stop: threading
                     with bus.guard(stream, message.seq):
                         _publish(bus, trajectory, core.update(message))
         _publish(bus, trajectory, core.poll())
+        if checkpoint is not None:
+            checkpoint.maybe_write(core)
         if not busy:
             bus.wait(POLL_S)
 
