@@ -9,8 +9,11 @@ declares the bus, and stops the run cleanly on SIGINT or SIGTERM.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import logging
+import os
 import signal
+import sys
 import threading
 from collections.abc import Callable
 
@@ -89,3 +92,19 @@ def serve(name: str, args: argparse.Namespace, make_run: Callable[[], Callable[.
         log.error("%s: %s", name, exc)
         return 1
     return 0
+
+
+def exit_process(code: int) -> None:
+    """End a service process now that :func:`serve` has stopped it cleanly: logs and stdio flushed,
+    then ``os._exit``, without the interpreter's finalisation.
+
+    By then the session is closed, the publishers undeclared and the recording finished, so
+    finalisation has nothing left to do but tear down modules and runtime threads, and that took
+    0.5 s of a 2 s stop budget idle and over 2 s on a loaded machine (measured: a source's SIGINT
+    to exit went from 0.45-0.64 s to 0.01-0.02 s).
+    """
+    logging.shutdown()
+    for stream in (sys.stdout, sys.stderr):
+        with contextlib.suppress(OSError, ValueError):  # a closed pipe: nothing more can be said anyway
+            stream.flush()
+    os._exit(code)

@@ -3,13 +3,11 @@ lumens into the paper's vanishing-point heading, published on `heading`."""
 
 from __future__ import annotations
 
-import sys
-
 from services.depth.core import DepthCore
 from services.depth.service import run
 from shared.messages import DepthEncoding
 from shared.paths import default_weights
-from shared.service import serve, service_parser
+from shared.service import exit_process, serve, service_parser
 from shared.torch_device import DEVICE_CHOICES_HELP
 
 DEFAULT_WEIGHTS = default_weights("depth")
@@ -58,4 +56,4 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    exit_process(main())

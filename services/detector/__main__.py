@@ -2,14 +2,12 @@
 
 from __future__ import annotations
 
-import sys
-
 from services.detector.core import DetectorCore
 from services.detector.model import DetectorParams, LumenDetector
 from services.detector.service import run
 from services.detector.sort import SortParams
 from shared.paths import default_weights
-from shared.service import serve, service_parser
+from shared.service import exit_process, serve, service_parser
 from shared.torch_device import DEVICE_CHOICES_HELP
 
 DEFAULT_WEIGHTS = default_weights("detector")
@@ -56,4 +54,4 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    exit_process(main())

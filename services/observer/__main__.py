@@ -10,7 +10,6 @@ from __future__ import annotations
 import ipaddress
 import logging
 import os
-import sys
 import typing
 from collections.abc import Mapping
 from pathlib import Path
@@ -22,7 +21,7 @@ from services.observer.service import RestServer, health_report, run
 from shared.api_token import TOKEN_ENV
 from shared.api_token import api_token as read_api_token
 from shared.errors import ConfigError
-from shared.service import serve, service_parser
+from shared.service import exit_process, serve, service_parser
 
 log = logging.getLogger("services.observer")
 
@@ -151,4 +150,4 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    exit_process(main())

@@ -2,11 +2,9 @@
 
 from __future__ import annotations
 
-import sys
-
 from services.recorder.service import RecorderConfig, run
 from services.recorder.writer import RecordingOptions
-from shared.service import serve, service_parser
+from shared.service import exit_process, serve, service_parser
 
 
 def build_parser():
@@ -50,4 +48,4 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    exit_process(main())

@@ -6,14 +6,12 @@ frames by time.
 
 from __future__ import annotations
 
-import sys
-
 from services.source.core import FrameSourceConfig
 from services.source.pacing import Rate
 from services.source.service import SPEC_HELP, SimSourceOptions, SourceConfig, run
 from shared.camera import parse_size
 from shared.messages import FrameEncoding, parse_streams
-from shared.service import serve, service_parser
+from shared.service import exit_process, serve, service_parser
 from shared.trajectory import read_tum
 
 
@@ -96,4 +94,4 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    exit_process(main())

@@ -4,14 +4,12 @@ runs, put the VO in millimetres and give the depth-aware speed cue."""
 
 from __future__ import annotations
 
-import sys
-
 from services.vo.core import VoCore
 from services.vo.features import BACKENDS
 from services.vo.looming import LoomingConfig
 from services.vo.odometry import VoConfig
 from services.vo.service import run
-from shared.service import serve, service_parser
+from shared.service import exit_process, serve, service_parser
 
 
 def build_parser():
@@ -52,4 +50,4 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    exit_process(main())
