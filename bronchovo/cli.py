@@ -242,6 +242,14 @@ def _add_bench(sub) -> None:
     )
     fd.add_argument("--victims", default=",".join(VICTIMS), help="services to kill, in this order")
     fd.add_argument("--seed", type=int, default=0, help="simulated fly-through")
+    fd.add_argument(
+        "--settle",
+        type=float,
+        default=3.0,
+        metavar="S",
+        help="seconds between one victim's recovery and the next kill; above the launcher's 10 s of "
+        "uptime that resets its backoff, one service can be killed any number of times",
+    )
     fd.add_argument("--json", default=None, metavar="FILE")
     th = verbs.add_parser(
         "two-host",
@@ -294,7 +302,8 @@ def _cmd_bench(args) -> int:
     if args.bench_verb == "faults":
         from evaluation.fault_drill import main as bench
 
-        return bench(tuple(v.strip() for v in args.victims.split(",") if v.strip()), args.seed, args.json)
+        victims = tuple(v.strip() for v in args.victims.split(",") if v.strip())
+        return bench(victims, args.seed, args.json, args.settle)
     if args.bench_verb == "two-host":
         from evaluation.two_host import main as bench
 

@@ -217,11 +217,11 @@ def _fmt(value) -> str:
     return "-" if value is None else f"{value:.2f}"
 
 
-def main(victims: tuple[str, ...], seed: int, json_path: str | None) -> int:
+def main(victims: tuple[str, ...], seed: int, json_path: str | None, settle_s: float = 3.0) -> int:
     print(
         f"fault drill: the pipeline on sim:{seed} at 10 fps, each of {', '.join(victims)} killed -9 in turn"
     )
-    report = run_drill(victims, seed)
+    report = run_drill(victims, seed, settle_s=settle_s)
     print(
         "| victim | /pose noticed (s) | respawned (s) | alive again (s) | resumed after alive (s) | "
         "kill to resumed (s) | largest fused step (mm/frame) | statuses while down |"
@@ -239,6 +239,13 @@ def main(victims: tuple[str, ...], seed: int, json_path: str | None) -> int:
                 f"recorder: the killed file {r['killed_file']} reads back {r['killed_file_messages']} "
                 f"messages; its newest is {_fmt(r['lost_s'])} s older than the kill"
             )
+    steps = [r["max_state_step_mm"] for r in report["victims"] if r["max_state_step_mm"] is not None]
+    if steps:
+        print(
+            f"largest fused step per frame over {len(steps)} kills: max {max(steps):.2f} mm, "
+            f"median {float(np.median(steps)):.2f} mm; "
+            f"{sum(s < 2.0 for s in steps)} of {len(steps)} below 2 mm"
+        )
     failed = [r["victim"] for r in report["victims"] if r["resumed_s"] is None]
     print("every victim recovered" if not failed else f"did not recover: {', '.join(failed)}")
     if json_path:
