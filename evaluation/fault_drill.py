@@ -27,6 +27,7 @@ import tempfile
 import threading
 import time
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 
@@ -176,12 +177,24 @@ def run_drill(
     report["recordings"] = sorted(str(p) for p in work_dir.glob("faults*.mcap"))
     states = fused_positions([Path(p) for p in report["recordings"]])
     for r in report["victims"]:
-        r["max_state_step_mm"] = max_step_mm(states, r) if r["victim"] != "source" else None
+        asked = r["victim"] != "source"  # a source restart is a new fly-through: the estimate may move
+        r["max_state_step_mm"] = max_step_mm(states, r) if asked else None
+        r["restart_step_mm"] = restart_step_mm(states, r) if asked else None
     return report
 
 
-def fused_positions(recordings: list[Path]) -> list[tuple[int, int, np.ndarray]]:
-    """(log time ns, seq, p_hat) of every recorded fused state, in log-time order."""
+FRAME_S = 0.1  # the drill's source runs at 10 fps
+
+
+class FusedRow(NamedTuple):
+    log_ns: int
+    seq: int
+    stamp_ns: int
+    p_hat: np.ndarray
+
+
+def fused_positions(recordings: list[Path]) -> list[FusedRow]:
+    """Every recorded fused state's position, in log-time order."""
     from shared.messages import Stream, decode
 
     rows = []
@@ -189,28 +202,44 @@ def fused_positions(recordings: list[Path]) -> list[tuple[int, int, np.ndarray]]
         for _key, stream, payload, log_ns, _publish_ns in iter_recorded(recording):
             if stream is Stream.STATE:
                 state = decode(stream, payload)
-                rows.append((log_ns, state.seq, state.p_hat))
-    return sorted(rows, key=lambda r: r[0])
+                rows.append(FusedRow(log_ns, state.seq, state.stamp_ns, state.p_hat))
+    return sorted(rows, key=lambda r: r.log_ns)
 
 
-def max_step_mm(
-    states: list[tuple[int, int, np.ndarray]], result: dict, after_s: float = 3.0
-) -> float | None:
-    """The largest jump of the fused position per frame between recorded states, from the kill until
-    ``after_s`` after the pipeline resumed: a restart must not move the estimate (a source restart
-    is a new fly-through, so it is not asked)."""
+def step_per_frame_mm(a: FusedRow, b: FusedRow) -> float:
+    """How far the fused position moved from ``a`` to ``b``, per frame of capture time at 10 fps.
+
+    Per frame, because across a gap (the observer's or the recorder's outage) the tip really moved;
+    of capture time rather than per seq, because a source slowed down by a loaded machine spaces its
+    frames further apart, and the tip moves further between them.
+    """
+    frames = max(1.0, (b.stamp_ns - a.stamp_ns) / 1e9 / FRAME_S)
+    return float(np.linalg.norm(b.p_hat - a.p_hat)) / frames
+
+
+def max_step_mm(states: list[FusedRow], result: dict, after_s: float = 3.0) -> float | None:
+    """The largest step of the fused position per frame between recorded states, from the kill until
+    ``after_s`` after the pipeline resumed. It includes the estimate's own frame-to-frame jitter,
+    so it is context for :func:`restart_step_mm`, not the restart's effect alone."""
     if result["resumed_s"] is None:
         return None
     t0 = result["killed_wall_ns"]
     t1 = t0 + int((result["resumed_s"] + after_s) * 1e9)
-    window = [r for r in states if t0 <= r[0] <= t1]
-    # Per frame: across a gap (the observer's or the recorder's own outage) the tip really moved.
-    steps = [
-        float(np.linalg.norm(b[2] - a[2])) / (b[1] - a[1])
-        for a, b in zip(window, window[1:], strict=False)
-        if b[1] > a[1]
-    ]
+    window = [r for r in states if t0 <= r.log_ns <= t1]
+    steps = [step_per_frame_mm(a, b) for a, b in zip(window, window[1:], strict=False) if b.seq > a.seq]
     return max(steps, default=0.0)
+
+
+def restart_step_mm(states: list[FusedRow], result: dict) -> float | None:
+    """The step per frame from the last fused state recorded before the kill to the first one after
+    it that is newer: what the restart itself did to the estimate (for a killed observer, the step
+    across its outage)."""
+    t0 = result["killed_wall_ns"]
+    before = [r for r in states if r.log_ns < t0]
+    after = [r for r in states if r.log_ns >= t0 and before and r.seq > before[-1].seq]
+    if not before or not after:
+        return None
+    return step_per_frame_mm(before[-1], after[0])
 
 
 def _fmt(value) -> str:
@@ -224,13 +253,15 @@ def main(victims: tuple[str, ...], seed: int, json_path: str | None, settle_s: f
     report = run_drill(victims, seed, settle_s=settle_s)
     print(
         "| victim | /pose noticed (s) | respawned (s) | alive again (s) | resumed after alive (s) | "
-        "kill to resumed (s) | largest fused step (mm/frame) | statuses while down |"
+        "kill to resumed (s) | fused step across the restart (mm/frame) | largest fused step nearby "
+        "(mm/frame) | statuses while down |"
     )
-    print("| --- | --- | --- | --- | --- | --- | --- | --- |")
+    print("| --- | --- | --- | --- | --- | --- | --- | --- | --- |")
     for r in report["victims"]:
         print(
             f"| {r['victim']} | {_fmt(r['noticed_s'])} | {_fmt(r['respawned_s'])} | {_fmt(r['alive_s'])} | "
-            f"{_fmt(r['resumed_after_alive_s'])} | {_fmt(r['resumed_s'])} | {_fmt(r['max_state_step_mm'])} | "
+            f"{_fmt(r['resumed_after_alive_s'])} | {_fmt(r['resumed_s'])} | {_fmt(r['restart_step_mm'])} | "
+            f"{_fmt(r['max_state_step_mm'])} | "
             f"{', '.join(r['statuses_while_down'])} |"
         )
     for r in report["victims"]:
@@ -239,10 +270,10 @@ def main(victims: tuple[str, ...], seed: int, json_path: str | None, settle_s: f
                 f"recorder: the killed file {r['killed_file']} reads back {r['killed_file_messages']} "
                 f"messages; its newest is {_fmt(r['lost_s'])} s older than the kill"
             )
-    steps = [r["max_state_step_mm"] for r in report["victims"] if r["max_state_step_mm"] is not None]
+    steps = [r["restart_step_mm"] for r in report["victims"] if r["restart_step_mm"] is not None]
     if steps:
         print(
-            f"largest fused step per frame over {len(steps)} kills: max {max(steps):.2f} mm, "
+            f"fused step per frame across the restart, {len(steps)} kills: max {max(steps):.2f} mm, "
             f"median {float(np.median(steps)):.2f} mm; "
             f"{sum(s < 2.0 for s in steps)} of {len(steps)} below 2 mm"
         )

@@ -50,9 +50,14 @@ def test_the_killed_recorders_file_is_readable_and_the_new_one_is_separate(drill
     assert len(drill["recordings"]) == 2, drill["recordings"]
 
 
-@pytest.mark.parametrize("name", ("vo", "observer"))
-def test_a_restart_does_not_move_the_fused_pose(drill, name):
-    # A restarted VO resumes from the fused pose, a restarted observer from the VO's position; the
-    # tip moves about 1 mm per frame here, and either starting over at the origin jumps 10-40 mm.
-    step = _victim(drill, name)["max_state_step_mm"]
-    assert step < 5.0, f"after {name} restarted the fused position jumped {step:.1f} mm in one frame"
+def test_a_restarted_observer_goes_on_from_its_checkpoint_without_moving_the_fused_pose(drill):
+    # From the VO's position instead, it jumped 36.5 mm (the VO has drifted from the fused estimate).
+    step = _victim(drill, "observer")["restart_step_mm"]
+    assert step < 2.0, f"across the observer's restart the fused position moved {step:.2f} mm per frame"
+
+
+def test_a_restarted_vo_does_not_drag_the_fused_pose(drill):
+    # A restarted VO resumes from the fused pose; from the origin it dragged the tip 45 mm back. The
+    # tip moves about 1 mm per frame here, and the estimate's own jitter is a few mm at most.
+    step = _victim(drill, "vo")["max_state_step_mm"]
+    assert step < 5.0, f"after the VO restarted the fused position jumped {step:.1f} mm in one frame"
