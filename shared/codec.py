@@ -269,6 +269,17 @@ def _specs(cls: type) -> tuple[tuple[str, Spec], ...]:
     return tuple((f.name, f.metadata["spec"]) for f in dataclasses.fields(cls))
 
 
+@functools.cache
+def _absent_allowed(cls: type) -> frozenset[str]:
+    """Fields a payload may leave out: Optional ones whose default is None (added to a schema after
+    recordings were made with it, so those recordings still read)."""
+    return frozenset(
+        f.name
+        for f in dataclasses.fields(cls)
+        if isinstance(f.metadata["spec"], Optional) and f.default is None
+    )
+
+
 def encode_fields(obj: Any) -> dict[str, Any]:
     return {name: s.encode(getattr(obj, name)) for name, s in _specs(type(obj))}
 
@@ -278,14 +289,19 @@ def decode_fields(cls: type, raw: Any) -> Any:
     if not isinstance(raw, dict):
         raise Bad(f"expected a map, got {type(raw).__name__}")
     specs = _specs(cls)
-    if len(raw) != len(specs) or any(name not in raw for name, _ in specs):
-        missing = [name for name, _ in specs if name not in raw]
+    optional = _absent_allowed(cls)
+    if any(name not in raw for name, _ in specs if name not in optional) or any(
+        k not in dict(specs) for k in raw
+    ):
+        missing = [name for name, _ in specs if name not in raw and name not in optional]
         if missing:
             raise Bad("missing", missing[0])
         unknown = sorted(str(k) for k in raw if k not in dict(specs))
         raise Bad(f"unknown fields {brief(unknown)}")
     values = {}
     for name, s in specs:
+        if name not in raw:  # an Optional field added later: a message from before it means None
+            continue
         try:
             values[name] = s.decode(raw[name])
         except Bad as exc:

@@ -88,6 +88,12 @@ class ObserverStatus(enum.StrEnum):
     LOST = "lost"
 
 
+class MapStatus(enum.StrEnum):
+    OK = "ok"  # one branch holds most of the probability
+    AMBIGUOUS = "ambiguous"  # the runner-up branch is close: say both
+    LOST = "lost"  # no usable measurement lately; the estimate coasts and will relocalise
+
+
 class TruthSource(enum.StrEnum):
     SIM = "sim"
     EM = "em"
@@ -415,6 +421,32 @@ class Innovations:
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
+class MapPose:
+    """Where the tip is in the airway map (``--airway``): the map-aided estimator's answer."""
+
+    T_map_cam: np.ndarray = spec(_MAT4, "camera-to-map pose, mm, in the map's own frame (e.g. the CT's LPS)")
+    branch_id: int = spec(Int(0, 10**6), "the map branch holding most of the probability")
+    label: str = spec(Str(64), "anatomical label: trachea, RMB, LMB, BI, a lobar bronchus, or a path code")
+    lobe: str = spec(Str(64), "trachea, RMB, LMB, BI or the lobe: RUL, RML, RLL, LUL, LLL")
+    generation: int = spec(Int(0, 1000), "branch generation, the trachea 0")
+    s_mm: float = spec(Float(), "distance along the branch from its start, mm")
+    confidence: float = spec(Float(0.0, 1.0), "probability of branch_id")
+    runner_up_id: int | None = spec(Optional(Int(0, 10**6)), "the next most probable branch, if any")
+    runner_up_label: str | None = spec(Optional(Str(64)), "its label")
+    runner_up_confidence: float = spec(Float(0.0, 1.0), "its probability (0 without one)")
+    status: MapStatus = spec(Enum(MapStatus), "ok, ambiguous (say the runner-up too) or lost")
+    target_distance_mm: float | None = spec(
+        Optional(Float(0.0)), "along the airway to the --target, mm (None without one)"
+    )
+    target_path: np.ndarray = spec(
+        Array(("int64",), (None,)), "branch ids from here to the target's branch (empty without one)"
+    )
+
+    def __post_init__(self) -> None:
+        _check_rigid(self.T_map_cam, "T_map_cam")
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
 class FusedState(Message):
     """The observer's fused tip state."""
 
@@ -433,6 +465,9 @@ class FusedState(Message):
     kappa_hat: float = spec(Float(), "scale of the looming cue, v_tilde = kappa v")
     innovations: Innovations = spec(Nested(Innovations), "error terms of this step")
     status: ObserverStatus = spec(Enum(ObserverStatus), "health of the estimate")
+    map: MapPose | None = spec(
+        Optional(Nested(MapPose)), "the tip in the airway map, when the observer has one", default=None
+    )
 
     def __post_init__(self) -> None:
         _check_rotation(self.R_world_cam, "R_world_cam")

@@ -15,6 +15,7 @@ from shared.messages import (
     DepthMap,
     Frame,
     FrameEncoding,
+    FusedState,
     Heading,
     LumenTracks,
     Stream,
@@ -222,3 +223,17 @@ def test_intrinsics_no_camera_has_are_refused(entry, value):
     K[entry] = value
     raw["K"] = codec.Array(("float64",), (3, 3)).encode(K)
     assert _error(Frame, raw).field == "K"
+
+
+def test_a_fused_state_from_before_the_map_field_still_reads_and_has_no_map():
+    with_map, plain = (m for m in every_message() if isinstance(m, FusedState))
+    raw = msgpack.unpackb(plain.to_msgpack())
+    del raw["map"]  # a recording made before FusedState had it
+    old = FusedState.from_msgpack(msgpack.packb(raw))
+    assert old.map is None and old.to_msgpack() == plain.to_msgpack()
+    again = FusedState.from_msgpack(with_map.to_msgpack())
+    assert again.map.label == "RLL.1" and again.map.target_path.tolist() == [12, 5, 2, 6, 30]
+    raw = msgpack.unpackb(with_map.to_msgpack())
+    del raw["map"]["label"]  # inside the map nothing may be left out
+    with pytest.raises(MessageError, match=r"state\.map\.label: missing"):
+        FusedState.from_msgpack(msgpack.packb(raw))
