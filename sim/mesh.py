@@ -6,7 +6,8 @@ that the carina is a rounded ridge and no wall stands where tubes meet, and
 marching cubes (scikit-image) meshes the zero level, block by block so that
 only the voxels near the tree are ever evaluated. An external surface (STL,
 OBJ, PLY, OFF, VTK) goes through the same type, so real CT- or phantom-derived
-airways render the same way.
+airways render the same way; legacy VTK POLYDATA (what 3D Slicer writes for
+models) is read by ``shared.vtk_legacy``, other VTK files by meshio.
 
 Every vertex carries where it is in the airway: its branch, the distance
 along the branch axis (s, mm), the angle around it (theta) and the local
@@ -25,6 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
+from shared import vtk_legacy
 from shared.errors import BronchovoError, ConfigError
 from shared.geometry import orthonormal_frame
 from sim.tree import AirwayTree, Branch
@@ -308,7 +310,12 @@ def load_surface(path: str | Path, centreline: str | Path | None = None) -> Airw
     if suffix not in MESH_SUFFIXES:
         raise ConfigError(f"mesh {path}: unsupported format {suffix}; use one of {sorted(MESH_SUFFIXES)}")
     try:
-        if suffix in (".vtk", ".vtp", ".vtu"):
+        if suffix == ".vtk" and vtk_legacy.is_polydata(path):  # 3D Slicer's models; meshio reads no POLYDATA
+            poly = vtk_legacy.read(path)
+            if len(poly.triangles) == 0:
+                raise MeshError(f"mesh {path} has no triangles (POLYDATA with no POLYGONS or strips)")
+            vertices, faces = poly.points, poly.triangles
+        elif suffix in (".vtk", ".vtp", ".vtu"):
             import meshio
 
             m = meshio.read(path)
@@ -321,6 +328,8 @@ def load_surface(path: str | Path, centreline: str | Path | None = None) -> Airw
 
             m = trimesh.load(path, force="mesh", process=True)
             vertices, faces = np.asarray(m.vertices, dtype=np.float64), np.asarray(m.faces)
+    except vtk_legacy.VtkError as exc:
+        raise MeshError(str(exc)) from None
     except (ValueError, OSError, KeyError, IndexError) as exc:
         raise MeshError(f"mesh {path} could not be read: {exc}") from None
     if len(faces) == 0:

@@ -14,6 +14,7 @@ import cv2
 import numpy as np
 from tqdm import tqdm
 
+from shared.airway_map import AirwayMap
 from shared.errors import ConfigError
 from shared.trajectory import Trajectory, write_tum
 from sim.simulation import DEPTH_PNG_SCALE_MM, SimConfig, SimFrame, Simulation
@@ -42,15 +43,33 @@ def config_json(config: SimConfig) -> dict:
     return json.loads(json.dumps(dataclasses.asdict(config), default=str))
 
 
+def airway_map(sim: Simulation) -> AirwayMap:
+    """The pre-operative map of a simulation's airway: what a CT would give, geometry and labels only.
+
+    From the procedural tree (ids and lobes as the tree has them), or, with an
+    external surface, from its centreline file with radii measured on that
+    surface; the surface goes with it either way. Nothing comes from the
+    fly-through or the per-frame labels. Its frame is the simulator's world
+    frame: the airway is static, and breathing moves the truth (groundtruth.tum),
+    not the map.
+    """
+    surface = (sim.mesh.vertices, sim.mesh.faces)
+    if sim.config.mesh_path:
+        return AirwayMap.load(sim.config.centreline_path, surface=surface)
+    return AirwayMap.from_tree(sim.tree, surface=surface)
+
+
 def write_sequence(config: SimConfig, out: str | Path, progress: bool = True) -> Path:
     """frames/*.png, depth/*.png (uint16, 0.01 mm), groundtruth.tum, intrinsics.json, lumens.jsonl,
-    trajectory.csv (state and inputs), meta.json, and em.tum when EM noise is asked for."""
+    trajectory.csv (state and inputs), meta.json, airway.json (the map, with airway.surface.npz;
+    see :func:`airway_map`), and em.tum when EM noise is asked for."""
     out = _prepare(out)
     (out / "frames").mkdir(exist_ok=True)
     (out / "depth").mkdir(exist_ok=True)
     sim = Simulation(config)
     intrinsics = sim.intrinsics.to_json() | {"depth_scale_mm": DEPTH_PNG_SCALE_MM}
     (out / "intrinsics.json").write_text(json.dumps(intrinsics, indent=2))
+    airway_map(sim).save(out / "airway.json")
     with open(out / "lumens.jsonl", "w") as lumens:
         for frame in tqdm(
             sim.frames(), total=len(sim), desc=f"sim seed {config.seed}", disable=not progress, unit="frame"
