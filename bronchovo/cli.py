@@ -68,6 +68,14 @@ def _add_up(sub) -> None:
         metavar="DIR",
         help="each service loads DIR/<service>.json5 (the rendered configs of deploy/zenoh: mTLS, ACL)",
     )
+    p.add_argument(
+        "--airway",
+        default=None,
+        metavar="FILE|sim",
+        help="the observer localises the tip in this airway map (docs/airway_map.md); `sim` takes the "
+        "simulated airway of a sim:SEED source, as `sim sequence` writes it to airway.json",
+    )
+    p.add_argument("--target", default=None, metavar="X,Y,Z", help="with --airway: a target in map mm")
     p.add_argument("--dry-run", action="store_true", help="print the exact commands and exit")
 
 
@@ -77,6 +85,28 @@ def _port_range(base: int | None, only: tuple[str, ...] | None) -> list[int] | N
     if base is None:
         return None
     return list(range(base, base + len(only or PIPELINE_ORDER)))
+
+
+def _airway_for_up(args) -> str | None:
+    """The map file the observer gets: the user's, or for ``--airway sim`` the simulated airway of the
+    ``sim:SEED`` source written where the run's logs go (what a CT of that airway would give)."""
+    if args.airway != "sim":
+        return args.airway
+    kind, _, seed = (args.source or "").partition(":")
+    if kind != "sim" or not seed.isdigit():
+        raise ConfigError("--airway sim needs a --source sim:SEED (the simulated airway to map)")
+    import tempfile
+
+    from shared.airway_map import AirwayMap
+    from sim.simulation import SimConfig
+    from sim.tree import generate_tree
+
+    folder = Path(args.log_dir or tempfile.mkdtemp(prefix="bronchovo-up-"))
+    folder.mkdir(parents=True, exist_ok=True)
+    args.log_dir = str(folder)
+    path = folder / "airway.json"
+    AirwayMap.from_tree(generate_tree(int(seed), SimConfig().tree)).save(path)
+    return str(path)
 
 
 def _cmd_up(args) -> int:
@@ -90,7 +120,13 @@ def _cmd_up(args) -> int:
     if args.sim_duration is not None:
         source_args += ["--sim-duration", str(args.sim_duration)]
     only = tuple(s.strip() for s in args.only.split(",") if s.strip()) if args.only else None
-    service_args = {"observer": ("--http-port", str(args.http_port))}
+    airway = _airway_for_up(args)
+    observer_args = ["--http-port", str(args.http_port)]
+    if airway:
+        observer_args += ["--airway", airway]
+    if args.target:
+        observer_args += ["--target", args.target]
+    service_args = {"observer": tuple(observer_args)}
     if args.vo_backend:
         service_args["vo"] = ("--backend", args.vo_backend)
     commands = launcher.plan(
@@ -121,6 +157,7 @@ def _cmd_up(args) -> int:
         listen_host=args.listen_host,
         ports=_port_range(args.port_base, only),
         folders=record_folder,
+        airway=airway,
     )
     stop = threading.Event()
     install_stop_handlers(stop)

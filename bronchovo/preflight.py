@@ -43,12 +43,13 @@ def check_up(
     ports: list[int] | None = None,
     files: dict[str, str] | None = None,
     folders: dict[str, str] | None = None,
+    airway: str | None = None,
 ) -> None:
     """Every check that applies to the services this host runs; raises the first ConfigError.
 
     ``ports`` are the fixed Zenoh ports (``--port-base``); free ones are picked otherwise.
-    ``files`` and ``folders`` map a description to a path that must exist (a map, the folder a
-    recording goes into).
+    ``files`` and ``folders`` map a description to a path that must exist (the folder a recording
+    goes into); ``airway``, the observer's map, must load.
     """
     services = tuple(services)
     if "source" in services and source:
@@ -67,3 +68,7 @@ def check_up(
     for what, path in (folders or {}).items():
         if not Path(path).is_dir():
             raise ConfigError(f"{what} not found: {path}")
+    if airway and "observer" in services:  # read whole: an inconsistent map is refused here, not later
+        from shared.airway_map import AirwayMap
+
+        AirwayMap.load(airway)

@@ -8,11 +8,15 @@ address the observer refuses to start without one unless --http-no-auth is given
 from __future__ import annotations
 
 import ipaddress
+import json
 import logging
+import math
 import os
 import typing
 from collections.abc import Mapping
 from pathlib import Path
+
+import numpy as np
 
 from services.observer import checkpoint
 from services.observer.core import ObserverConfig, ObserverCore, SpeedCue, TrajectoryLog
@@ -58,7 +62,81 @@ def build_parser():
         "default: one file per prefix and scope in the temp folder)",
     )
     parser.add_argument("--no-checkpoint", action="store_true", help="neither write nor resume a checkpoint")
+    parser.add_argument(
+        "--airway",
+        default=None,
+        metavar="FILE",
+        help="the pre-operative airway map (airway.json, a centreline JSON, OBJ or VTK polylines; "
+        "docs/airway_map.md): also localise the tip in it, as `map` on every fused state",
+    )
+    parser.add_argument(
+        "--airway-surface",
+        default=None,
+        metavar="FILE",
+        help="with a centreline-only --airway: the segmented surface (STL/OBJ/PLY/VTK), for the radii",
+    )
+    parser.add_argument(
+        "--target",
+        default=None,
+        metavar="X,Y,Z",
+        help="with --airway: a target (a nodule) in map coordinates, mm: the route and distance to it",
+    )
+    parser.add_argument(
+        "--registration",
+        default=None,
+        metavar="FILE",
+        help="with --airway: point pairs instead of the default start (in the trachea, looking down it), "
+        'as JSON {"world": [[x,y,z], ...], "map": [[x,y,z], ...]}, at least 3 pairs',
+    )
     return parser
+
+
+def parse_point(text: str, flag: str) -> tuple[float, float, float]:
+    try:
+        x, y, z = (float(v) for v in text.split(","))
+    except ValueError:
+        raise ConfigError(f"{flag} {text!r}: expected X,Y,Z in mm") from None
+    if not all(math.isfinite(v) for v in (x, y, z)):
+        raise ConfigError(f"{flag} {text!r}: coordinates must be finite")
+    return x, y, z
+
+
+def read_registration(path: str, airway):
+    """``--registration FILE``: the rigid map pose of the VO's world from the user's point pairs."""
+    from services.observer.map_localiser import Registration
+
+    try:
+        pairs = json.loads(Path(path).read_text())
+        world, points = np.asarray(pairs["world"], dtype=float), np.asarray(pairs["map"], dtype=float)
+    except FileNotFoundError:
+        raise ConfigError(f"--registration {path}: file not found") from None
+    except (OSError, ValueError, KeyError, TypeError) as exc:
+        raise ConfigError(
+            f"--registration {path}: expected {{'world': [...], 'map': [...]}}: {exc}"
+        ) from None
+    if world.ndim != 2 or world.shape != points.shape or world.shape[1:] != (3,) or len(world) < 3:
+        raise ConfigError(f"--registration {path}: needs at least 3 pairs of 3-D points, as many of each")
+    try:
+        return Registration.from_point_pairs(world, points)
+    except ValueError as exc:
+        raise ConfigError(f"--registration {path}: {exc}") from None
+
+
+def build_navigator(args):
+    """A maker of the map-aided estimator from --airway and its companions; None without a map."""
+    if args.airway is None:
+        for flag in ("target", "registration", "airway_surface"):
+            if getattr(args, flag) is not None:
+                raise ConfigError(f"--{flag.replace('_', '-')} needs --airway")
+        return None
+    from services.observer.map_mode import MapNavigator
+    from shared.airway_map import AirwayMap
+
+    airway = AirwayMap.load(args.airway, surface=args.airway_surface)
+    target = None if args.target is None else parse_point(args.target, "--target")
+    registration = None if args.registration is None else read_registration(args.registration, airway)
+    log.info("observer: localising in the airway map %s (%d branches)", args.airway, len(airway))
+    return lambda: MapNavigator(airway, target, registration=registration)
 
 
 def checkpoint_path(args, env: Mapping[str, str] | None = None) -> Path | None:
@@ -103,7 +181,10 @@ def build_core(args, clock=None) -> ObserverCore:
         join_timeout_s=args.join_timeout,
         stale_after_s=args.stale_after,
     )
-    return ObserverCore(config) if clock is None else ObserverCore(config, clock=clock)
+    navigator = build_navigator(args)
+    if clock is None:
+        return ObserverCore(config, navigator=navigator)
+    return ObserverCore(config, clock=clock, navigator=navigator)
 
 
 def make_run(args):

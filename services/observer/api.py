@@ -26,13 +26,34 @@ from pydantic import BaseModel, Field
 from scipy.spatial.transform import Rotation
 
 from services.observer.core import TrajectoryLog, live_status
-from shared.messages import FusedState
+from shared.messages import FusedState, MapPose
 
 NO_STATE = "no fused state yet: the observer has not received a frame's measurements"
 UNAUTHORIZED = "missing or wrong bearer token"
 INT64_MAX = 2**63 - 1  # stamps are int64 nanoseconds
 # Module level, so the dependency's (postponed) annotation below can name it.
 BEARER = HTTPBearer(auto_error=False, description="the observer's API token (--http-token-file)")
+
+
+class MapView(BaseModel):
+    """The tip in the airway map (with --airway): what a clinician asks, "which airway am I in"."""
+
+    position_mm: list[float] = Field(description="tip position, mm, map frame (the airway map's coordinates)")
+    orientation_quat_xyzw: list[float] = Field(description="camera-to-map rotation")
+    branch_id: int = Field(description="the map branch holding most of the probability")
+    label: str = Field(
+        description="its anatomical label: trachea, RMB, LMB, BI, a lobar bronchus or a path code"
+    )
+    lobe: str = Field(description="trachea, RMB, LMB, BI or the lobe (RUL, RML, RLL, LUL, LLL)")
+    generation: int = Field(description="branch generation, the trachea 0")
+    distance_along_branch_mm: float = Field(description="from the branch's start, mm")
+    confidence: float = Field(description="probability of branch_id, 0 to 1")
+    runner_up: dict | None = Field(
+        description="the next most probable branch while it holds mass: {branch_id, label, confidence}"
+    )
+    status: str = Field(description="ok, ambiguous (say the runner-up too) or lost (relocalising)")
+    target_distance_mm: float | None = Field(description="along the airway to --target, mm")
+    target_path: list[int] = Field(description="branch ids from here to the target's branch")
 
 
 class Pose(BaseModel):
@@ -48,6 +69,7 @@ class Pose(BaseModel):
     )
     speed_mm_s: float = Field(description="insertion speed v_hat, mm/s")
     kappa: float = Field(description="scale of the looming cue, v_tilde = kappa v")
+    map: MapView | None = Field(None, description="the tip in the airway map; null without --airway")
 
 
 class LivePose(Pose):
@@ -81,6 +103,31 @@ def pose_of(state: FusedState) -> dict:
         "orientation_quat_xyzw": Rotation.from_matrix(state.R_world_cam).as_quat().tolist(),
         "speed_mm_s": state.v_hat,
         "kappa": state.kappa_hat,
+        "map": None if state.map is None else map_view(state.map),
+    }
+
+
+def map_view(m: MapPose) -> dict:
+    runner_up = None
+    if m.runner_up_id is not None:
+        runner_up = {
+            "branch_id": m.runner_up_id,
+            "label": m.runner_up_label,
+            "confidence": m.runner_up_confidence,
+        }
+    return {
+        "position_mm": m.T_map_cam[:3, 3].tolist(),
+        "orientation_quat_xyzw": Rotation.from_matrix(m.T_map_cam[:3, :3]).as_quat().tolist(),
+        "branch_id": m.branch_id,
+        "label": m.label,
+        "lobe": m.lobe,
+        "generation": m.generation,
+        "distance_along_branch_mm": m.s_mm,
+        "confidence": m.confidence,
+        "runner_up": runner_up,
+        "status": m.status.value,
+        "target_distance_mm": m.target_distance_mm,
+        "target_path": m.target_path.tolist(),
     }
 
 

@@ -66,6 +66,12 @@ camera's offset from the airway are carried, not invented. Turning the VO's
 camera axis onto ``d_hat`` instead was tried: RPE rose from 4.8 to 7.4 deg on
 seed 102, because the heading is the airway's direction, not the camera's.
 
+Map-aided mode (``--airway``): each stepped join also goes to a
+:class:`~services.observer.map_mode.MapNavigator`, the particle filter over the airway map, whose
+answer (pose in the map frame, branch, confidence) rides on the same ``FusedState`` as ``map``.
+The two estimates share their measurements and nothing else: the map-free one stays in the VO's
+world, as the paper has it. A new run (seqs begin again) starts both afresh.
+
 Status: ``initializing`` until the first heading; ``lost`` when neither a VO
 position nor a heading has been usable for ``lost_after_s``; ``degraded`` when
 any of the three inputs has been unusable for more than ``stale_after_s``;
@@ -81,23 +87,29 @@ import logging
 import math
 import threading
 import time
-from typing import Literal
+from collections.abc import Callable
+from typing import TYPE_CHECKING, Literal
 
 import numpy as np
 from scipy.spatial.transform import Rotation
 
 from services.observer.estimator import HighGainObserver, ObserverGains, ObserverState
+from shared.errors import MessageError
 from shared.geometry import R_BODY_CAM, R_world_body
 from shared.messages import (
     FusedState,
     Heading,
     Innovations,
     Looming,
+    MapPose,
     Message,
     ObserverStatus,
     TrackingState,
     VoPose,
 )
+
+if TYPE_CHECKING:  # the map mode's module imports the map; the map-free observer needs neither
+    from services.observer.map_mode import MapNavigator
 
 log = logging.getLogger(__name__)
 
@@ -139,6 +151,7 @@ class JoinCounters:
     jumps: int = 0  # times the seqs jumped far ahead (the pipeline stalled)
     stamp_jumps: int = 0  # steps whose stamp went backwards or leapt forward
     diverged: int = 0  # times the estimate stopped being finite and was started afresh
+    map_errors: int = 0  # steps whose map-aided estimate failed (the map-free one still published)
 
 
 @dataclasses.dataclass
@@ -156,9 +169,16 @@ class _Pending:
 class ObserverCore:
     """``update(msg, now_s) -> [FusedState]`` per received message; ``poll(now_s)`` for timeouts."""
 
-    def __init__(self, config: ObserverConfig | None = None, clock=time.monotonic) -> None:
+    def __init__(
+        self,
+        config: ObserverConfig | None = None,
+        clock=time.monotonic,
+        navigator: Callable[[], MapNavigator] | None = None,
+    ) -> None:
+        """``navigator`` makes the map-aided estimator (``--airway``): a fresh one per run."""
         self.config = config or ObserverConfig()
         self.clock = clock
+        self._new_navigator = navigator
         self.counters = JoinCounters()
         self.latest: FusedState | None = None
         self._pending: dict[int, _Pending] = {}
@@ -170,6 +190,7 @@ class ObserverCore:
     def _start(self) -> None:
         """A fresh estimate and join: at construction, and when the seqs begin again."""
         self.observer = HighGainObserver(self.config.gains, self.config.dt_s)
+        self.navigator = None if self._new_navigator is None else self._new_navigator()
         self._positioned = False  # whether the estimate has had a position measurement yet
         self._pending.clear()
         self._stepped: collections.OrderedDict[int, set[str]] = collections.OrderedDict()
@@ -199,6 +220,7 @@ class ObserverCore:
             "R_last_vo": self._R_last_vo.tolist(),
             "d_hat": np.asarray(self._d_hat).tolist(),
             "latest": None if self.latest is None else self.latest.to_msgpack(),
+            "map": None if self.navigator is None else self.navigator.state_dict(),
         }
 
     def offer_checkpoint(self, snapshot: dict) -> None:
@@ -246,6 +268,10 @@ class ObserverCore:
         self._last_usable_s = {str(k): float(v) for k, v in snapshot["last_usable_s"].items() if k in INPUTS}
         if snapshot["latest"] is not None:
             self.latest = FusedState.from_msgpack(snapshot["latest"])
+        if self.navigator is not None:  # a checkpoint without a map (or of another one) starts the map's
+            if snapshot.get("map") is None:
+                raise ValueError("the checkpoint has no map-aided estimate")
+            self.navigator.load_state_dict(snapshot["map"])
 
     def update(self, message: Message, now_s: float | None = None) -> list[FusedState]:
         now_s = self.clock() if now_s is None else now_s
@@ -426,8 +452,20 @@ class ObserverCore:
         for name, usable in zip(INPUTS, state.measured, strict=True):
             if usable:
                 self._last_usable_s[name] = t_s
-        self.latest = self._fused(seq, stamp_ns, t_s, state)
+        self.latest = self._fused(seq, stamp_ns, t_s, state, self._map_step(seq, t_s, p))
         return self.latest
+
+    def _map_step(self, seq: int, t_s: float, p: _Pending) -> MapPose | None:
+        """The map-aided estimate of the same join; a failure costs it alone, never the fused state."""
+        if self.navigator is None:
+            return None
+        try:
+            return self.navigator.step(t_s, p.vo, p.heading, p.looming, self.config.speed_cue)
+        except (ValueError, ArithmeticError, np.linalg.LinAlgError, MessageError):
+            self.counters.map_errors += 1
+            if self.counters.map_errors <= 10 or self.counters.map_errors % 1000 == 0:
+                log.warning("observer: the map-aided estimate failed at seq %d", seq, exc_info=True)
+            return None
 
     def _usable(self, p_m, d_m, v_tilde):
         """Each measurement, or None where it cannot be used; one bad input never drops the others."""
@@ -450,7 +488,9 @@ class ObserverCore:
             return ObserverStatus.DEGRADED
         return ObserverStatus.OK
 
-    def _fused(self, seq: int, stamp_ns: int, t_s: float, s: ObserverState) -> FusedState:
+    def _fused(
+        self, seq: int, stamp_ns: int, t_s: float, s: ObserverState, map_pose: MapPose | None = None
+    ) -> FusedState:
         i = s.innovations
         return FusedState(
             seq,
@@ -464,6 +504,7 @@ class ObserverCore:
             s.kappa,
             Innovations(np.array(i.e_p), i.e_par, np.array(i.e_perp), np.array(i.e_d), i.r_v),
             self.status_at(t_s),
+            map_pose,
         )
 
 

@@ -68,3 +68,53 @@ def test_up_with_a_bad_source_exits_with_the_config_status_in_about_a_second(tmp
     assert "Traceback" not in done.stderr
     # Interpreter start and imports included; nothing was started, so nothing is waited for.
     assert time.monotonic() - started < 20
+
+
+def test_a_map_that_does_not_load_is_refused_before_the_observer_starts(tmp_path):
+    bad = tmp_path / "airway.json"
+    bad.write_text('{"schema": "bronchovo.airway/1", "branches": []}')
+    with pytest.raises(ConfigError, match=str(bad)):
+        check_up(["observer"], None, airway=str(bad))
+    with pytest.raises(ConfigError, match="not found"):
+        check_up(["observer"], None, airway=str(tmp_path / "none.json"))
+
+
+def test_up_maps_a_simulated_airway_only_for_a_simulated_source(tmp_path):
+    done = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "bronchovo.cli",
+            "up",
+            "--source",
+            "images:/x",
+            "--airway",
+            "sim",
+            "--dry-run",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert done.returncode == EXIT_CONFIG and "--airway sim needs a --source sim:SEED" in done.stderr
+    done = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "bronchovo.cli",
+            "up",
+            "--source",
+            "sim:3",
+            "--airway",
+            "sim",
+            "--dry-run",
+            "--log-dir",
+            str(tmp_path),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert done.returncode == 0, done.stderr
+    assert f"--airway {tmp_path}/airway.json" in done.stdout
+    assert (tmp_path / "airway.json").is_file()

@@ -9,6 +9,8 @@ from bronchovo.launcher import free_ports
 from services.observer.api import create_app
 from services.observer.core import ObserverCore, TrajectoryLog
 from services.observer.service import RestServer
+from shared.messages import FusedState
+from tests.helpers import every_message
 from tests.services.observer.test_observer_core import Clock, _heading, _looming, _vo
 
 
@@ -81,3 +83,18 @@ def _health_and_openapi(client):
     assert client.get("/health").json()["services"]["vo"]["alive"] is True
     spec = client.get("/openapi.json").json()
     assert {"/pose", "/trajectory", "/health"} <= set(spec["paths"])
+
+
+def test_with_a_map_the_pose_says_which_airway_the_tip_is_in_and_how_far_the_target_is():
+    with_map = next(m for m in every_message() if isinstance(m, FusedState) and m.map is not None)
+    trajectory = TrajectoryLog()
+    trajectory.append(with_map)
+    with _client(trajectory, now_ns=with_map.stamp_ns) as client:
+        body = client.get("/pose").json()
+        schema = client.get("/openapi.json").json()["components"]["schemas"]
+    view = body["map"]
+    assert (view["label"], view["lobe"], view["generation"], view["branch_id"]) == ("RLL.1", "RLL", 4, 12)
+    assert np.allclose(view["position_mm"], with_map.map.T_map_cam[:3, 3])
+    assert view["runner_up"] == {"branch_id": 11, "label": "RML", "confidence": 0.2}
+    assert view["target_distance_mm"] == 42.0 and view["target_path"] == [12, 5, 2, 6, 30]
+    assert "MapView" in schema and "target_path" in schema["MapView"]["properties"]

@@ -1,0 +1,1010 @@
+"""The map-aided estimator: where the tip is in the pre-operative airway map, as a particle filter.
+
+A pure core (numpy and scipy only) in the pattern of :mod:`services.observer.estimator`:
+``MapLocaliser.update(t_s, T_world_cam_vo, d_cam, rays_cam, track_ids, ray_weights,
+speed_mm_s) -> MapEstimate`` once per frame. It never sees the truth: its inputs are
+the VO's pose (drifting, unknown scale), the vanishing-point heading and the lumens'
+rays of the same frame, and the looming cue's metric insertion speed.
+
+Hypotheses (PANS-style, Tian et al. 2024). Each particle is a tip
+
+- on a branch ``b`` at arc length ``s`` (mm) along its centreline, moving at
+  ``v`` (mm/s, along the airway; kept so that a blackout spreads the cloud as
+  the operator's speed would, not as a random walk);
+- off the centreline by ``o`` (mm, map frame, perpendicular to the local tangent);
+- with its own registration ``R_map_world``, the rotation from the VO's world to
+  the map. The camera's orientation in the map is ``R_map_world R_world_cam(VO)``,
+  so the VO's frame-to-frame rotation carries each hypothesis exactly and its
+  drift (and the roll about the trachea that nobody knows at the start) is what
+  the particles' spread of ``R_map_world`` covers.
+
+Motion. Along the airway by the looming speed (the VO's translation has no metric
+scale), in the direction the VO says the camera moved (its translation direction,
+rotated into the map by each particle's ``R_map_world``; only its part across the
+airway moves ``o``). When the looming cue is missing the VO's step is scaled by
+``mm/VO unit``, learnt online from frames that have both. Past a branch's end a
+particle goes into one of its children, drawn with a probability that favours the
+child whose direction the measured heading points along, so the cloud splits over
+the children and the measurements decide; backing out of a branch's start it goes
+back to the parent.
+
+Weights, each a robust likelihood (a floor, so one wrong detection never wipes out
+the truth):
+
+(a) the heading: the measured vanishing direction, rotated into the map with the
+    particle's orientation, against the direction the particle would see: the
+    weighted mean of its predicted lumens (its branch's far end, or its children's
+    openings near a bifurcation). This anchors the orientation the VO lets drift;
+(b) the lumens: each measured ray against the nearest predicted opening, and their
+    number against the number predicted (two children near a carina, one far lumen
+    in mid-branch); a track id that the filter has tied to one child (while both
+    openings were seen, the consensus matched it) votes for that child once the
+    scope is in it: the child entered is the one whose lumen the scope went into;
+(c) the wall: a hypothesis outside the lumen is pushed back to the wall, as the real
+    wall stops the real tip.
+
+Relocalisation: when no measurement has come for ``blind_after_s``, the particles
+coast on their own speeds (so they spread), and when measurements come back a share
+of them is re-drawn around the last confident estimate and along its neighbouring
+branches (parent, siblings, children, grandchildren); the same happens when the
+measurements fit the particles much worse than they have been fitting (the
+short-term mean likelihood falls well below the long-term one, as in augmented MCL).
+
+Breathing moves the airway and the tip together, so the camera's view of the airway
+does not change with it; the map (the CT, one breath-hold) does not move. Scored in
+the map frame, there is nothing to undo; the likelihood widths (rays to within about
+8 degrees, the wall a soft limit) leave room for a map that differs from the airway
+by a few mm, as a deformed airway does.
+
+Conventions: mm, rad, s; the camera is OpenCV's (z forward); ``T_map_cam`` maps
+camera coordinates into the map; the VO's world is the paper's frame, x along the
+scope at the start (``VoPose.T_world_cam``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Any
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from shared.airway_map import AirwayMap
+
+Status = str  # "ok", "ambiguous" or "lost"
+
+
+@dataclasses.dataclass(frozen=True)
+class MapLocaliserConfig:
+    """Every tunable of the map-aided estimator. Defaults chosen with ``bench navigation``."""
+
+    n_particles: int = 600  # a few hundred cover branch x s x roll at the start; 600 runs at > 100 Hz
+    # Start (the default registration: in the trachea, looking down it).
+    start_s_mm: float = 5.0  # the clinician starts just inside the trachea; the registration origin
+    start_s_sigma_mm: float = 3.0  # how well "just inside" is known
+    start_offset_frac: float = 0.25  # of the radius: a start near the axis, not at the wall
+    start_tilt_rad: float = 0.05  # how far "looking down it" may be off the trachea's axis
+    # Motion noise.
+    speed_sigma_frac: float = 0.15  # looming speed error, a fraction of the speed
+    speed_sigma_mm_s: float = 0.4  # and an absolute floor (pauses still wobble)
+    # The looming cue's scale is the depth network's: on the sim it reads about 1.4x the true speed.
+    # Each particle carries its own scale kappa (v_true = v_cue / kappa); the map's distances between
+    # carinas observe it, as the paper's kappa is observed by its position channel.
+    kappa_sigma_log: float = 0.35  # initial spread of log kappa (a cue off by up to ~2x either way)
+    kappa_walk_log: float = 0.01  # per sqrt(s): the cue's scale drifts slowly (depth scale per airway size)
+    speed_walk_mm_s2: float = 1.5  # how fast a particle's own speed wanders with no looming cue
+    blind_speed_mm_s: float = 3.0  # the spread of speeds a blind particle may take (operator: 2-6)
+    offset_walk_mm: float = 0.6  # per sqrt(s): lateral drift the VO does not see
+    rot_walk_rad: float = 0.01  # per sqrt(s): the VO's rotation drift per particle
+    rot_walk_blind_rad: float = 0.06  # per sqrt(s) while the VO is not tracking
+    # Measurement model.
+    ray_sigma_rad: float = 0.12  # a lumen ray's spread around the predicted opening (~7 deg)
+    heading_sigma_rad: float = 0.15  # the heading against the predicted one (it mixes the lumens)
+    ray_power: float = 1.0  # weight of the per-lumen ray term
+    heading_power: float = 1.0  # weight of the heading term
+    # The tip moves along its own axis (the paper's kinematics, p' = v d; seen on the sim: the true
+    # step is within a few degrees of the camera axis), so "camera" moves each particle along its
+    # camera axis; "vo" uses the VO's translation direction (median 0.95 cosine to the truth: noisier).
+    motion_direction: str = "camera"
+    likelihood_power: float = 1.0  # tempering of each frame's likelihood (frames' errors are correlated)
+    ray_outlier: float = 0.05  # floor of a ray's likelihood: a false or misplaced detection
+    child_depth_far_radii: float = 0.3  # and this deep when seen from depth_far_radii away or more
+    depth_near_radii: float = 5.0  # (distances to the carina in parent radii)
+    depth_far_radii: float = 8.0
+    child_depth_radii: float = 1.0  # a child opening is seen this many child radii into the child
+    far_depth_radii: float = 0.0  # the far lumen sits this many radii past the branch end
+    visible_radii: float = (
+        12.0  # children are told apart within this many parent radii of the end (seen: 2 lumens from ~12 r)
+    )
+    visible_width_radii: float = 1.0  # softness of that distance (logistic width)
+    count_match: float = 0.7  # P(detected lumens = predicted)
+    count_off_by_one: float = 0.25
+    count_off_more: float = 0.05
+    track_vote: float = 3.0  # log-likelihood bonus for the child a track was tied to
+    wall_margin_mm: float = 0.5  # the tip stays this far inside the wall
+    # Branch transitions.
+    child_choice_kappa: float = 4.0  # how strongly a crossing particle follows the heading
+    child_choice_floor: float = 0.15  # every child gets at least this share (the heading may lie)
+    # Resampling and relocalisation.
+    resample_below: float = 0.5  # of N: resample when n_eff falls below
+    min_group_mass: float = 1e-4  # a branch holding less probability than this may lose its particles
+    min_group_share: float = 0.05  # a branch holding more keeps at least this share of the particles
+    group_by_roll: bool = True  # groups are branch x roll half (else branch alone)
+    blind_after_s: float = 1.0  # this long without any measurement is a blackout
+    reinject_after_blind: float = 0.3  # share of particles re-drawn when measurements come back
+    reinject_max: float = 0.15  # most particles re-drawn on one step when the fit collapses
+    reinject_roll_share: float = 0.5  # of the re-drawn, the share given a random roll about their branch
+    collapse_ratio: float = (
+        0.2  # the fit has collapsed when the short-term likelihood is below this x long-term
+    )
+    w_slow_tau_s: float = 10.0  # augmented MCL: long-term mean likelihood
+    w_fast_tau_s: float = 0.7  # and short-term
+    # Outputs.
+    ambiguous_below: float = 0.6  # branch confidence below this is "ambiguous"
+    lost_after_s: float = 2.0  # no measurement for this long is "lost"
+    max_gap_s: float = 1.0  # a step longer than this is integrated as this long (clock jump, stall)
+
+
+# --- the registration ------------------------------------------------------------------------------
+
+
+def _orthonormal(axis: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    axis = axis / np.linalg.norm(axis)
+    helper = np.array([0.0, 0.0, 1.0]) if abs(axis[2]) < 0.9 else np.array([0.0, 1.0, 0.0])
+    e1 = np.cross(helper, axis)
+    e1 /= np.linalg.norm(e1)
+    return e1, np.cross(axis, e1)
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class Registration:
+    """``T_map_world``: where the estimator's world (the VO's, x along the scope at the start) sits in the map.
+
+    ``roll_known`` says whether the rotation about the world x axis is known: in
+    the default registration it is not (nobody knows how the scope is rolled in
+    the patient at the start) and the filter spreads its particles over it, to be
+    fixed at the first carina, where the two main bronchi's openings are seen.
+    """
+
+    T_map_world: np.ndarray
+    roll_known: bool = False
+    source: str = "default"
+
+    def __post_init__(self) -> None:
+        T = np.asarray(self.T_map_world, dtype=np.float64)
+        if T.shape != (4, 4) or not np.isfinite(T).all():
+            raise ValueError("T_map_world must be a finite 4x4 transform")
+        R = T[:3, :3]
+        if not np.allclose(R.T @ R, np.eye(3), atol=1e-6) or np.linalg.det(R) < 0:
+            raise ValueError("T_map_world's rotation must be a proper rotation")
+        object.__setattr__(self, "T_map_world", T)
+
+    @classmethod
+    def default(cls, airway: AirwayMap, entry_mm: float = 5.0) -> Registration:
+        """The clinician's start: just inside the trachea (``entry_mm`` past its first centreline point),
+        looking down it. World x is the trachea's tangent there; the roll about it is unknown."""
+        trachea = airway[airway.root]
+        point, tangent, _r = airway.point_at(trachea.id, entry_mm)
+        tangent = np.asarray(tangent, float) / np.linalg.norm(tangent)
+        e1, e2 = _orthonormal(tangent)
+        T = np.eye(4)
+        T[:3, :3] = np.column_stack([tangent, e1, e2])
+        T[:3, 3] = point
+        return cls(T, roll_known=False, source="default")
+
+    @classmethod
+    def from_point_pairs(cls, world_pts: np.ndarray, map_pts: np.ndarray) -> Registration:
+        """The rigid transform that best maps ``world_pts`` onto ``map_pts`` (Kabsch/Umeyama, >= 3 pairs)."""
+        w = np.asarray(world_pts, dtype=np.float64)
+        m = np.asarray(map_pts, dtype=np.float64)
+        if w.shape != m.shape or w.ndim != 2 or w.shape[1] != 3 or len(w) < 3:
+            raise ValueError(f"need two (N>=3, 3) point arrays, got {w.shape} and {m.shape}")
+        if not (np.isfinite(w).all() and np.isfinite(m).all()):
+            raise ValueError("point pairs must be finite")
+        mu_w, mu_m = w.mean(0), m.mean(0)
+        U, S, Vt = np.linalg.svd((m - mu_m).T @ (w - mu_w))
+        if S[1] < 1e-9 * max(S[0], 1e-12):
+            raise ValueError("point pairs are collinear: a rotation about their line is undetermined")
+        D = np.diag([1.0, 1.0, np.sign(np.linalg.det(U) * np.linalg.det(Vt)) or 1.0])
+        R = U @ D @ Vt
+        T = np.eye(4)
+        T[:3, :3], T[:3, 3] = R, mu_m - R @ mu_w
+        return cls(T, roll_known=True, source="point pairs")
+
+    def apply(self, T_world_x: np.ndarray) -> np.ndarray:
+        """``T_map_x = T_map_world T_world_x`` for one (4, 4) or many (N, 4, 4) poses."""
+        return self.T_map_world @ np.asarray(T_world_x, dtype=np.float64)
+
+
+# --- the map, compiled into flat arrays --------------------------------------------------------------
+
+
+class _Geometry:
+    """The map's branches as flat arrays, for vectorised queries over particles on different branches."""
+
+    def __init__(self, airway: AirwayMap, config: MapLocaliserConfig) -> None:
+        branches = list(airway.branches)
+        self.ids = np.array([b.id for b in branches], np.int64)
+        self.index = {int(b.id): i for i, b in enumerate(branches)}
+        n = len(branches)
+        self.n = n
+        self.length = np.array([max(b.length_mm, 1e-3) for b in branches])
+        self.parent = np.array([self.index[b.parent] if b.parent is not None else -1 for b in branches])
+        kmax = max(1, max(len(b.children) for b in branches))
+        self.kmax = kmax
+        self.children = np.full((n, kmax), -1, np.int64)
+        for i, b in enumerate(branches):
+            for k, c in enumerate(b.children):
+                self.children[i, k] = self.index[c]
+        self.n_children = (self.children >= 0).sum(1)
+        # Polylines, concatenated; a point's key (branch index * BIG + arc length) sorts globally.
+        self.big = float(self.length.max() + 10.0)
+        pts, arc, rad, owner = [], [], [], []
+        self.offset = np.zeros(n, np.int64)
+        self.count = np.zeros(n, np.int64)
+        total = 0
+        for i, b in enumerate(branches):
+            p = np.asarray(b.points_mm, float)
+            a = np.asarray(b.arc_mm, float)
+            self.offset[i], self.count[i] = total, len(p)
+            total += len(p)
+            pts.append(p)
+            arc.append(a)
+            rad.append(np.asarray(b.radii_mm, float))
+            owner.append(np.full(len(p), i))
+        self.pts = np.concatenate(pts)
+        self.arc = np.concatenate(arc)
+        self.rad = np.concatenate(rad)
+        owner = np.concatenate(owner)
+        self.key = owner * self.big + self.arc
+        seg = np.diff(self.pts, axis=0)
+        seg = np.vstack([seg, seg[-1:]])
+        # The last point of each branch takes the tangent of the segment before it.
+        last = self.offset + self.count - 1
+        seg[last] = seg[last - 1]
+        self.tan = seg / np.maximum(np.linalg.norm(seg, axis=1, keepdims=True), 1e-12)
+        self.end = self.pts[last]
+        self.end_radius = self.rad[last]
+        self.start_radius = self.rad[self.offset]
+        # Where a particle lands on a child when it passes its parent's end: the child's arc length
+        # nearest the parent's end (a child starts a little before its parent's end).
+        self.entry_s = np.zeros(n)
+        for i in range(n):
+            p = self.parent[i]
+            if p >= 0:
+                self.entry_s[i] = float(np.clip(self._project(i, self.end[p]), 0.0, self.length[i]))
+        # The parent's arc length where a child's start lies: backing out, a particle lands there.
+        self.exit_s = np.zeros(n)
+        for i in range(n):
+            p = self.parent[i]
+            if p >= 0:
+                self.exit_s[i] = float(
+                    np.clip(self._project(p, self.pts[self.offset[i]]), 0.0, self.length[p])
+                )
+        # What a particle sees: each child's opening (a point some radii into the child) and,
+        # without children in view, its own branch's far lumen.
+        self.child_target = np.zeros((n, kmax, 3))
+        self.child_dir = np.zeros((n, kmax, 3))
+        self.child_entry = np.zeros((n, kmax, 3))  # the child's centreline point at the parent's end
+        self.child_radius = np.ones((n, kmax))
+        for i in range(n):
+            for k in range(kmax):
+                c = self.children[i, k]
+                if c < 0:
+                    continue
+                s_c = min(self.length[c], self.entry_s[c] + config.child_depth_radii * self.start_radius[c])
+                self.child_target[i, k] = self.at(np.array([c]), np.array([s_c]))[0][0]
+                d = self.end[c] - self.pts[self.offset[c]]
+                self.child_dir[i, k] = d / max(np.linalg.norm(d), 1e-9)
+                self.child_entry[i, k] = self.at(np.array([c]), np.array([self.entry_s[c]]))[0][0]
+                self.child_radius[i, k] = self.start_radius[c]
+        end_tan = self.tan[last]
+        self.far_target = self.end + config.far_depth_radii * self.end_radius[:, None] * end_tan
+
+    def _project(self, i: int, point: np.ndarray) -> float:
+        a, c = self.offset[i], self.count[i]
+        p = self.pts[a : a + c]
+        arc = self.arc[a : a + c]
+        best, best_s = np.inf, 0.0
+        for k in range(c - 1):
+            d = p[k + 1] - p[k]
+            L2 = float(d @ d)
+            t = 0.0 if L2 <= 0 else float(np.clip((point - p[k]) @ d / L2, 0.0, 1.0))
+            dist = float(np.linalg.norm(p[k] + t * d - point))
+            if dist < best:
+                best, best_s = dist, arc[k] + t * (arc[k + 1] - arc[k])
+        return best_s
+
+    def at(self, b: np.ndarray, s: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(points (N,3), tangents (N,3), radii (N,)) at arc length s on branch index b (s clamped)."""
+        s = np.clip(s, 0.0, self.length[b])
+        j = np.searchsorted(self.key, b * self.big + s, side="right") - 1
+        j = np.clip(j, self.offset[b], self.offset[b] + self.count[b] - 2)
+        seg = np.maximum(self.arc[j + 1] - self.arc[j], 1e-12)
+        t = ((s - self.arc[j]) / seg)[:, None]
+        points = self.pts[j] + t * (self.pts[j + 1] - self.pts[j])
+        radii = self.rad[j] + t[:, 0] * (self.rad[j + 1] - self.rad[j])
+        return points, self.tan[j], radii
+
+    def neighbourhood(self, i: int, depth: int = 2) -> list[int]:
+        """Branch indices near ``i``: itself, its parent, siblings, and descendants ``depth`` deep."""
+        out = {i}
+        p = self.parent[i]
+        if p >= 0:
+            out.add(int(p))
+            out.update(int(c) for c in self.children[p] if c >= 0)
+        frontier = [i]
+        for _ in range(depth):
+            nxt = [int(c) for f in frontier for c in self.children[f] if c >= 0]
+            out.update(nxt)
+            frontier = nxt
+        return sorted(out)
+
+
+# --- the estimate ------------------------------------------------------------------------------------
+
+
+@dataclasses.dataclass(frozen=True)
+class MapEstimate:
+    """The map-aided estimate of one frame."""
+
+    t_s: float
+    T_map_cam: np.ndarray  # (4, 4) the camera in the map frame, mm
+    branch_id: int  # the map branch holding most of the probability
+    label: str  # its anatomical label
+    lobe: str
+    generation: int
+    s_mm: float  # distance along that branch from its start, mm
+    confidence: float  # 0..1: the probability mass on branch_id
+    runner_up_id: int | None  # the next most probable branch, if any holds mass
+    runner_up_confidence: float
+    top3: tuple[tuple[int, float], ...]  # ((branch id, probability), ...), most probable first
+    status: Status  # "ok", "ambiguous" (confidence < ambiguous_below) or "lost" (no measurement lately)
+    n_eff: float  # effective number of particles, after this step's weighting
+
+    @property
+    def position_mm(self) -> np.ndarray:
+        return self.T_map_cam[:3, 3]
+
+
+def _finite_or_none(x: np.ndarray | None, shape: tuple[int, ...]) -> np.ndarray | None:
+    if x is None:
+        return None
+    a = np.asarray(x, dtype=np.float64)
+    if a.shape != shape or not np.isfinite(a).all():
+        return None
+    return a
+
+
+def _rng_state(rng: np.random.Generator) -> dict:
+    st = rng.bit_generator.state
+    return {
+        "bit_generator": st["bit_generator"],
+        "state": str(st["state"]["state"]),
+        "inc": str(st["state"]["inc"]),
+        "has_uint32": int(st["has_uint32"]),
+        "uinteger": int(st["uinteger"]),
+    }
+
+
+def _rng_from_state(d: dict) -> np.random.Generator:
+    rng = np.random.Generator(np.random.PCG64())
+    rng.bit_generator.state = {
+        "bit_generator": d["bit_generator"],
+        "state": {"state": int(d["state"]), "inc": int(d["inc"])},
+        "has_uint32": int(d["has_uint32"]),
+        "uinteger": int(d["uinteger"]),
+    }
+    return rng
+
+
+class MapLocaliser:
+    """``update(...) -> MapEstimate`` once per frame: a particle filter over the airway map (see the module doc)."""
+
+    def __init__(
+        self,
+        airway: AirwayMap,
+        config: MapLocaliserConfig = MapLocaliserConfig(),
+        registration: Registration | None = None,
+        seed: int = 0,
+    ) -> None:
+        self.airway = airway
+        self.config = config
+        self.registration = registration or Registration.default(airway, config.start_s_mm)
+        self.geo = _Geometry(airway, config)
+        self.rng = np.random.default_rng(seed)
+        self._init_particles()
+        self.t_s: float | None = None
+        self.last_measured_s: float | None = None  # observer time of the last step with any measurement
+        self.R_world_cam_vo: np.ndarray | None = None  # the VO's last orientation
+        self.p_world_vo: np.ndarray | None = None  # and position (VO units)
+        self.vo_scale = math.nan  # mm per VO unit, learnt from frames with both cues
+        self.w_slow = math.nan
+        self.w_fast = math.nan
+        self.blind = False  # whether the last steps were a blackout
+        self.reinjections = 0  # times the fit collapsed and particles were re-drawn
+        self.track_child: dict[int, int] = {}  # SORT track id -> child branch index it was matched to
+        self.confident_branch = int(self.geo.index[airway.root])  # last branch held with confidence
+        self.latest: MapEstimate | None = None
+        self.n_eff = float(config.n_particles)
+
+    # --- particles ---------------------------------------------------------------------------
+
+    def _init_particles(self) -> None:
+        c, n, rng = self.config, self.config.n_particles, self.rng
+        reg = self.registration
+        origin = reg.T_map_world[:3, 3]
+        b0, s0, _ = self.airway.nearest(origin[None])
+        b_idx = self.geo.index[int(b0[0])]
+        self.b = np.full(n, b_idx, np.int64)
+        self.s = np.clip(s0[0] + rng.normal(0.0, c.start_s_sigma_mm, n), 0.0, self.geo.length[b_idx])
+        self.v = np.zeros(n)
+        self.log_kappa = rng.normal(0.0, c.kappa_sigma_log, n)
+        _, tan, rad = self.geo.at(self.b, self.s)
+        self.o = self._perpendicular(rng.normal(0.0, c.start_offset_frac * rad[0] / 2, (n, 3)), tan)
+        # R_map_world: the registration, rolled about the world x axis (unknown roll) and tilted a little.
+        roll = rng.uniform(-math.pi, math.pi, n) if not reg.roll_known else rng.normal(0.0, 0.05, n)
+        rotvec = np.zeros((n, 3))
+        rotvec[:, 0] = roll
+        tilt = rng.normal(0.0, c.start_tilt_rad, (n, 2))
+        R_roll = Rotation.from_rotvec(rotvec).as_matrix()
+        R_tilt = Rotation.from_rotvec(np.column_stack([np.zeros(n), tilt])).as_matrix()
+        self.R = reg.T_map_world[:3, :3][None] @ R_tilt @ R_roll
+        self.logw = np.full(n, -math.log(n))
+
+    @staticmethod
+    def _perpendicular(o: np.ndarray, tan: np.ndarray) -> np.ndarray:
+        return o - np.einsum("ij,ij->i", o, tan)[:, None] * tan
+
+    # --- the step ------------------------------------------------------------------------------
+
+    def update(
+        self,
+        t_s: float,
+        T_world_cam_vo: np.ndarray | None,
+        d_cam: np.ndarray | None,
+        rays_cam: np.ndarray,
+        track_ids: np.ndarray,
+        ray_weights: np.ndarray,
+        speed_mm_s: float | None,
+    ) -> MapEstimate:
+        """One frame: propagate by the VO and the looming speed, weight by the heading, lumens and wall."""
+        c = self.config
+        t_s = float(t_s)
+        if not math.isfinite(t_s):
+            t_s = self.t_s if self.t_s is not None else 0.0
+        dt = 0.0 if self.t_s is None else float(np.clip(t_s - self.t_s, 0.0, c.max_gap_s))
+        self.t_s = t_s if self.t_s is None else max(self.t_s, t_s)
+
+        T_vo = _finite_or_none(T_world_cam_vo, (4, 4))
+        d = _finite_or_none(d_cam, (3,))
+        if d is not None:
+            nrm = np.linalg.norm(d)
+            d = d / nrm if nrm > 1e-9 and d[2] > 0 else None
+        rays, ids, weights = self._clean_rays(rays_cam, track_ids, ray_weights)
+        speed = None
+        if speed_mm_s is not None and math.isfinite(float(speed_mm_s)) and abs(float(speed_mm_s)) < 200.0:
+            speed = float(speed_mm_s)
+        measured = T_vo is not None or d is not None or len(rays) > 0 or speed is not None
+        if self.last_measured_s is None and measured:
+            self.last_measured_s = t_s
+        gap = t_s - (self.last_measured_s if self.last_measured_s is not None else t_s)
+
+        self._propagate(dt, T_vo, d, speed)
+        if measured:
+            if self.blind or gap > c.blind_after_s:
+                self._reinject(c.reinject_after_blind, spread_s=True)
+            self.blind = False
+            self.last_measured_s = t_s
+            self._weight(dt, d, rays, ids)
+        elif gap > c.blind_after_s:
+            self.blind = True
+        self._clamp_to_wall()
+        estimate = self._estimate(t_s, measured or gap <= c.lost_after_s)
+        self._learn_tracks(d, rays, ids, estimate)
+        if self.n_eff < c.resample_below * c.n_particles:
+            self._resample()
+        self.latest = estimate
+        return estimate
+
+    @staticmethod
+    def _clean_rays(rays_cam, track_ids, ray_weights) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        try:
+            rays = np.asarray(rays_cam, dtype=np.float64).reshape(-1, 3)
+            ids = np.asarray(track_ids, dtype=np.int64).reshape(-1)
+            w = np.asarray(ray_weights, dtype=np.float64).reshape(-1)
+        except (ValueError, TypeError):
+            return np.zeros((0, 3)), np.zeros(0, np.int64), np.zeros(0)
+        if len(ids) != len(rays):
+            ids = np.full(len(rays), -1, np.int64)
+        if len(w) != len(rays):
+            w = np.ones(len(rays))
+        norm = np.linalg.norm(rays, axis=1)
+        ok = np.isfinite(rays).all(1) & (norm > 1e-9) & np.isfinite(w)
+        rays = rays[ok] / norm[ok, None]
+        ok2 = rays[:, 2] > 0  # a ray through the image looks forward
+        return rays[ok2], ids[ok][ok2], w[ok][ok2]
+
+    def _propagate(
+        self, dt: float, T_vo: np.ndarray | None, d: np.ndarray | None, speed: float | None
+    ) -> None:
+        c, rng, n = self.config, self.rng, self.config.n_particles
+        # The VO's step, in its world: rotation carried exactly, translation as a direction.
+        step_world = None
+        vo_ok = T_vo is not None
+        if vo_ok:
+            if self.p_world_vo is not None:
+                step_world = T_vo[:3, 3] - self.p_world_vo
+            self.R_world_cam_vo = T_vo[:3, :3].copy()
+            self.p_world_vo = T_vo[:3, 3].copy()
+        if dt <= 0:
+            return
+        R_vo = self.R_world_cam_vo if self.R_world_cam_vo is not None else self._R_vo_start()
+        self.log_kappa = self.log_kappa + rng.normal(0.0, c.kappa_walk_log * math.sqrt(dt), n)
+        # Orientation drift of each particle's registration.
+        sig = (c.rot_walk_rad if vo_ok else c.rot_walk_blind_rad) * math.sqrt(dt)
+        self.R = self.R @ Rotation.from_rotvec(rng.normal(0.0, sig, (n, 3))).as_matrix()
+        forward_map = self.R @ R_vo[:, 2]  # each particle's camera axis in the map (N, 3)
+        # Speed: the looming cue (metric, signed along the optical axis), or the VO scaled by mm/VO unit.
+        cam_step = None if step_world is None else float(step_world @ R_vo[:, 2])
+        if speed is not None:
+            if cam_step is not None and abs(cam_step) > 1e-6 and abs(speed) * dt > 0.3:
+                ratio = abs(speed * dt / cam_step)
+                if 0.01 < ratio < 100:
+                    lr = math.log(ratio)
+                    self.vo_scale = lr if math.isnan(self.vo_scale) else 0.95 * self.vo_scale + 0.05 * lr
+            sd = c.speed_sigma_frac * abs(speed) + c.speed_sigma_mm_s
+            self.v = (speed + rng.normal(0.0, sd, n)) * np.exp(-self.log_kappa)
+        elif cam_step is not None and not math.isnan(self.vo_scale):
+            v_vo = (
+                cam_step * math.exp(self.vo_scale) / dt
+            )  # in the cue's units (the scale was learnt from it)
+            sd = 2 * c.speed_sigma_frac * abs(v_vo) + c.speed_sigma_mm_s
+            self.v = (v_vo + rng.normal(0.0, sd, n)) * np.exp(-self.log_kappa)
+        else:  # no speed: each particle keeps its own, wandering (a blackout spreads the cloud)
+            walk = c.speed_walk_mm_s2 * math.sqrt(dt)
+            self.v = np.clip(
+                self.v + rng.normal(0.0, walk, n), -1.5 * c.blind_speed_mm_s, 2.5 * c.blind_speed_mm_s
+            )
+        # Direction: the VO's translation direction, turned into the map by each particle (its part
+        # across the airway moves the offset); without one, the camera's axis.
+        direction = forward_map
+        if step_world is not None and c.motion_direction == "vo":
+            norm = float(np.linalg.norm(step_world))
+            if norm > 1e-9:
+                u = self.R @ (step_world / norm)
+                along = np.einsum("ij,ij->i", u, forward_map)
+                # Signed by the cue: the looming speed says in or out, the VO says which way across.
+                u = u * np.sign(along + 1e-12)[:, None]
+                direction = u / np.maximum(np.abs(along), 0.5)[:, None]
+        move = (self.v * dt)[:, None] * direction
+        _, tan, _ = self.geo.at(self.b, self.s)
+        ds = np.einsum("ij,ij->i", move, tan)
+        self.o = (
+            self.o + (move - ds[:, None] * tan) + rng.normal(0.0, c.offset_walk_mm * math.sqrt(dt), (n, 3))
+        )
+        self.s = self.s + ds
+        self._cross_branches(d, forward_map)
+        _, tan, _ = self.geo.at(self.b, self.s)
+        self.o = self._perpendicular(self.o, tan)
+
+    def _R_vo_start(self) -> np.ndarray:
+        # Before the VO's first pose: the VO's own start, the camera looking down world x.
+        return np.array([[0.0, 0.0, 1.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
+
+    def _cross_branches(self, d: np.ndarray | None, forward_map: np.ndarray) -> None:
+        """Past a branch's end, into a child (drawn toward the heading); before its start, back to the parent."""
+        c, geo, rng = self.config, self.geo, self.rng
+        for _ in range(3):  # a long step may cross more than one short branch
+            over = self.s > geo.length[self.b]
+            kids = geo.n_children[self.b] > 0
+            leaf_over = over & ~kids
+            self.s[leaf_over] = geo.length[self.b[leaf_over]]
+            go = np.flatnonzero(over & kids)
+            back = np.flatnonzero((self.s < 0) & (geo.parent[self.b] >= 0))
+            root_under = (self.s < 0) & (geo.parent[self.b] < 0)
+            self.s[root_under] = 0.0
+            if len(go) == 0 and len(back) == 0:
+                return
+            if len(go):
+                b = self.b[go]
+                look = forward_map[go] if d is None else np.einsum("nij,j->ni", self._R_map_cam()[go], d)
+                dirs = geo.child_dir[b]  # (n, K, 3)
+                score = c.child_choice_kappa * np.einsum("nkj,nj->nk", dirs, look)
+                valid = geo.children[b] >= 0
+                score = np.where(valid, score, -np.inf)
+                p = np.exp(score - score.max(1, keepdims=True))
+                p /= p.sum(1, keepdims=True)
+                nk = valid.sum(1, keepdims=True)
+                p = np.where(valid, (1 - c.child_choice_floor * nk) * p + c.child_choice_floor, 0.0)
+                p /= p.sum(1, keepdims=True)
+                pick = (rng.random(len(go))[:, None] > np.cumsum(p, 1)).sum(1)
+                pick = np.minimum(pick, nk[:, 0] - 1)
+                child = geo.children[b, pick]
+                overshoot = self.s[go] - geo.length[b]
+                self.b[go] = child
+                self.s[go] = geo.entry_s[child] + overshoot
+            if len(back):
+                b = self.b[back]
+                self.s[back] = geo.exit_s[b] + self.s[back]
+                self.b[back] = geo.parent[b]
+
+    def _R_map_cam(self) -> np.ndarray:
+        R_vo = self.R_world_cam_vo if self.R_world_cam_vo is not None else self._R_vo_start()
+        return self.R @ R_vo
+
+    def _predicted(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Each particle's predicted lumens in the map: (positions (N,3), rays (N, K+1, 3), mask, p_visible).
+
+        Slot 0 is the far lumen of the particle's branch; slots 1..K its children's openings.
+        """
+        c, geo = self.config, self.geo
+        centre, _tan, _rad = geo.at(self.b, self.s)
+        p = centre + self.o
+        far = geo.far_target[self.b] - p
+        to_end = geo.length[self.b] - self.s
+        r_end = geo.end_radius[self.b]
+        # How deep into a child its opening's centre is seen: about one child radius near the carina,
+        # less from afar (the far openings' deepest pixels crowd toward the common vanishing point;
+        # fitted on sim evaluation seeds against the measured separation of the two rays).
+        x = np.clip((to_end / r_end - c.depth_near_radii) / (c.depth_far_radii - c.depth_near_radii), 0, 1)
+        depth = c.child_depth_radii + x * (c.child_depth_far_radii - c.child_depth_radii)
+        b_ = self.b
+        target = geo.child_entry[b_] + (depth[:, None] * geo.child_radius[b_])[..., None] * geo.child_dir[b_]
+        kids = target - p[:, None, :]
+        targets = np.concatenate([far[:, None, :], kids], axis=1)
+        dist = np.linalg.norm(targets, axis=2)
+        rays = targets / np.maximum(dist, 1e-6)[..., None]
+        mask = np.concatenate([np.ones((len(p), 1), bool), geo.children[self.b] >= 0], axis=1)
+        x = (to_end - c.visible_radii * r_end) / (c.visible_width_radii * r_end)
+        p_vis = np.where(geo.n_children[self.b] > 0, 1.0 / (1.0 + np.exp(np.clip(x, -30, 30))), 0.0)
+        return p, rays, mask, p_vis
+
+    def _weight(self, dt: float, d: np.ndarray | None, rays: np.ndarray, ids: np.ndarray) -> None:
+        c = self.config
+        if d is None and len(rays) == 0:
+            return
+        R_mc = self._R_map_cam()
+        _p, pred, mask, p_vis = self._predicted()
+        kap_r = 1.0 / c.ray_sigma_rad**2
+        kap_h = 1.0 / c.heading_sigma_rad**2
+        # Two readings of what the particle sees: its far lumen alone, or its children's openings.
+        loglik_far = np.zeros(len(pred))
+        loglik_kids = np.zeros(len(pred))
+        kid_mask = mask.copy()
+        kid_mask[:, 0] = False
+        n_kids = kid_mask.sum(1)
+        m = len(rays)
+        if m:
+            rays_map = np.einsum("nij,mj->nmi", R_mc, rays)  # (N, M, 3)
+            cos = np.einsum("nmi,nki->nmk", rays_map, pred)  # (N, M, K+1)
+            cos_far = cos[:, :, 0]
+            cos_kids = np.where(kid_mask[:, None, :], cos, -1.0).max(2)
+            cos_kids = np.where(n_kids[:, None] > 0, cos_kids, cos_far)
+            floor = c.ray_outlier
+            temper = c.ray_power / math.sqrt(m)  # m rays of one frame are not m independent looks
+            loglik_far += temper * np.log((1 - floor) * np.exp(kap_r * (cos_far - 1)) + floor).sum(1)
+            loglik_kids += temper * np.log((1 - floor) * np.exp(kap_r * (cos_kids - 1)) + floor).sum(1)
+            loglik_far += math.log(self._count_p(m, 1))
+            count_kids = np.array([self._count_p(m, k) for k in range(self.geo.kmax + 1)])
+            loglik_kids += np.log(count_kids[np.maximum(n_kids, 1)])
+        if d is not None:
+            d_map = R_mc @ d
+            # Predicted heading: the far lumen, or the children's openings weighted as the heading weights
+            # lumens (1/depth): nearer openings count more.
+            dist = np.linalg.norm(self.geo.child_target[self.b] - _p[:, None, :], axis=2)
+            wk = np.where(kid_mask[:, 1:], 1.0 / np.maximum(dist, 1.0), 0.0)
+            h_kids = np.einsum("nk,nki->ni", wk, pred[:, 1:])
+            h_norm = np.linalg.norm(h_kids, axis=1)
+            h_kids = np.where(h_norm[:, None] > 1e-9, h_kids / np.maximum(h_norm, 1e-9)[:, None], pred[:, 0])
+            lf = kap_h * (np.einsum("ni,ni->n", d_map, pred[:, 0]) - 1)
+            lk = kap_h * (np.einsum("ni,ni->n", d_map, h_kids) - 1)
+            loglik_far += c.heading_power * np.log((1 - c.ray_outlier) * np.exp(lf) + c.ray_outlier)
+            loglik_kids += c.heading_power * np.log((1 - c.ray_outlier) * np.exp(lk) + c.ray_outlier)
+        # Mix the two readings by how likely the children are to be in view.
+        a = np.log(np.maximum(1 - p_vis, 1e-12)) + loglik_far
+        b = np.log(np.maximum(p_vis, 1e-12)) + loglik_kids
+        mx = np.maximum(a, b)
+        loglik = mx + np.log(np.exp(a - mx) + np.exp(b - mx))
+        # Successive frames' errors are not independent (the same lumens, the same detector bias), so
+        # each frame counts as only a part of an independent look: the filter commits over seconds.
+        loglik = c.likelihood_power * loglik + self._track_votes(ids)
+        self._apply(loglik, dt)
+
+    def _count_p(self, m: int, k: int) -> float:
+        c = self.config
+        off = abs(m - k)
+        return c.count_match if off == 0 else c.count_off_by_one if off == 1 else c.count_off_more
+
+    def _track_votes(self, ids: np.ndarray) -> np.ndarray:
+        """A bonus for particles in (or below) the child a still-tracked lumen was tied to."""
+        out = np.zeros(self.config.n_particles)
+        if not self.track_child or len(ids) != 1:
+            return out
+        child = self.track_child.get(int(ids[0]))
+        if child is None:
+            return out
+        parent = self.geo.parent[child]
+        in_child = self.b == child
+        # Particles in a sibling of that child (the other way at the same carina) lose the bonus.
+        sibling = (self.geo.parent[self.b] == parent) & ~in_child
+        out[in_child] = self.config.track_vote
+        out[sibling] = -self.config.track_vote
+        return out
+
+    def _apply(self, loglik: np.ndarray, dt: float) -> None:
+        c = self.config
+        loglik = np.where(np.isfinite(loglik), loglik, -1e3)
+        # Augmented MCL: compare the mean likelihood now with its long-term level.
+        mean_lik = float(np.exp(np.logaddexp.reduce(self.logw + loglik)))
+        if math.isnan(self.w_slow):
+            self.w_slow = self.w_fast = mean_lik
+        else:
+            a_s = min(1.0, dt / c.w_slow_tau_s) if dt > 0 else 0.0
+            a_f = min(1.0, dt / c.w_fast_tau_s) if dt > 0 else 0.0
+            self.w_slow += a_s * (mean_lik - self.w_slow)
+            self.w_fast += a_f * (mean_lik - self.w_fast)
+        logw = self.logw + loglik
+        self.logw = logw - np.logaddexp.reduce(logw)
+        w = np.exp(self.logw)
+        self.n_eff = float(1.0 / np.sum(w * w))
+        if self.w_slow > 0 and self.w_fast < c.collapse_ratio * self.w_slow:
+            self.reinjections += 1
+            self._reinject(c.reinject_max, spread_s=False)
+            self.w_fast = self.w_slow  # one re-draw per collapse: let the new particles show their fit
+
+    def _clamp_to_wall(self) -> None:
+        _, _tan, rad = self.geo.at(self.b, self.s)
+        limit = np.maximum(rad - self.config.wall_margin_mm, 0.2)
+        norm = np.linalg.norm(self.o, axis=1)
+        over = norm > limit
+        self.o[over] *= (limit[over] / norm[over])[:, None]
+
+    def _resample(self) -> None:
+        """Systematic resampling within each branch, every branch keeping its probability mass.
+
+        A branch that holds some mass keeps at least ``min_group_share`` of the particles (each
+        carrying its share of that mass), so an unlikely but possible hypothesis, such as the
+        main bronchus on the other side when the roll is still open, survives until the map tells
+        the two apart; plain resampling would drop it by chance within a few steps.
+        """
+        c, n, rng = self.config, self.config.n_particles, self.rng
+        w = np.exp(self.logw)
+        # Groups: branch x the half of the roll (about the registration's x axis) the particle holds,
+        # so both mirror-image readings of a symmetric carina live on (see the module doc).
+        R_rel = np.einsum("ji,njk->nik", self.registration.T_map_world[:3, :3], self.R)
+        half = (np.abs(np.arctan2(R_rel[:, 2, 1], R_rel[:, 1, 1])) > math.pi / 2).astype(np.int64)
+        if not c.group_by_roll:
+            half[:] = 0
+        key = self.b * 2 + half
+        mass = np.bincount(key, weights=w, minlength=2 * self.geo.n)
+        groups = np.flatnonzero(mass > c.min_group_mass)
+        # Each group gets a floor, the rest is shared by mass (largest remainder); the floors never
+        # take more than half the particles.
+        floor = min(int(c.min_group_share * n), n // (2 * len(groups)))
+        share = mass[groups] / mass[groups].sum() * (n - floor * len(groups))
+        counts = floor + np.floor(share).astype(int)
+        rest = n - counts.sum()
+        counts[np.argsort(share - np.floor(share))[::-1][:rest]] += 1
+        idx_all, logw_all = [], []
+        for g, k in zip(groups, counts, strict=True):
+            members = np.flatnonzero(key == g)
+            if k <= 0 or len(members) == 0:
+                continue
+            wg = w[members] / w[members].sum()
+            positions = (rng.random() + np.arange(k)) / k
+            pick = members[np.minimum(np.searchsorted(np.cumsum(wg), positions), len(members) - 1)]
+            idx_all.append(pick)
+            logw_all.append(np.full(k, math.log(mass[g] / mass[groups].sum() / k)))
+        idx = np.concatenate(idx_all)
+        if len(idx) < n:  # groups too small to fill: top up from the whole cloud
+            extra = rng.choice(n, size=n - len(idx), p=w)
+            idx = np.concatenate([idx, extra])
+            logw_all.append(np.log(w[extra]) - math.log(n))
+        self.b, self.s, self.v, self.o, self.R = (
+            self.b[idx],
+            self.s[idx],
+            self.v[idx],
+            self.o[idx],
+            self.R[idx],
+        )
+        self.log_kappa = self.log_kappa[idx]
+        logw = np.concatenate(logw_all)
+        self.logw = logw - np.logaddexp.reduce(logw)
+        self.n_eff = float(1.0 / np.sum(np.exp(2 * self.logw)))
+
+    def _reinject(self, share: float, spread_s: bool) -> None:
+        """Re-draw a share of the particles around the last confident branch and its neighbours."""
+        c, geo, rng, n = self.config, self.geo, self.rng, self.config.n_particles
+        k = int(round(share * n))
+        if k <= 0:
+            return
+        victims = np.argsort(self.logw)[:k]  # the least likely go
+        near = np.array(geo.neighbourhood(self.confident_branch), np.int64)
+        # Weighted by length, so every mm of the neighbourhood is as likely.
+        lengths = geo.length[near]
+        b = near[rng.choice(len(near), size=k, p=lengths / lengths.sum())]
+        s = rng.uniform(0.0, 1.0, k) * geo.length[b]
+        donors = rng.choice(n, size=k, p=np.exp(self.logw))  # speed, scale, orientation from the cloud
+        _, tan_donor, _ = geo.at(self.b[donors], self.s[donors])
+        self.b[victims], self.s[victims] = b, s
+        self.v[victims] = self.v[donors]
+        self.log_kappa[victims] = self.log_kappa[donors]
+        _, tan, rad = geo.at(b, s)
+        o = rng.normal(0.0, 0.3, (k, 3)) * rad[:, None]
+        self.o[victims] = self._perpendicular(o, tan)
+        # The donor's camera, turned as its branch turns into the new one (the scope looks down the
+        # airway it is in), and for half of them rolled at random about the new branch: after a loss
+        # the roll may be what went wrong (a mirror-image carina).
+        axis = np.cross(tan_donor, tan)
+        sin = np.linalg.norm(axis, axis=1)
+        ang = np.arctan2(sin, np.einsum("ij,ij->i", tan_donor, tan))
+        turn = Rotation.from_rotvec(axis / np.maximum(sin, 1e-12)[:, None] * ang[:, None]).as_matrix()
+        roll = np.where(rng.random(k) < c.reinject_roll_share, rng.uniform(-math.pi, math.pi, k), 0.0)
+        roll_m = Rotation.from_rotvec(tan * roll[:, None]).as_matrix()
+        jitter = Rotation.from_rotvec(rng.normal(0.0, 0.03, (k, 3))).as_matrix()
+        self.R[victims] = roll_m @ turn @ self.R[donors] @ jitter
+        # A fresh particle starts at the mean weight: it must earn its place.
+        self.logw[victims] = np.log(np.mean(np.exp(self.logw)))
+        self.logw -= np.logaddexp.reduce(self.logw)
+        if spread_s:
+            self.w_slow = self.w_fast = math.nan
+
+    def _learn_tracks(self, d, rays: np.ndarray, ids: np.ndarray, est: MapEstimate) -> None:
+        """While both openings of a confident branch are seen, tie each track to the child it matches."""
+        geo = self.geo
+        bi = geo.index[est.branch_id]
+        if est.confidence < 0.8 or geo.n_children[bi] < 2 or len(rays) < 2:
+            return
+        sel = self.b == bi
+        if not sel.any():
+            return
+        w = np.exp(self.logw[sel])
+        R_mc = self._R_map_cam()[sel]
+        p, _pred, _mask, _pv = self._predicted()
+        p = p[sel]
+        kids = geo.children[bi]
+        kids = kids[kids >= 0]
+        targets = geo.child_target[bi, : len(kids)][None] - p[:, None, :]
+        targets /= np.linalg.norm(targets, axis=2, keepdims=True)
+        rays_map = np.einsum("nij,mj->nmi", R_mc, rays)
+        cos = np.einsum("nmi,nki->nmk", rays_map, targets)  # (n, M, K)
+        votes = np.einsum("n,nmk->mk", w, (cos == cos.max(2, keepdims=True)).astype(float))
+        for j, tid in enumerate(ids):
+            if tid < 0:
+                continue
+            k = int(np.argmax(votes[j]))
+            if votes[j, k] > 0.8 * w.sum():
+                self.track_child[int(tid)] = int(kids[k])
+        if len(self.track_child) > 64:  # old tracks: keep the newest ids
+            for tid in sorted(self.track_child)[:-64]:
+                del self.track_child[tid]
+
+    # --- outputs -------------------------------------------------------------------------------
+
+    def _estimate(self, t_s: float, recent: bool) -> MapEstimate:
+        c, geo = self.config, self.geo
+        w = np.exp(self.logw)
+        mass = np.bincount(self.b, weights=w, minlength=geo.n)
+        order = np.argsort(mass)[::-1]
+        top = int(order[0])
+        conf = float(mass[top])
+        sel = self.b == top
+        ws = w[sel] / max(w[sel].sum(), 1e-300)
+        centre, _tan, _rad = geo.at(self.b[sel], self.s[sel])
+        p = ws @ (centre + self.o[sel])
+        s_mean = float(ws @ self.s[sel])
+        R_mc = self._R_map_cam()[sel]
+        M = np.einsum("n,nij->ij", ws, R_mc)
+        U, _S, Vt = np.linalg.svd(M)
+        R = U @ np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt)) or 1.0]) @ Vt
+        T = np.eye(4)
+        T[:3, :3], T[:3, 3] = R, p
+        top3 = tuple((int(geo.ids[i]), float(mass[i])) for i in order[:3] if mass[i] > 0)
+        runner = top3[1] if len(top3) > 1 else (None, 0.0)
+        if conf >= 0.8:
+            self.confident_branch = top
+        status = "lost" if not recent else "ambiguous" if conf < c.ambiguous_below else "ok"
+        b = self.airway[int(geo.ids[top])]
+        return MapEstimate(
+            t_s,
+            T,
+            int(b.id),
+            b.label,
+            b.lobe,
+            int(b.generation),
+            s_mean,
+            conf,
+            runner[0],
+            float(runner[1]),
+            top3,
+            status,
+            self.n_eff,
+        )
+
+    def registration_estimate(self) -> Registration:
+        """The registration as the filter has refined it: the particles' weighted mean ``R_map_world``
+        (the roll fixed at the first carina, the VO's drift since), placed so the current estimate holds."""
+        w = np.exp(self.logw)
+        M = np.einsum("n,nij->ij", w, self.R)
+        U, _S, Vt = np.linalg.svd(M)
+        R = U @ np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt)) or 1.0]) @ Vt
+        T = np.eye(4)
+        T[:3, :3] = R
+        if self.latest is not None and self.p_world_vo is not None:
+            T[:3, 3] = self.latest.position_mm - R @ (
+                self.p_world_vo * math.exp(np.nan_to_num(self.vo_scale))
+            )
+        else:
+            T[:3, 3] = self.registration.T_map_world[:3, 3]
+        return Registration(T, roll_known=True, source="refined")
+
+    # --- checkpoint ----------------------------------------------------------------------------
+
+    def state_dict(self) -> dict:
+        """Everything needed to resume exactly, as lists and floats (msgpack- and JSON-friendly)."""
+
+        def opt(a):
+            return None if a is None else np.asarray(a).tolist()
+
+        return {
+            "version": 1,
+            "b": self.geo.ids[self.b].tolist(),
+            "s": self.s.tolist(),
+            "v": self.v.tolist(),
+            "log_kappa": self.log_kappa.tolist(),
+            "o": self.o.tolist(),
+            "R": self.R.reshape(len(self.R), 9).tolist(),
+            "logw": self.logw.tolist(),
+            "rng": _rng_state(self.rng),
+            "t_s": self.t_s,
+            "last_measured_s": self.last_measured_s,
+            "R_world_cam_vo": opt(self.R_world_cam_vo),
+            "p_world_vo": opt(self.p_world_vo),
+            "vo_scale": None if math.isnan(self.vo_scale) else self.vo_scale,
+            "w_slow": None if math.isnan(self.w_slow) else self.w_slow,
+            "w_fast": None if math.isnan(self.w_fast) else self.w_fast,
+            "blind": self.blind,
+            "track_child": [[int(k), int(self.geo.ids[v])] for k, v in self.track_child.items()],
+            "confident_branch": int(self.geo.ids[self.confident_branch]),
+            "n_eff": self.n_eff,
+            "registration": {
+                "T_map_world": self.registration.T_map_world.tolist(),
+                "roll_known": self.registration.roll_known,
+                "source": self.registration.source,
+            },
+        }
+
+    @classmethod
+    def from_state_dict(
+        cls, airway: AirwayMap, d: dict[str, Any], config: MapLocaliserConfig = MapLocaliserConfig()
+    ) -> MapLocaliser:
+        """A localiser resumed from :meth:`state_dict` (with the same map and config)."""
+        reg = d["registration"]
+        out = cls(
+            airway, config, Registration(np.array(reg["T_map_world"]), reg["roll_known"], reg["source"])
+        )
+        n = len(d["s"])
+        if n != config.n_particles:
+            raise ValueError(f"state has {n} particles, the config {config.n_particles}")
+        out.b = np.array([out.geo.index[int(i)] for i in d["b"]], np.int64)
+        out.s = np.array(d["s"], float)
+        out.v = np.array(d["v"], float)
+        out.log_kappa = np.array(d["log_kappa"], float)
+        out.o = np.array(d["o"], float).reshape(n, 3)
+        out.R = np.array(d["R"], float).reshape(n, 3, 3)
+        out.logw = np.array(d["logw"], float)
+        out.rng = _rng_from_state(d["rng"])
+        out.t_s = d["t_s"]
+        out.last_measured_s = d["last_measured_s"]
+        out.R_world_cam_vo = None if d["R_world_cam_vo"] is None else np.array(d["R_world_cam_vo"], float)
+        out.p_world_vo = None if d["p_world_vo"] is None else np.array(d["p_world_vo"], float)
+        out.vo_scale = math.nan if d["vo_scale"] is None else float(d["vo_scale"])
+        out.w_slow = math.nan if d["w_slow"] is None else float(d["w_slow"])
+        out.w_fast = math.nan if d["w_fast"] is None else float(d["w_fast"])
+        out.blind = bool(d["blind"])
+        out.track_child = {int(k): out.geo.index[int(v)] for k, v in d["track_child"]}
+        out.confident_branch = out.geo.index[int(d["confident_branch"])]
+        out.n_eff = float(d["n_eff"])
+        return out
