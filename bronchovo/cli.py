@@ -127,6 +127,8 @@ def _cmd_up(args) -> int:
     if args.target:
         observer_args += ["--target", args.target]
     service_args = {"observer": tuple(observer_args)}
+    if airway:
+        service_args["recorder"] = ("--airway", airway)
     if args.vo_backend:
         service_args["vo"] = ("--backend", args.vo_backend)
     commands = launcher.plan(

@@ -26,6 +26,12 @@ def build_parser():
     parser.add_argument(
         "--no-foxglove", action="store_true", help="raw msgpack channels only, no Foxglove views"
     )
+    parser.add_argument(
+        "--airway",
+        default=None,
+        metavar="FILE",
+        help="the observer's airway map: drawn in the Foxglove views, with the tip's map pose in it",
+    )
     return parser
 
 
@@ -39,7 +45,12 @@ def make_run(args):
         settings=vars(args),
         foxglove=not args.no_foxglove,
     )
-    return lambda bus, stop: run(bus, config, stop)
+    airway = None
+    if args.airway and config.foxglove:
+        from shared.airway_map import AirwayMap
+
+        airway = AirwayMap.load(args.airway)
+    return lambda bus, stop: run(bus, config, stop, airway)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -14,8 +14,15 @@ topic                       schema              from
 /foxglove/pose/fused        PoseInFrame         state (frame "world")
 /foxglove/pose/vo           PoseInFrame         vo
 /foxglove/pose/truth        PoseInFrame         truth
-/foxglove/tf                FrameTransform      world -> tip_fused, tip_vo, tip_truth
+/foxglove/tf                FrameTransform      world -> tip_fused, tip_vo, tip_truth;
+                                                map -> tip_map
+/foxglove/pose/map          PoseInFrame         state's map pose (frame "map"), with --airway
+/foxglove/airway            SceneUpdate         the airway map's centreline, once (--airway),
+                                                and the tip's branch label as it changes
 ==========================  ==================  ==========================================
+
+The map's frame ("map") is the airway map's own (a CT's), not the VO's world: the two are not
+joined by a transform, since that is exactly what the map-aided estimator estimates.
 
 Topics start with "/", which no bronchovo key does, so readers of the raw
 streams never mistake one for the other.
@@ -44,9 +51,11 @@ from shared.messages import (
 TOPIC_PREFIX = "/foxglove"
 CAMERA_FRAME = "camera"
 WORLD_FRAME = "world"
+MAP_FRAME = "map"
 JPEG_QUALITY = 90
 GREEN = fg.Color(r=0.25, g=0.9, b=0.25, a=1.0)
 RED = fg.Color(r=1.0, g=0.2, b=0.2, a=1.0)
+AIRWAY = fg.Color(r=0.8, g=0.8, b=0.9, a=1.0)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -72,11 +81,38 @@ def _encode(topic: str, message) -> FoxgloveMessage:
     return FoxgloveMessage(f"{TOPIC_PREFIX}/{topic}", type(message).get_schema(), message.encode())
 
 
-class FoxgloveView:
-    """``convert(message) -> [FoxgloveMessage]``; remembers the camera matrix to project headings."""
+def _metres(p_mm) -> tuple[float, float, float]:
+    x, y, z = (float(v) / 1000.0 for v in p_mm)  # Foxglove's 3D panel is in metres
+    return x, y, z
 
-    def __init__(self) -> None:
+
+class FoxgloveView:
+    """``convert(message) -> [FoxgloveMessage]``; remembers the camera matrix to project headings.
+
+    With an airway map, :meth:`airway_scene` draws it, and each fused state's map pose is shown in it.
+    """
+
+    def __init__(self, airway=None) -> None:
         self._K: np.ndarray | None = None
+        self.airway = airway
+        self._label: str | None = None  # the tip's branch label last drawn
+
+    def airway_scene(self, stamp_ns: int = 0) -> FoxgloveMessage | None:
+        """The map's centreline, one line strip per branch, in the map frame; None without a map."""
+        if self.airway is None:
+            return None
+        lines = [
+            fg.LinePrimitive(
+                type=fg.LinePrimitiveLineType.LineStrip,
+                thickness=2.0,
+                scale_invariant=True,
+                points=[fg.Point3(x=x, y=y, z=z) for x, y, z in map(_metres, branch.points_mm)],
+                color=AIRWAY,
+            )
+            for branch in self.airway
+        ]
+        entity = fg.SceneEntity(timestamp=_stamp(stamp_ns), frame_id=MAP_FRAME, id="airway", lines=lines)
+        return _encode("airway", fg.SceneUpdate(entities=[entity]))
 
     def convert(self, message: Message) -> list[FoxgloveMessage]:
         if isinstance(message, Frame):
@@ -86,7 +122,10 @@ class FoxgloveView:
         if isinstance(message, Heading):
             return [self._heading(message)]
         if isinstance(message, FusedState):
-            return self._pose("fused", message.stamp_ns, message.T_world_cam())
+            views = self._pose("fused", message.stamp_ns, message.T_world_cam())
+            if message.map is not None:
+                views += self._map_pose(message)
+            return views
         if isinstance(message, VoPose):
             return self._pose("vo", message.stamp_ns, message.T_world_cam)
         if isinstance(message, TruthPose):
@@ -152,18 +191,43 @@ class FoxgloveView:
             )
         return _encode("heading", fg.ImageAnnotations(timestamp=stamp, circles=circles))
 
+    def _map_pose(self, state: FusedState) -> list[FoxgloveMessage]:
+        views = self._pose("map", state.stamp_ns, state.map.T_map_cam, MAP_FRAME)
+        label = f"{state.map.label} ({state.map.confidence:.0%})"
+        if label != self._label:  # a label per branch change (and per percent), not per frame
+            self._label = label
+            x, y, z = _metres(state.map.T_map_cam[:3, 3])
+            text = fg.TextPrimitive(
+                pose=fg.Pose(
+                    position=fg.Vector3(x=x, y=y, z=z), orientation=fg.Quaternion(x=0, y=0, z=0, w=1)
+                ),
+                billboard=True,
+                font_size=14.0,
+                scale_invariant=True,
+                color=GREEN,
+                text=label,
+            )
+            entity = fg.SceneEntity(
+                timestamp=_stamp(state.stamp_ns), frame_id=MAP_FRAME, id="tip_label", texts=[text]
+            )
+            views.append(_encode("airway", fg.SceneUpdate(entities=[entity])))
+        return views
+
     @staticmethod
-    def _pose(name: str, stamp_ns: int, T_world_cam: np.ndarray) -> list[FoxgloveMessage]:
+    def _pose(
+        name: str, stamp_ns: int, T_frame_cam: np.ndarray, frame: str = WORLD_FRAME
+    ) -> list[FoxgloveMessage]:
         stamp = _stamp(stamp_ns)
-        x, y, z = (float(v) / 1000.0 for v in T_world_cam[:3, 3])  # Foxglove's 3D panel is in metres
-        qx, qy, qz, qw = (float(v) for v in Rotation.from_matrix(T_world_cam[:3, :3]).as_quat())
-        position, orientation = fg.Vector3(x=x, y=y, z=z), fg.Quaternion(x=qx, y=qy, z=qz, w=qw)
+        x, y, z = _metres(T_frame_cam[:3, 3])
+        position = fg.Vector3(x=x, y=y, z=z)
+        qx, qy, qz, qw = (float(v) for v in Rotation.from_matrix(T_frame_cam[:3, :3]).as_quat())
+        orientation = fg.Quaternion(x=qx, y=qy, z=qz, w=qw)
         pose = fg.PoseInFrame(
-            timestamp=stamp, frame_id=WORLD_FRAME, pose=fg.Pose(position=position, orientation=orientation)
+            timestamp=stamp, frame_id=frame, pose=fg.Pose(position=position, orientation=orientation)
         )
         transform = fg.FrameTransform(
             timestamp=stamp,
-            parent_frame_id=WORLD_FRAME,
+            parent_frame_id=frame,
             child_frame_id=f"tip_{name}",
             translation=position,
             rotation=orientation,

@@ -9,6 +9,7 @@ import logging
 import os
 import subprocess
 import threading
+import time
 from pathlib import Path
 
 from services.recorder.foxglove import FoxgloveView
@@ -74,9 +75,13 @@ def recording_metadata(config: RecorderConfig) -> dict[str, str]:
     }
 
 
-def run(bus: Bus, config: RecorderConfig, stop: threading.Event) -> None:
+def run(bus: Bus, config: RecorderConfig, stop: threading.Event, airway=None) -> None:
+    """Record every stream; with ``airway`` (an AirwayMap), the Foxglove views draw it first."""
     writer = RecordingWriter(config.out, recording_metadata(config), config.options)
-    foxglove = FoxgloveView() if config.foxglove else None
+    foxglove = FoxgloveView(airway) if config.foxglove else None
+    scene = foxglove.airway_scene(time.time_ns()) if foxglove else None
+    if scene is not None:
+        writer.write_foxglove(scene, time.time_ns(), time.time_ns())
     inbox = bus.subscribe_everything(config.queue)
     bus.announce()
 

@@ -1,5 +1,7 @@
 """The Foxglove views: written with the SDK's schemas, read back and decoded with the mcap library."""
 
+import dataclasses
+
 import numpy as np
 from mcap.reader import make_reader
 from mcap_protobuf.decoder import DecoderFactory
@@ -7,7 +9,9 @@ from mcap_protobuf.decoder import DecoderFactory
 from services.recorder.foxglove import FoxgloveView
 from services.recorder.reading import iter_recorded
 from services.recorder.writer import RecordingOptions, RecordingWriter
-from shared.messages import Frame, FrameEncoding, Stream
+from shared.airway_map import AirwayMap
+from shared.messages import Frame, FrameEncoding, FusedState, Stream
+from sim.tree import generate_tree
 from tests.helpers import every_message
 
 
@@ -63,10 +67,40 @@ def test_foxglove_channels_decode_with_their_schemas(tmp_path):
         [pose.pose.position.x, pose.pose.position.y, pose.pose.position.z], truth.T_world_cam[:3, 3] / 1000
     )
     children = {t.child_frame_id for t in decoded["/foxglove/tf"]}
-    assert children == {"tip_fused", "tip_vo", "tip_truth"}
+    assert children == {"tip_fused", "tip_vo", "tip_truth", "tip_map"}  # one fused state has a map pose
 
 
 def test_readers_of_the_raw_streams_ignore_the_foxglove_channels(tmp_path):
     path, messages = _record(tmp_path)
     streams = [stream for _k, stream, _p, _l, _pub in iter_recorded(path) if stream is not None]
     assert sorted(s.value for s in streams) == sorted(m.STREAM.value for m in messages)
+
+
+def test_with_an_airway_map_the_centreline_and_the_tips_map_pose_are_drawn_in_the_map_frame(tmp_path):
+    airway = AirwayMap.from_tree(generate_tree(3))
+    view = FoxgloveView(airway)
+    with_map = next(m for m in every_message() if isinstance(m, FusedState) and m.map is not None)
+    path = tmp_path / "map.mcap"
+    writer = RecordingWriter(path, {}, RecordingOptions())
+    writer.write_foxglove(view.airway_scene(5), 5, 5)
+    for seq in (8, 9):  # the same branch twice: its label is drawn once
+        for fm in view.convert(dataclasses.replace(with_map, seq=seq, stamp_ns=10 * seq)):
+            writer.write_foxglove(fm, 10 * seq, 10 * seq)
+    writer.close()
+    decoded = {}
+    with open(path, "rb") as f:
+        reader = make_reader(f, decoder_factories=[DecoderFactory()])
+        for _schema, channel, _message, proto in reader.iter_decoded_messages(log_time_order=True):
+            decoded.setdefault(channel.topic, []).append(proto)
+    scene, label = decoded["/foxglove/airway"]
+    (centreline,) = scene.entities
+    assert centreline.frame_id == "map" and len(centreline.lines) == len(airway)
+    trachea = centreline.lines[airway.root].points
+    assert np.allclose(
+        [trachea[-1].x, trachea[-1].y, trachea[-1].z], airway[airway.root].points_mm[-1] / 1000
+    )
+    assert label.entities[0].texts[0].text == "RLL.1 (70%)"
+    poses = decoded["/foxglove/pose/map"]
+    assert len(poses) == 2 and poses[0].frame_id == "map"
+    assert np.isclose(poses[0].pose.position.x, with_map.map.T_map_cam[0, 3] / 1000)
+    assert {"tip_map", "tip_fused"} <= {t.child_frame_id for t in decoded["/foxglove/tf"]}
