@@ -31,6 +31,8 @@ def test_a_live_run_and_its_replay_agree_and_replays_repeat(tmp_path):
         str(live),
         "--log-dir",
         str(tmp_path / "logs"),
+        "--airway",
+        "sim",
         timeout=240,
     )
     assert result.returncode == 0, result.stderr
@@ -44,6 +46,10 @@ def test_a_live_run_and_its_replay_agree_and_replays_repeat(tmp_path):
     live_states = _messages(live, Stream.STATE)
     a, b = (_messages(p, Stream.STATE) for p in replays)
     assert len(live_states) == len(a) == 40
+    # Live, with the simulated airway's map: every state says where in it the tip is; it starts in
+    # the trachea (4 s of a fly-through is not enough to leave it reliably, so only the start is held).
+    assert all(s.map is not None for s in live_states.values())
+    assert live_states[0].map.label == "trachea" and (tmp_path / "logs" / "airway.json").is_file()
     for seq in a:  # the same file twice: byte-identical fused states
         assert a[seq].to_msgpack() == b[seq].to_msgpack()
     # Perception and VO depend on the frames alone: identical.
