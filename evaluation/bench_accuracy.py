@@ -25,9 +25,11 @@ import numpy as np
 from evaluation.offline import Branch, Perception
 from evaluation.sequences import frame_message
 from evaluation.trajectory_eval import associate_by_seq, plot, score
+from shared.errors import BronchovoError
 from shared.messages import FusedState, VoPose
 
 FPS = 10.0  # the paper's rate
+RPE_DELTA = 10  # frames, the RPE's delta
 
 # Row name -> (VO flags, observer flags or None for the VO alone).
 ROWS: dict[str, tuple[tuple[str, ...], tuple[str, ...] | None]] = {
@@ -122,14 +124,20 @@ def main(seeds: list[int], durations: list[float], out_dir: str, json_path: str 
     if len(durations) == 1:
         durations = durations * len(seeds)
     if len(durations) != len(seeds):
-        raise ValueError(f"{len(seeds)} seeds but {len(durations)} durations")
+        raise BronchovoError(f"{len(seeds)} seeds but {len(durations)} durations")
+    shortest = min(durations)
+    if round(shortest * FPS) <= RPE_DELTA:  # the fly-through's frame count, as sim/trajectory.py rounds it
+        raise BronchovoError(
+            f"--durations {shortest:g}: a sequence needs more than {RPE_DELTA} frames at {FPS:g} fps "
+            f"(over {RPE_DELTA / FPS:g} s) for one RPE pair"
+        )
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     names = list(ROWS)
     per_sequence = []
     for seed, duration in zip(seeds, durations, strict=True):
         run = run_sequence(seed, duration)
-        scores = {n: score(associate_by_seq(run.estimates[n], run.truth)) for n in names}
+        scores = {n: score(associate_by_seq(run.estimates[n], run.truth), RPE_DELTA) for n in names}
         per_sequence.append(
             {
                 "seed": seed,
