@@ -22,7 +22,7 @@ import numpy as np
 from bronchovo import launcher
 from services.recorder.info import format_info, recording_info
 from services.recorder.reading import iter_recorded
-from shared.messages import Frame, FusedState, Heading, LumenTracks, Stream
+from shared.messages import Frame, FusedState, Heading, LumenTracks, Stream, TruthPose
 from sim.outputs import draw_box
 
 DEMO_GAINS = "drift"  # the observer preset for live VO (services/observer/estimator.py)
@@ -116,8 +116,14 @@ class RestWatcher:
             p = pose.json()
             self.answers["pose"] = p
             alive = sum(1 for entry in health["services"].values() if entry["alive"])
+            where = ""
+            if p.get("map"):
+                m = p["map"]
+                where = (
+                    f" in {m['label']} ({m['confidence']:.0%}, {m['distance_along_branch_mm']:.0f} mm in),"
+                )
             print(
-                f"   {elapsed:5.0f} s: frame {p['seq']}, {p['status']}, tip at "
+                f"   {elapsed:5.0f} s: frame {p['seq']}, {p['status']},{where} tip at "
                 f"{np.round(p['position_mm'], 1).tolist()} mm, {p['speed_mm_s']:.1f} mm/s, "
                 f"{p['age_ms']:.0f} ms old; {alive} services alive",
                 flush=True,
@@ -159,6 +165,50 @@ def score_recording(recording: Path, out: Path) -> list[str]:
     return lines
 
 
+def write_airway(seed: int, out: Path) -> Path:
+    """The simulated airway's map, as a CT of it would give (geometry and labels, no trajectory)."""
+    from shared.airway_map import AirwayMap
+    from sim.simulation import SimConfig
+    from sim.tree import generate_tree
+
+    path = out / "airway.json"
+    AirwayMap.from_tree(generate_tree(seed, SimConfig().tree)).save(path)
+    return path
+
+
+def score_map(recording: Path, airway_path: Path) -> str:
+    """The map-aided estimate against the truth, in the map frame with no alignment (a clinician gets
+    none): position error, and how often its branch is the one whose centreline is nearest the true
+    tip (the demo's truth stream has no branch labels; `bench navigation` scores the simulator's)."""
+    from shared.airway_map import AirwayMap
+
+    maps, truth = {}, {}
+    for _key, stream, payload, _log, _pub in iter_recorded(recording):
+        if stream is Stream.STATE:
+            state = FusedState.from_msgpack(payload)
+            if state.map is not None:
+                maps[state.seq] = state.map
+        elif stream is Stream.TRUTH:
+            pose = TruthPose.from_msgpack(payload)
+            truth[pose.seq] = pose.T_world_cam[:3, 3]
+    seqs = sorted(set(maps) & set(truth))
+    if not seqs:
+        return "map-aided: no fused state with a map pose had a truth to score against"
+    est = np.stack([maps[s].T_map_cam[:3, 3] for s in seqs])
+    ref = np.stack([truth[s] for s in seqs])
+    error = np.linalg.norm(est - ref, axis=1)
+    nearest, _s, _d = AirwayMap.load(airway_path).nearest(ref)
+    agree = np.mean([maps[s].branch_id == b for s, b in zip(seqs, nearest, strict=True)])
+    last = maps[seqs[-1]]
+    return (
+        f"map-aided, in the map frame with no alignment: ATE mean {error.mean():.1f} mm, RMSE "
+        f"{np.sqrt(np.mean(error**2)):.1f} mm, {np.mean(error < 5):.0%} of frames within 5 mm, "
+        f"{np.mean(error < 10):.0%} within 10 mm; branch = nearest centreline to the true tip in "
+        f"{agree:.0%} of {len(seqs)} frames; it ended in {last.label} ({last.lobe}, generation "
+        f"{last.generation}, {last.confidence:.0%})"
+    )
+
+
 def run_demo(out: Path, seed: int, duration_s: float, stop: threading.Event) -> int:
     out.mkdir(parents=True, exist_ok=True)
     print("bronchovo demo: a simulated bronchoscopy through the whole pipeline")
@@ -172,13 +222,20 @@ def run_demo(out: Path, seed: int, duration_s: float, stop: threading.Event) -> 
         f"{', '.join(services)}, each its own process over Zenoh, into {recording}; the observer uses "
         f"its '{DEMO_GAINS}' gains"
     )
+    airway = write_airway(seed, out)
+    print(
+        f"   the simulated airway's map (what its CT would give): {airway}; the observer also localises in it"
+    )
     commands = launcher.plan(
         f"sim:{seed}",
         services,
         str(recording),
         scope="demo",
         source_args=("--rate", "10", "--sim-duration", str(duration_s)),
-        service_args={"observer": ("--http-port", str(http_port), "--gains", DEMO_GAINS)},
+        service_args={
+            "observer": ("--http-port", str(http_port), "--gains", DEMO_GAINS, "--airway", str(airway)),
+            "recorder": ("--airway", str(airway)),
+        },
     )
     print(f"   while it runs, the fused pose is at http://127.0.0.1:{http_port}/pose (spec: /openapi.json)")
     watcher = RestWatcher(http_port)
@@ -200,6 +257,7 @@ def run_demo(out: Path, seed: int, duration_s: float, stop: threading.Event) -> 
     print("\n4. against the simulator's truth (ATE after Sim(3); RPE over 10 frames):")
     for line in score_recording(recording, out):
         print(f"   {line}")
+    print(f"   {score_map(recording, airway)}")
     print(
         f"\nrecording {recording}; plots {out / 'vo.png'}, {out / 'state.png'}; TUM files for evo "
         f"{out / 'vo.tum'}, {out / 'state.tum'}, {out / 'truth.tum'}; figures {out / 'scores.json'}; "

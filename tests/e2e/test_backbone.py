@@ -1,6 +1,7 @@
 """The real processes: `bronchovo up`, the source and the recorder, over Zenoh on loopback."""
 
 import json
+import re
 import signal
 import subprocess
 import sys
@@ -338,6 +339,13 @@ def json_K(seq_dir):
     return Intrinsics.load(seq_dir / "intrinsics.json").K
 
 
+def answers_have_map(out) -> bool:
+    import json
+
+    pose = json.loads((out / "rest_answers.json").read_text())["pose"]
+    return pose["map"] is not None and pose["map"]["label"] != ""
+
+
 def test_the_demo_runs_with_no_setup(tmp_path):
     import json
 
@@ -348,6 +356,9 @@ def test_the_demo_runs_with_no_setup(tmp_path):
     for stream in ("lumens", "depth", "heading", "vo", "looming", "state", "truth"):
         assert f"bronchovo/demo/{stream}" in out
     assert "VO alone:" in out and "fused (ours):" in out and "ATE rmse" in out
+    # The simulated airway's map: the tip localised in it, scored with no alignment.
+    assert re.search(r"map-aided, in the map frame with no alignment: ATE mean \d+\.\d mm", out), out
+    assert (tmp_path / "airway.json").is_file() and answers_have_map(tmp_path)
     assert (tmp_path / "demo_sheet.png").stat().st_size > 10_000
     # The REST answers it saw while running: a live pose, every service alive.
     answers = json.loads((tmp_path / "rest_answers.json").read_text())
