@@ -204,11 +204,15 @@ services:
         ${BRONCHOVO_ZENOH_PROTOCOL:-tcp}/${BRONCHOVO_PERCEPTION_HOST:-vo}:7450"
       BRONCHOVO_ZENOH_CONFIG: ${BRONCHOVO_ZENOH_PROTOCOL:+/app/secrets/zenoh/observer.json5}
       BRONCHOVO_API_TOKEN_FILE: /run/secrets/api_token
+      # The estimate's checkpoint, on a volume: /tmp is a tmpfs, emptied when the container restarts,
+      # which is exactly when the checkpoint is needed (services/observer/checkpoint.py).
+      BRONCHOVO_CHECKPOINT: /state/observer.ckpt
     secrets: [api_token]
     ports:
       - "${BRONCHOVO_HTTP_PUBLISH:-127.0.0.1:8080}:8080"
       - "${BRONCHOVO_CART_PUBLISH:-127.0.0.1:7451}:7451" # Zenoh, for tools on the cart PC
     volumes:
+      - observer-state:/state
       - ./secrets/zenoh:/app/secrets/zenoh:ro
     healthcheck:
       <<: *health
@@ -246,6 +250,7 @@ services:
 
 volumes:
   recordings: {}
+  observer-state: {}
 
 secrets:
   # openssl rand -hex 32 > secrets/api_token (docs/deployment.md); secrets/ is gitignored.
