@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import subprocess
 import sys
@@ -56,6 +57,23 @@ def every_message(seed: int = 0) -> list:
     image = rng.integers(0, 255, (48, 64, 3), dtype=np.uint8)
     n = 3
     rays = np.array([unit(rng) for _ in range(n)])
+    fused = FusedState(
+        8,
+        80,
+        rng.normal(size=3),
+        0.1,
+        0.2,
+        unit(rng),
+        random_pose(rng)[:3, :3],
+        4.0,
+        0.8,
+        Innovations(rng.normal(size=3), 0.5, rng.normal(size=3), rng.normal(size=3), -0.1),
+        ObserverStatus.OK,
+    )
+    map_pose = MapPose(
+        random_pose(rng), 12, "RLL.1", "RLL", 4, 7.5, 0.7, 11, "RML", 0.2, MapStatus.OK, 42.0,
+        np.array([12, 5, 2, 6, 30], dtype=np.int64),
+    )  # fmt: skip
     return [
         Frame.from_image(image, seq=1, stamp_ns=10, K=K),
         Frame.from_image(image, seq=2, stamp_ns=20, K=K, encoding=FrameEncoding.JPEG),
@@ -99,47 +117,8 @@ def every_message(seed: int = 0) -> list:
         ),
         VoPose(6, 60, random_pose(rng), TrackingState.TRACKING, 120, "orb"),
         Looming(7, 70, 3.5, 0.2, 4.0, 80, True),
-        FusedState(
-            8,
-            80,
-            rng.normal(size=3),
-            0.1,
-            0.2,
-            unit(rng),
-            random_pose(rng)[:3, :3],
-            4.0,
-            0.8,
-            Innovations(rng.normal(size=3), 0.5, rng.normal(size=3), rng.normal(size=3), -0.1),
-            ObserverStatus.OK,
-            MapPose(
-                random_pose(rng),
-                12,
-                "RLL.1",
-                "RLL",
-                4,
-                7.5,
-                0.7,
-                11,
-                "RML",
-                0.2,
-                MapStatus.OK,
-                42.0,
-                np.array([12, 5, 2, 6, 30], dtype=np.int64),
-            ),
-        ),
-        FusedState(
-            8,
-            80,
-            rng.normal(size=3),
-            0.1,
-            0.2,
-            unit(rng),
-            random_pose(rng)[:3, :3],
-            4.0,
-            0.8,
-            Innovations(rng.normal(size=3), 0.5, rng.normal(size=3), rng.normal(size=3), -0.1),
-            ObserverStatus.OK,
-        ),
+        dataclasses.replace(fused, map=map_pose),
+        fused,
         TruthPose(9, 90, random_pose(rng), TruthSource.SIM),
     ]
 

@@ -1,14 +1,13 @@
 """``bronchovo up`` refuses a configuration it can see is wrong, in one line, before starting anything."""
 
 import socket
-import subprocess
-import sys
 import time
 
 import pytest
 
 from bronchovo.preflight import check_port_free, check_up
 from shared.errors import EXIT_CONFIG, ConfigError
+from tests.helpers import run_cli
 
 
 @pytest.mark.parametrize(
@@ -53,15 +52,9 @@ def test_missing_weights_and_a_missing_recording_folder_are_named(tmp_path, monk
         check_up(["recorder"], None, folders={"the recording's folder": "/no/where"})
 
 
-def test_up_with_a_bad_source_exits_with_the_config_status_in_about_a_second(tmp_path):
+def test_up_with_a_bad_source_exits_with_the_config_status_in_about_a_second():
     started = time.monotonic()
-    done = subprocess.run(
-        [sys.executable, "-m", "bronchovo.cli", "up", "--source", "images:/nonexistent", "--duration", "30"],
-        capture_output=True,
-        text=True,
-        timeout=60,
-        cwd=tmp_path,
-    )
+    done = run_cli("up", "--source", "images:/nonexistent", "--duration", "30", timeout=60)
     assert done.returncode == EXIT_CONFIG
     errors = [line for line in done.stderr.splitlines() if "ERROR" in line]
     assert len(errors) == 1 and "image folder not found: /nonexistent" in errors[0], done.stderr
@@ -80,40 +73,10 @@ def test_a_map_that_does_not_load_is_refused_before_the_observer_starts(tmp_path
 
 
 def test_up_maps_a_simulated_airway_only_for_a_simulated_source(tmp_path):
-    done = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "bronchovo.cli",
-            "up",
-            "--source",
-            "images:/x",
-            "--airway",
-            "sim",
-            "--dry-run",
-        ],
-        capture_output=True,
-        text=True,
-        timeout=60,
-    )
+    done = run_cli("up", "--source", "images:/x", "--airway", "sim", "--dry-run", timeout=60)
     assert done.returncode == EXIT_CONFIG and "--airway sim needs a --source sim:SEED" in done.stderr
-    done = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "bronchovo.cli",
-            "up",
-            "--source",
-            "sim:3",
-            "--airway",
-            "sim",
-            "--dry-run",
-            "--log-dir",
-            str(tmp_path),
-        ],
-        capture_output=True,
-        text=True,
-        timeout=60,
+    done = run_cli(
+        "up", "--source", "sim:3", "--airway", "sim", "--dry-run", "--log-dir", str(tmp_path), timeout=60
     )
     assert done.returncode == 0, done.stderr
     assert f"--airway {tmp_path}/airway.json" in done.stdout
