@@ -5,6 +5,7 @@ import numpy as np
 from bronchovo.cli import main as cli
 from evaluation.trajectory_eval import associate_by_seq, score
 from services.recorder.writer import RecordingOptions, RecordingWriter
+from shared.errors import EXIT_CONFIG
 from shared.messages import FusedState, Innovations, ObserverStatus, Stream, TruthPose, TruthSource
 from shared.trajectory import Trajectory, write_tum
 from tests.evaluation.test_metrics import CASES
@@ -34,7 +35,7 @@ def test_eval_tolerance_and_bad_paths_are_clear(tmp_path, capsys):
     assert cli(["eval", "--est", str(est), "--ref", str(ref)]) == 1
     assert "associate within 0.02 s" in capsys.readouterr().err
     assert cli(["eval", "--est", str(est), "--ref", str(ref), "--max-diff", "0.06"]) == 0
-    assert cli(["eval", "--est", str(tmp_path / "missing.tum"), "--ref", str(ref)]) == 1
+    assert cli(["eval", "--est", str(tmp_path / "missing.tum"), "--ref", str(ref)]) == EXIT_CONFIG
     assert "missing.tum" in capsys.readouterr().err
 
 
