@@ -132,6 +132,8 @@ TX_ALLOCATION_KEY = "transport/link/tx/queue/allocation/mode"
 # with other work on the machine). DROP is there for a consumer or network that cannot keep up, not
 # for a scheduling hiccup, so the wait is about one frame period at 30 fps: a stalled link still
 # drops instead of blocking the source. Zenoh's own default is replaced only where nothing chose.
+# Measured (the full pipeline from sim:7 at 3 fps for 4 s, the machine loaded by other work): with
+# 1 ms the recorder lost frame 0 in 2 of 6 runs, with 30 ms in 0 of 6.
 DROP_WAIT_KEY = "transport/link/tx/queue/congestion_control/drop/wait_before_drop"
 ZENOH_DEFAULT_DROP_WAIT_US = 1000
 DROP_WAIT_US = 30_000
