@@ -2,11 +2,12 @@
 # The slim cart-PC image: source, observer (with REST) and recorder. The core install only
 # (`pip install . -c constraints.txt`): no torch, no ultralytics, no simulator.
 #
-# Size target: < 600 MB uncompressed (`docker image ls`). Estimate, measured here without a
-# Docker engine (docs/deployment.md): python:3.11-slim-bookworm ~130 MB + the core closure
-# installed into a venv 439 MB (26 wheels, 156 MB downloaded; opencv-python-headless 169 MB,
-# scipy 114 MB, numpy 57 MB, foxglove-sdk 56 MB, eclipse-zenoh 34 MB unpacked), after leaving
-# out byte-code, numpy's and scipy's own test suites and pip = ~570 MB. Not built here.
+# Size target: < 600 MB uncompressed (`docker image ls`). Measured: 584 MB (583,833,634 bytes,
+# `buildah images`; du -sh of the root file system 572M), built with scripts/build_images.sh on a
+# local Debian bookworm base of 129 MB that stands in for python:3.11-slim-bookworm
+# (docs/deployment.md). The venv is 439M (du -sh): opencv-python-headless, scipy, numpy,
+# foxglove-sdk and eclipse-zenoh are most of it; byte-code, numpy's and scipy's own test suites
+# and pip are left out.
 ARG PYTHON_IMAGE=python:3.11-slim-bookworm
 
 FROM ${PYTHON_IMAGE} AS build
@@ -42,7 +43,7 @@ ENV PATH=/opt/venv/bin:$PATH \
 RUN groupadd --system --gid 10001 bronchovo \
     && useradd --system --uid 10001 --gid bronchovo --no-create-home --home-dir /nonexistent \
        --shell /usr/sbin/nologin bronchovo \
-    && install -d -o bronchovo -g bronchovo /recordings \
+    && install -d -o bronchovo -g bronchovo /recordings /state \
     && install -d /input
 COPY --from=build /opt/venv /opt/venv
 WORKDIR /app

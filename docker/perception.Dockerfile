@@ -10,9 +10,10 @@
 # the cart image, so the two share their bottom layers. Bookworm, because trixie renamed
 # libglib2.0-0 (libglib2.0-0t64).
 #
-# Size: ~6.9 GB uncompressed, estimated, not built here: site-packages of the perception closure
-# 6.5 GB (torch 1.2 GB, the nvidia-* CUDA 13 libraries 3.4 GB, triton 0.9 GB), base ~130 MB,
-# libgl1 + libglib2.0-0 with their bookworm dependencies (Mesa, LLVM) ~210 MB, weights 19 MB.
+# Size: 6.86 GB uncompressed, measured (6,863,611,801 bytes, `buildah images`; du -sh 6.5G), built
+# with scripts/build_images.sh on a local bookworm base of 129 MB (docs/deployment.md): the venv
+# 6.1G (du -sh; the nvidia-* CUDA 13 libraries 3.2 GiB, torch 1.1 GiB, triton 0.9 GiB), libgl1 +
+# libglib2.0-0 with their bookworm dependencies (Mesa, LLVM) 217 MB, weights 19 MB.
 # There is no size target for this image; the GPU box is not short of disk.
 ARG PYTHON_IMAGE=python:3.11-slim-bookworm
 
