@@ -305,6 +305,14 @@ def _add_bench(sub) -> None:
     ob.add_argument("--png", default="observer_study.png", help="where the three panels go ('' for none)")
     ob.add_argument("--tune", action="store_true", help="also re-run the grid search behind the tuned preset")
     ob.add_argument("--json", default=None, metavar="FILE")
+    from evaluation.bench_navigation import add_arguments as navigation_arguments
+
+    nav = verbs.add_parser(
+        "navigation",
+        help="the tip in the airway map on simulated procedures, no alignment: VO, observer, map-aided",
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    )
+    navigation_arguments(nav)
 
 
 def _cmd_bench(args) -> int:
@@ -347,6 +355,10 @@ def _cmd_bench(args) -> int:
         from evaluation.two_host import main as bench
 
         return bench(args.seed, args.json)
+    if args.bench_verb == "navigation":
+        from evaluation.bench_navigation import run as bench
+
+        return bench(args)
     if args.bench_verb == "observer":
         from evaluation.bench_observer import main as bench
 

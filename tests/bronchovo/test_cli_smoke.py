@@ -32,6 +32,7 @@ of this module). ``test_every_verb_is_named_in_this_table`` fails on a verb miss
 | `bench faults` | tests/e2e/test_faults.py::test_each_killed_service_is_restarted_and_the_pipeline_resumes |
 | `bench two-host` | tests/e2e/test_two_host.py::test_the_pipeline_works_across_the_link |
 | `bench observer` | test_bench_observer_prints_each_presets_rmse_and_the_update_cost |
+| `bench navigation` | tests/evaluation/test_bench_navigation.py::test_every_row_is_scored_in_the_map_frame |
 
 `bench faults` and `bench two-host` are run there through the functions the verbs call
 (``run_drill``, ``run``), with shorter phases; their printers are not. `bench two-host` is skipped

@@ -1,0 +1,42 @@
+"""``bench navigation`` end to end on one tiny procedure and its external-surface twin: real rendering,
+real perception, every row scored, the JSON in the shape other tools read."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from evaluation import bench_navigation
+from tests.helpers import run_cli
+
+
+@pytest.mark.timeout(120)
+def test_every_row_is_scored_in_the_map_frame(tmp_path, monkeypatch):
+    monkeypatch.setenv("BRONCHOVO_CACHE", str(tmp_path / "cache"))
+    out = tmp_path / "nav.json"
+    # A 3-generation tree (7 branches) meshes in a second; 2 s at 96 px keeps the perception short.
+    done = run_cli(
+        "bench", "navigation", "--seeds", "300", "--durations", "2", "--width", "96", "--generations", "3",
+        "--json", str(out),
+    )  # fmt: skip
+    assert done.returncode == 0, done.stderr
+    result = json.loads(out.read_text())
+    assert set(result["mean"]) == {"vo", "observer", "map"}
+    for row in result["mean"].values():
+        for key in ("ate_mm", "within_5mm", "within_10mm", "branch_top1", "fps"):
+            assert key in row
+        for key in ("within_5mm", "within_10mm", "branch_top1"):
+            assert 0.0 <= row[key] <= 1.0
+        assert row["ate_mm"] >= 0.0 and row["fps"] > 0.0
+    assert [s["external"] for s in result["per_sequence"]] == [False, True]
+    assert all(s["frames"] == 20 for s in result["per_sequence"])
+    # On a 2 s straight run in the trachea the map-aided estimate stays close.
+    assert result["mean"]["map"]["ate_mm"] < 5.0
+    assert "| **mean** | **map** |" in done.stdout
+
+
+def test_seed_ranges_parse_as_the_cli_gives_them():
+    assert bench_navigation.parse_seeds("3-5") == [3, 4, 5]
+    assert bench_navigation.parse_seeds("7,9") == [7, 9]
+    assert bench_navigation.parse_seeds("300") == [300]
