@@ -26,6 +26,7 @@ from shared.api_token import TOKEN_ENV
 from shared.api_token import api_token as read_api_token
 from shared.errors import ConfigError
 from shared.service import exit_process, serve, service_parser
+from shared.zenoh_config import keyspace_from, zenoh_settings
 
 log = logging.getLogger("services.observer")
 
@@ -144,7 +145,10 @@ def checkpoint_path(args, env: Mapping[str, str] | None = None) -> Path | None:
         return None
     env = os.environ if env is None else env
     chosen = args.checkpoint or env.get(checkpoint.ENV)
-    return Path(chosen) if chosen else checkpoint.default_path(args.prefix, args.scope)
+    if chosen:
+        return Path(chosen)
+    keys = keyspace_from(args, env)
+    return checkpoint.default_path(keys.prefix, keys.scope, zenoh_settings(args, env)["listen"])
 
 
 def api_token(args, env: Mapping[str, str] | None = None) -> str | None:

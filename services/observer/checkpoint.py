@@ -26,9 +26,12 @@ MAX_AGE_S = 10.0  # older than this, the tip has moved on too far for the estima
 ENV = "BRONCHOVO_CHECKPOINT"
 
 
-def default_path(prefix: str, scope: str) -> Path:
-    """One file per key space, so two scopes on one cart never resume each other's estimate."""
-    safe = "".join(c if c.isalnum() or c in "-_." else "_" for c in f"{prefix}-{scope}")
+def default_path(prefix: str, scope: str, listen: list[str] | tuple[str, ...] = ()) -> Path:
+    """One file per key space and listening endpoint: two scopes on one cart, or two runs of one scope
+    side by side (tests, a second pipeline on other ports), never resume each other's estimate; a
+    restarted observer has its predecessor's flags, so it finds the file again."""
+    name = "-".join([prefix, scope, *listen])
+    safe = "".join(c if c.isalnum() or c in "-_." else "_" for c in name)
     return Path(tempfile.gettempdir()) / f"bronchovo-observer-{safe}.ckpt"
 
 

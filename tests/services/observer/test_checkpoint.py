@@ -2,13 +2,14 @@
 
 import math
 import threading
+from pathlib import Path
 
 import msgpack
 import numpy as np
 import pytest
 
 from services.observer import checkpoint
-from services.observer.__main__ import build_parser, make_run
+from services.observer.__main__ import build_parser, checkpoint_path, make_run
 from services.observer.core import ObserverConfig, ObserverCore
 from services.observer.estimator import ObserverGains
 from shared.fake_bus import FakeBus
@@ -177,3 +178,17 @@ def test_a_restarted_observer_service_resumes_from_the_checkpoint_its_predecesso
     assert len(before) == 30 and len(after) == 5
     step = np.linalg.norm(after[0].p_hat - before[-1].p_hat) / (after[0].seq - before[-1].seq)
     assert step < 2.0, f"the fused position moved {step:.1f} mm per frame across the restart"
+
+
+def test_the_default_file_is_one_per_key_space_and_listening_endpoint():
+    def path(*flags, env=None):
+        return checkpoint_path(build_parser().parse_args(list(flags)), env or {})
+
+    a = path("--scope", "demo", "--listen", "tcp/127.0.0.1:7451")
+    assert a == path("--scope", "demo", "--listen", "tcp/127.0.0.1:7451")  # a restart finds it again
+    assert a != path("--scope", "demo", "--listen", "tcp/127.0.0.1:7461")  # a second run beside it
+    assert a != path("--scope", "other", "--listen", "tcp/127.0.0.1:7451")
+    assert path(env={"BRONCHOVO_SCOPE": "s1"}) != path(env={"BRONCHOVO_SCOPE": "s2"})
+    assert path("--checkpoint", "/state/o.ckpt") == Path("/state/o.ckpt")
+    assert path(env={"BRONCHOVO_CHECKPOINT": "/state/e.ckpt"}) == Path("/state/e.ckpt")
+    assert path("--no-checkpoint") is None
