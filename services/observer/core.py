@@ -268,7 +268,7 @@ class ObserverCore:
         self._last_usable_s = {str(k): float(v) for k, v in snapshot["last_usable_s"].items() if k in INPUTS}
         if snapshot["latest"] is not None:
             self.latest = FusedState.from_msgpack(snapshot["latest"])
-        if self.navigator is not None:  # a checkpoint without a map (or of another one) starts the map's
+        if self.navigator is not None:  # a checkpoint without the map estimate: all starts afresh
             if snapshot.get("map") is None:
                 raise ValueError("the checkpoint has no map-aided estimate")
             self.navigator.load_state_dict(snapshot["map"])
