@@ -49,6 +49,11 @@ def test_stats_are_served_over_a_queryable(sessions):
     keys = KeySpace(scope="stats")
     server, client = ZenohBus(a, keys, "server"), ZenohBus(b, keys, "client")
     server.publish(Stream.LOOMING, every_message()[8])
+    # A query sent before the queryable's declaration has reached the other session finds nobody
+    # (one suite run in ten here). Whoever asks waits for the liveliness token, as `bronchovo
+    # health` does: it is declared after the queryable and travels on the same link behind it.
+    server.announce()
+    assert client.wait_for(("server",), 10, threading.Event()) == []
     replies = list(b.get(keys.stats("server"), timeout=5.0))
     snapshot = json.loads(replies[0].ok.payload.to_bytes())
     assert snapshot["service"] == "server"
