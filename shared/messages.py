@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import dataclasses
 import enum
+import functools
 from typing import Any, ClassVar, Self
 
 import cv2
@@ -147,6 +148,35 @@ _JPEG_SOF = frozenset(range(0xC0, 0xD0)) - {0xC4, 0xC8, 0xCC}
 _JPEG_MAX_SEGMENTS = 1024
 
 
+# A frame's mask is a two-level image: a few kB as PNG, whatever the size; this bounds a hostile one.
+MAX_MASK_PNG_BYTES = 1 << 20
+_PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+
+
+def png_size(data: bytes) -> tuple[int, int] | None:
+    """(width, height) from a PNG's IHDR chunk, without decoding it; None if it is not a PNG."""
+    if len(data) < 24 or data[:8] != _PNG_SIGNATURE or data[12:16] != b"IHDR":
+        return None
+    return int.from_bytes(data[16:20], "big"), int.from_bytes(data[20:24], "big")
+
+
+def encode_mask_png(mask: np.ndarray) -> bytes:
+    """A uint8 mask as the one-channel PNG a Frame carries (``valid_mask_png``)."""
+    ok, buf = cv2.imencode(".png", np.where(np.asarray(mask) > 0, 255, 0).astype(np.uint8))
+    if not ok:
+        raise ValueError("PNG encoding failed")
+    return buf.tobytes()
+
+
+@functools.lru_cache(maxsize=8)
+def _decode_mask_png(data: bytes) -> np.ndarray | None:
+    mask = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_GRAYSCALE)
+    if mask is not None:
+        mask = np.where(mask > 127, 255, 0).astype(np.uint8)
+        mask.setflags(write=False)
+    return mask
+
+
 def jpeg_size(data: bytes) -> tuple[int, int] | None:
     """(width, height) from a JPEG's frame header, without decoding it; None if it has none.
 
@@ -226,9 +256,37 @@ class Frame(Message):
     encoding: FrameEncoding = spec(Enum(FrameEncoding), "how `data` holds the image")
     data: bytes = spec(Bytes(), "BGR8: height*width*3 bytes, row-major; JPEG: the file bytes")
     K: np.ndarray = spec(_MAT3, "camera intrinsics, px, 3x3, OpenCV convention")
+    roi_xywh: np.ndarray | None = spec(
+        Optional(Array(("int64",), (4,))),
+        "when the source cropped the frame to its field of view: x, y, w, h of the crop, px of the "
+        "frame as received (after --roi and undistortion); w, h are this frame's width and height",
+        default=None,
+    )
+    valid_mask_png: bytes | None = spec(
+        Optional(Bytes(MAX_MASK_PNG_BYTES)),
+        "the valid image pixels (inside the field of view, off burnt-in overlays): a one-channel PNG "
+        "of this frame's size, 255 valid, 0 not; absent means every pixel is valid",
+        default=None,
+    )
 
     def __post_init__(self) -> None:
         _check_K(self.K)
+        if self.roi_xywh is not None:
+            x, y, w, h = (int(v) for v in self.roi_xywh)
+            check(x >= 0 and y >= 0, "roi_xywh", f"a crop at ({x}, {y}) starts outside the frame")
+            check(
+                (w, h) == (self.width, self.height),
+                "roi_xywh",
+                f"a {w}x{h} crop for a {self.width}x{self.height} frame",
+            )
+        if self.valid_mask_png is not None:
+            size = png_size(self.valid_mask_png)
+            check(size is not None, "valid_mask_png", "not a PNG")
+            check(
+                size == (self.width, self.height),
+                "valid_mask_png",
+                f"a {size[0]}x{size[1]} mask for a {self.width}x{self.height} frame",
+            )
         check(
             self.width * self.height * 3 <= codec.MAX_ARRAY_BYTES,
             "height",
@@ -261,6 +319,8 @@ class Frame(Message):
         K: np.ndarray,
         encoding: FrameEncoding = FrameEncoding.BGR8,
         jpeg_quality: int = 90,
+        roi_xywh: np.ndarray | None = None,
+        valid_mask_png: bytes | None = None,
     ) -> Frame:
         if image_bgr.ndim != 3 or image_bgr.shape[2] != 3 or image_bgr.dtype != np.uint8:
             raise ValueError(f"expected an HxWx3 uint8 BGR image, got {image_bgr.shape} {image_bgr.dtype}")
@@ -272,7 +332,21 @@ class Frame(Message):
             data = buf.tobytes()
         else:
             data = np.ascontiguousarray(image_bgr).tobytes()
-        return cls(seq, stamp_ns, width, height, encoding, data, np.asarray(K, dtype=np.float64))
+        roi = None if roi_xywh is None else np.asarray(roi_xywh, dtype=np.int64)
+        K = np.asarray(K, dtype=np.float64)
+        return cls(seq, stamp_ns, width, height, encoding, data, K, roi, valid_mask_png)
+
+    def valid_mask(self) -> np.ndarray | None:
+        """The valid pixels (uint8 HxW, 255 valid, read-only), or None when every pixel is valid.
+
+        A source sends the same mask with every frame of a run; it is decoded once per distinct mask.
+        """
+        if self.valid_mask_png is None:
+            return None
+        mask = _decode_mask_png(self.valid_mask_png)
+        if mask is None or mask.shape != (self.height, self.width):
+            raise MessageError(self.STREAM.value, "valid_mask_png", "does not decode to the frame's size")
+        return mask
 
     def image(self) -> np.ndarray:
         """The image as HxWx3 uint8 BGR; raises MessageError if a JPEG does not decode.

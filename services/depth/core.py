@@ -59,6 +59,11 @@ class DepthCore:
 
     def update_frame(self, frame: Frame) -> tuple[DepthMap, Heading | None]:
         depth_mm = self.estimate_depth_mm(frame.image())
+        mask = frame.valid_mask()
+        if mask is not None and mask.shape == depth_mm.shape:
+            # Off the field of view (black, "deep" to a network) or on an overlay: no depth, which
+            # every consumer reads as 0, so the heading's deepest pixels come from the image alone.
+            depth_mm = np.where(mask > 0, depth_mm, 0).astype(depth_mm.dtype)
         finite = np.isfinite(depth_mm)
         if not finite.all():  # 0 is "no depth" to every consumer
             self.counters.invalid += 1

@@ -20,10 +20,19 @@ class DetectorCore:
     def __init__(self, detector: LumenDetector, sort: SortParams | None = None) -> None:
         self.detector = detector
         self.tracker = SortTracker(sort or SortParams())
+        self.outside_mask = 0  # detections dropped for lying off the frame's valid pixels
 
     def update(self, frame: Frame) -> LumenTracks:
         detections = self.detector.detect(frame.image())
-        tracks = self.tracker.update(detections.boxes_xyxy, detections.scores, detections.classes)
+        boxes, scores, classes = detections.boxes_xyxy, detections.scores, detections.classes
+        mask = frame.valid_mask()
+        if mask is not None and len(boxes):
+            # A box centred on the black around the field of view, or on a burnt-in overlay, is not a
+            # lumen (dark corners look like one); dropped before SORT, so no track is fed by it.
+            inside = centres_inside(boxes, mask)
+            boxes, scores, classes = boxes[inside], scores[inside], classes[inside]
+            self.outside_mask += int((~inside).sum())
+        tracks = self.tracker.update(boxes, scores, classes)
         out = []
         for t in tracks:
             box = np.asarray(t.box_xyxy, dtype=np.float64)
@@ -31,3 +40,13 @@ class DetectorCore:
                 continue  # a degenerate Kalman box is not a lumen
             out.append(LumenTrack(t.track_id, box, float(np.clip(t.score, 0, 1)), t.class_id))
         return LumenTracks(frame.seq, frame.stamp_ns, frame.width, frame.height, tuple(out))
+
+
+def centres_inside(boxes_xyxy: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    """Which boxes have their centre on a valid pixel of ``mask`` (uint8, 255 valid)."""
+    h, w = mask.shape
+    boxes = np.asarray(boxes_xyxy, dtype=np.float64).reshape(-1, 4)
+    u = np.clip(np.round((boxes[:, 0] + boxes[:, 2]) / 2), 0, w - 1).astype(int)
+    v = np.clip(np.round((boxes[:, 1] + boxes[:, 3]) / 2), 0, h - 1).astype(int)
+    ok = np.isfinite(boxes).all(1)
+    return ok & (mask[v, u] > 0)

@@ -7,9 +7,12 @@ frames by time.
 from __future__ import annotations
 
 from services.source.core import FrameSourceConfig
+from services.source.frame_prep import DEINTERLACE_MODES, FramePrepConfig
 from services.source.pacing import Rate
-from services.source.service import SPEC_HELP, SimSourceOptions, SourceConfig, run
+from services.source.readers import CAMERA_BACKENDS, CaptureOptions
+from services.source.service import SPEC_HELP, SimSourceOptions, SourceConfig, default_fov, run
 from shared.camera import parse_size
+from shared.fov import parse_roi
 from shared.messages import FrameEncoding, parse_streams
 from shared.service import exit_process, serve, service_parser
 from shared.trajectory import read_tum
@@ -36,6 +39,34 @@ def build_parser():
         "--intrinsics",
         default=None,
         help="JSON with width, height, fx, fy, cx, cy (or K); default: a typical scope",
+    )
+    parser.add_argument(
+        "--fov",
+        default=None,
+        help="the field of view: auto (found from the first frames; the default for images, video and "
+        "camera), none (the whole frame), or a mask FILE (an image, white = valid, or JSON with "
+        '"polygon" or "circle" in px of the frame as received)',
+    )
+    parser.add_argument(
+        "--roi",
+        default=None,
+        metavar="X,Y,W,H",
+        help="use only this part of the frame as received (a side-by-side recording); --intrinsics "
+        "and --fov FILE then describe that part",
+    )
+    parser.add_argument(
+        "--deinterlace",
+        choices=DEINTERLACE_MODES,
+        default="auto",
+        help="PAL/NTSC fields: auto (when the first frames are combed), on, off",
+    )
+    parser.add_argument(
+        "--no-overlays", action="store_true", help="do not look for burnt-in graphics to mask"
+    )
+    parser.add_argument("--size", default=None, help="for camera: the capture size to ask for, WxH")
+    parser.add_argument("--fps", type=float, default=None, help="for camera: the frame rate to ask for")
+    parser.add_argument(
+        "--backend", choices=sorted(CAMERA_BACKENDS), default="any", help="for camera: OpenCV's capture API"
     )
     parser.add_argument(
         "--truth-csv",
@@ -67,6 +98,20 @@ def build_parser():
     return parser
 
 
+def prep_config(args) -> FramePrepConfig:
+    """What the source does to each captured image (module frame_prep): from the flags and the spec."""
+    fov = args.fov or default_fov(args.source)
+    deinterlace = args.deinterlace
+    if args.source.startswith(("sim:", "mcap:")) and deinterlace == "auto":
+        deinterlace = "off"  # rendered or replayed frames never come through a capture card
+    return FramePrepConfig(
+        fov=fov,
+        roi_xywh=parse_roi(args.roi) if args.roi else None,
+        deinterlace=deinterlace,
+        overlays=not args.no_overlays,
+    )
+
+
 def make_run(args):
     config = SourceConfig(
         spec=args.source,
@@ -79,9 +124,11 @@ def make_run(args):
             truth=read_tum(args.truth_csv) if args.truth_csv else None,
             truth_offset_s=args.truth_offset,
             restamp=args.restamp,
+            prep=prep_config(args),
         ),
         replay_streams=parse_streams(args.replay_streams),
         sim=SimSourceOptions(args.sim_duration, args.sim_fps, parse_size(args.sim_size), args.sim_randomize),
+        capture=CaptureOptions(parse_size(args.size) if args.size else None, args.fps, args.backend),
         wait_for=tuple(s for s in args.wait_for.split(",") if s),
         wait_timeout_s=args.wait_timeout,
     )

@@ -105,11 +105,43 @@ def video_file(path: str | Path) -> Iterator[CapturedImage]:
     return _capture_frames(capture, path.name, live=False)
 
 
-def camera(index: int) -> Iterator[CapturedImage]:
-    """A live camera (cv2 device index); media time is the wall clock."""
-    capture = cv2.VideoCapture(index)
+CAMERA_BACKENDS = {
+    "any": cv2.CAP_ANY,
+    "v4l2": cv2.CAP_V4L2,
+    "ffmpeg": cv2.CAP_FFMPEG,
+    "gstreamer": cv2.CAP_GSTREAMER,
+}
+
+
+@dataclasses.dataclass(frozen=True)
+class CaptureOptions:
+    """What to ask of a capture device; it may grant less, which is logged, not an error."""
+
+    size: tuple[int, int] | None = None  # WxH
+    fps: float | None = None
+    backend: str = "any"  # any, v4l2 (Linux capture cards), ffmpeg, gstreamer
+
+
+def camera(index: int, options: CaptureOptions | None = None) -> Iterator[CapturedImage]:
+    """A live camera or capture card (cv2 device index); media time is the wall clock."""
+    options = options or CaptureOptions()
+    if options.backend not in CAMERA_BACKENDS:
+        raise ConfigError(f"--backend {options.backend!r}: one of {', '.join(CAMERA_BACKENDS)}")
+    capture = cv2.VideoCapture(index, CAMERA_BACKENDS[options.backend])
     if not capture.isOpened():
-        raise SourceError(f"cannot open camera {index}")
+        raise SourceError(f"cannot open camera {index} (backend {options.backend})")
+    if options.size is not None:
+        capture.set(cv2.CAP_PROP_FRAME_WIDTH, options.size[0])
+        capture.set(cv2.CAP_PROP_FRAME_HEIGHT, options.size[1])
+    if options.fps is not None:
+        capture.set(cv2.CAP_PROP_FPS, options.fps)
+    got = (int(capture.get(cv2.CAP_PROP_FRAME_WIDTH)), int(capture.get(cv2.CAP_PROP_FRAME_HEIGHT)))
+    got_fps = capture.get(cv2.CAP_PROP_FPS)
+    if options.size is not None and got != options.size:
+        log.warning("camera %d: asked for %dx%d, the device gives %dx%d", index, *options.size, *got)
+    if options.fps is not None and got_fps and abs(got_fps - options.fps) > 0.5:
+        log.warning("camera %d: asked for %.1f fps, the device gives %.1f", index, options.fps, got_fps)
+    log.info("camera %d: %dx%d at %.1f fps (%s)", index, *got, got_fps or 0.0, options.backend)
     return _capture_frames(capture, f"camera{index}", live=True)
 
 

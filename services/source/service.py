@@ -38,6 +38,7 @@ class SourceConfig:
     frame_source: FrameSourceConfig = FrameSourceConfig()
     replay_streams: tuple[Stream, ...] = (Stream.FRAME, Stream.TRUTH)
     sim: SimSourceOptions = SimSourceOptions()
+    capture: readers.CaptureOptions = readers.CaptureOptions()
     wait_for: tuple[str, ...] = ()  # services whose liveliness must be seen before publishing
     wait_timeout_s: float = 10.0
     linger_s: float = 0.5  # after the last frame, so the transport can deliver it
@@ -72,7 +73,11 @@ def check_spec(spec: str) -> None:
 
 
 def open_reader(
-    spec: str, rate: Rate, replay_streams: tuple[Stream, ...], sim: SimSourceOptions = SimSourceOptions()
+    spec: str,
+    rate: Rate,
+    replay_streams: tuple[Stream, ...],
+    sim: SimSourceOptions = SimSourceOptions(),
+    capture: readers.CaptureOptions | None = None,
 ) -> Iterator:
     kind, arg = parse_spec(spec)
     if kind == "sim":
@@ -82,8 +87,15 @@ def open_reader(
     if kind == "video":
         return readers.video_file(arg)
     if kind == "camera":
-        return readers.camera(arg)
+        return readers.camera(arg, capture or readers.CaptureOptions())
     return readers.mcap_recording(arg, replay_streams)
+
+
+def default_fov(spec: str) -> str:
+    """``auto`` for what comes through a video processor (images, video, camera); ``none`` for the
+    simulator's own frames and for a recording (replayed as it was recorded)."""
+    kind, _arg = parse_spec(spec)
+    return "auto" if kind in ("images", "video", "camera") else "none"
 
 
 def _media_time(item) -> float:
@@ -97,7 +109,7 @@ SUBSCRIBER_SETTLE_S = 0.5
 
 def run(bus: Bus, config: SourceConfig, stop: threading.Event) -> None:
     # Open first, so that a bad path fails before we wait on anyone.
-    reader = open_reader(config.spec, config.rate, config.replay_streams, config.sim)
+    reader = open_reader(config.spec, config.rate, config.replay_streams, config.sim, config.capture)
     if config.rate.mode == "max":
         for stream in (Stream.FRAME, Stream.TRUTH):
             bus.make_lossless(stream)
@@ -113,6 +125,16 @@ def run(bus: Bus, config: SourceConfig, stop: threading.Event) -> None:
     core = FrameSource(config.frame_source)
     pacer = Pacer(config.rate, stop)
     frames = 0
+
+    def publish(outputs: list[tuple[Stream, bytes]]) -> None:
+        nonlocal frames
+        for stream, payload in outputs:
+            full = config.max_frames is not None and frames >= config.max_frames
+            if full and stream is Stream.FRAME:
+                return  # (a frame's truth comes after it, and still goes out)
+            bus.publish_bytes(stream, payload)
+            frames += stream is Stream.FRAME
+
     while not stop.is_set():
         for item in reader:
             if not pacer.wait(_media_time(item)):
@@ -122,14 +144,15 @@ def run(bus: Bus, config: SourceConfig, stop: threading.Event) -> None:
             except MessageError as exc:  # a corrupt message in a recording
                 log.warning("source: skipping a recorded message: %s", exc)
                 continue
-            for stream, payload in outputs:
-                bus.publish_bytes(stream, payload)
-                frames += stream is Stream.FRAME
+            publish(outputs)
             if config.max_frames is not None and frames >= config.max_frames:
                 break
         else:
+            publish(core.finish())  # frames held for the field of view when the reader ended
             if config.loop:
-                reader = open_reader(config.spec, config.rate, config.replay_streams, config.sim)
+                reader = open_reader(
+                    config.spec, config.rate, config.replay_streams, config.sim, config.capture
+                )
                 pacer = Pacer(config.rate, stop)
                 continue
         break

@@ -43,8 +43,10 @@ import time
 import cv2
 import numpy as np
 
+from services.vo.features import FEATURE_MARGIN_PX
 from services.vo.looming import LoomingConfig, LoomingCue, LoomingEstimator
 from services.vo.odometry import MonocularVO, VoConfig
+from shared.fov import inner_mask
 from shared.messages import DepthMap, Frame, Looming, TrackingState, VoPose
 
 log = logging.getLogger(__name__)
@@ -90,6 +92,8 @@ class VoCore:
         self._prev: tuple[int, VoPose] | None = None  # the last frame stepped and its pose
         self._held: tuple[int, int] | None = None  # (seq, stamp) of a frame far from the run
         self._start: np.ndarray | None = None
+        self._mask_png: bytes | None = None  # the frames' valid-pixel mask, as last seen
+        self._feature_mask: np.ndarray | None = None  # and shrunk to where features may be found
         self.counters = VoCounters()
 
     def reset(self) -> None:
@@ -140,6 +144,7 @@ class VoCore:
         self._K = frame.K.copy()
         self._vo = MonocularVO(self._K, self.vo_config, start)
         self._looming = LoomingEstimator(self._K, self.looming_config)
+        self._apply_feature_mask()
         self._prev = self._held = None
         shape = (frame.height, frame.width)
         self._depth = collections.OrderedDict((s, d) for s, d in self._depth.items() if d.shape == shape)
@@ -165,6 +170,21 @@ class VoCore:
             self.counters.stamp_backwards += 1
         return "step"
 
+    def _follow_mask(self, frame: Frame) -> None:
+        """Features only well inside the frame's valid pixels (see FEATURE_MARGIN_PX), once per mask."""
+        if frame.valid_mask_png == self._mask_png:
+            return
+        self._mask_png = frame.valid_mask_png
+        mask = frame.valid_mask()
+        self._feature_mask = None if mask is None else inner_mask(mask, FEATURE_MARGIN_PX)
+        self._apply_feature_mask()
+
+    def _apply_feature_mask(self) -> None:
+        if self._vo is not None:
+            self._vo.matcher.mask = self._feature_mask
+        if self._looming is not None:
+            self._looming.mask = self._feature_mask
+
     def _not_stepped(self, frame: Frame) -> VoPose:
         T = self._vo.T_world_cam.copy()
         return VoPose(frame.seq, frame.stamp_ns, T, TrackingState.LOST, 0, self.vo_config.backend)
@@ -175,6 +195,7 @@ class VoCore:
             # A new camera (or the first frame): start over; a pose from another K means nothing.
             self._new_camera(frame, self._start)
             self._start = None
+        self._follow_mask(frame)
         order = self._order(frame)
         if order == "duplicate":
             self.counters.duplicates += 1
@@ -190,6 +211,7 @@ class VoCore:
             self.counters.jumps += 1
             self._vo.restart_at(self._vo.T_world_cam)
             self._looming = LoomingEstimator(self._K, self.looming_config)
+            self._apply_feature_mask()
             self._prev = None
         # RANSAC draws from OpenCV's global RNG: seeding it per frame makes a replay of the same
         # frames give the same poses, whatever ran before. (The seed is a C int: seq 2**31 raised.)

@@ -48,6 +48,25 @@ KLT_PARAMS = dict(
 )
 
 
+# Features keep this far inside the frame's valid pixels: a corner detector fires on the field of
+# view's own edge (static, so it drags the VO towards no motion), and a KLT window or ORB patch
+# that reaches the black measures the mask, not the scene. The KLT window is 21 px, ORB's 15 px.
+FEATURE_MARGIN_PX = 10
+
+
+def on_mask(mask: np.ndarray | None, pts: np.ndarray) -> np.ndarray:
+    """Which points lie on valid pixels of ``mask`` (all of them when there is no mask)."""
+    pts = np.asarray(pts, np.float64).reshape(-1, 2)
+    if mask is None:
+        return np.ones(len(pts), bool)
+    h, w = mask.shape
+    u = np.round(pts[:, 0]).astype(int)
+    v = np.round(pts[:, 1]).astype(int)
+    ok = (u >= 0) & (u < w) & (v >= 0) & (v < h)
+    ok[ok] = mask[v[ok], u[ok]] > 0
+    return ok
+
+
 def track_klt(prev: np.ndarray, gray: np.ndarray, pts: np.ndarray, fb_max_px: float):
     """KLT from ``prev`` to ``gray`` with a forward-backward check: (new (N, 2) float32, ok (N,) bool)."""
     p0 = np.asarray(pts, np.float32).reshape(-1, 1, 2)
@@ -96,9 +115,11 @@ class DescriptorMatcher:
         self._seen_pts: np.ndarray | None = None  # and where it was last matched
         self._seen_desc: np.ndarray | None = None  # with the descriptor it had then
         self._last: tuple[np.ndarray, np.ndarray | None, np.ndarray] | None = None  # pts, desc, cur_idx
+        self.mask: np.ndarray | None = None  # where features may be found (uint8, 255); None: anywhere
 
     def _detect(self, gray: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
-        keypoints, descriptors = self.detector.detectAndCompute(gray, None)
+        mask = self.mask if self.mask is not None and self.mask.shape == gray.shape else None
+        keypoints, descriptors = self.detector.detectAndCompute(gray, mask)
         pts = np.array([k.pt for k in keypoints], np.float32).reshape(-1, 2)
         return pts, descriptors
 
@@ -157,9 +178,14 @@ class FlowMatcher:
         self._prev: np.ndarray | None = None  # previous gray frame
         self._alive_idx = np.zeros(0, np.int64)  # reference indices still tracked
         self._alive_pts = np.zeros((0, 2), np.float32)  # where they are in the previous frame
+        self.mask: np.ndarray | None = None  # where features may be found (uint8, 255); None: anywhere
+
+    def _usable_mask(self, gray: np.ndarray) -> np.ndarray | None:
+        return self.mask if self.mask is not None and self.mask.shape == gray.shape else None
 
     def _corners(self, gray: np.ndarray, avoid: np.ndarray, n: int) -> np.ndarray:
-        mask = np.full(gray.shape, 255, np.uint8)
+        valid = self._usable_mask(gray)
+        mask = np.full(gray.shape, 255, np.uint8) if valid is None else valid.copy()
         for x, y in avoid.astype(int):
             cv2.circle(mask, (int(x), int(y)), self.min_distance, 0, -1)
         found = cv2.goodFeaturesToTrack(gray, n, 0.01, self.min_distance, mask=mask, blockSize=7)
@@ -176,6 +202,7 @@ class FlowMatcher:
             p1, ok = track_klt(self._prev, gray, self._alive_pts, self.fb_max_px)
             h, w = gray.shape
             ok &= (p1[:, 0] >= 0) & (p1[:, 0] < w) & (p1[:, 1] >= 0) & (p1[:, 1] < h)
+            ok &= on_mask(self._usable_mask(gray), p1)  # a track that slid onto the mask is lost
             self._alive_idx, self._alive_pts = self._alive_idx[ok], p1[ok].astype(np.float32)
         self._prev = gray
         return Matches(self._alive_idx, self._ref_pts[self._alive_idx], self._alive_pts.copy())

@@ -34,7 +34,7 @@ from typing import Literal
 import cv2
 import numpy as np
 
-from services.vo.features import sample_depth, track_klt
+from services.vo.features import on_mask, sample_depth, track_klt
 
 
 @dataclasses.dataclass(frozen=True)
@@ -75,6 +75,7 @@ class LoomingEstimator:
         self.K = np.asarray(K, dtype=np.float64)
         self.config = config or LoomingConfig()
         self._prev: tuple[np.ndarray, float] | None = None
+        self.mask: np.ndarray | None = None  # where features may be found (uint8, 255); None: anywhere
 
     def update(
         self,
@@ -90,11 +91,13 @@ class LoomingEstimator:
 
     def _cue(self, prev, gray, dt: float, depth_mm, R_cur_prev) -> LoomingCue:
         c = self.config
-        found = cv2.goodFeaturesToTrack(prev, c.n_features, 0.01, 5, blockSize=7)
+        mask = self.mask if self.mask is not None and self.mask.shape == prev.shape else None
+        found = cv2.goodFeaturesToTrack(prev, c.n_features, 0.01, 5, mask=mask, blockSize=7)
         if found is None:
             return LoomingCue(0.0, 0.0, None, 0, False)
         p0 = found.reshape(-1, 2).astype(np.float32)
         p1, ok = track_klt(prev, gray, p0, c.fb_max_px)
+        ok &= on_mask(mask, p1)  # only the scene's own pixels loom
         p0, p1 = p0[ok].astype(np.float64), p1[ok].astype(np.float64)
         if len(p0) < c.min_features:
             return LoomingCue(0.0, 0.0, None, len(p0), False)

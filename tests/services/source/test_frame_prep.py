@@ -1,0 +1,181 @@
+"""The source's frame preparation: --roi, deinterlacing, the field of view, its crop and mask."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+
+from services.source.core import FrameSource, FrameSourceConfig
+from services.source.frame_prep import FramePrep, FramePrepConfig, comb_ratio, deinterlace_fields
+from services.source.readers import CapturedImage
+from shared.camera import Intrinsics
+from shared.errors import ConfigError
+from shared.messages import Frame, FrameEncoding, Stream, TruthPose
+from tests.layouts import processor_frames
+
+SIZE, CX, CY, R = (720, 576), 300, 288, 250  # a circle left of centre, text to its right
+BOX = (CX - R, CY - R, 2 * R + 1, 2 * R + 1)  # the circle's bounding box, px
+
+
+def near(a, b, px=2) -> bool:
+    return max(abs(int(u) - int(v)) for u, v in zip(a, b, strict=True)) <= px
+
+
+def captured(frames, t0=0.0):
+    return [
+        CapturedImage(f.shape[1], f.shape[0], t0 + i / 25, image_bgr=f, name=str(i))
+        for i, f in enumerate(frames)
+    ]
+
+
+def frames_from(source: FrameSource, items) -> list[Frame]:
+    out = []
+    for item in items:
+        out += [Frame.from_msgpack(p) for s, p in source.update(item) if s is Stream.FRAME]
+    out += [Frame.from_msgpack(p) for s, p in source.finish() if s is Stream.FRAME]
+    return out
+
+
+def test_auto_crops_to_the_field_of_view_and_the_intrinsics_follow(tmp_path):
+    frames, truth = processor_frames(SIZE, "circle", CX, CY, R, n=12)
+    calib = Intrinsics(720, 576, 400.0, 410.0, 310.0, 280.0)
+    (tmp_path / "k.json").write_text(__import__("json").dumps(calib.to_json()))
+    source = FrameSource(FrameSourceConfig(str(tmp_path / "k.json"), prep=FramePrepConfig(fov="auto")))
+    out = frames_from(source, captured(frames))
+    assert [f.seq for f in out] == list(range(12))  # every frame, in order, the warm-up ones too
+    x, y, w, h = (int(v) for v in out[0].roi_xywh)
+    assert near((x, y, w, h), BOX)
+    assert (out[0].width, out[0].height) == (w, h)
+    # The principal point moves with the crop; the focal lengths do not.
+    assert out[0].K[0, 2] == pytest.approx(310.0 - x) and out[0].K[1, 2] == pytest.approx(280.0 - y)
+    assert out[0].K[0, 0] == pytest.approx(400.0) and out[0].K[1, 1] == pytest.approx(410.0)
+    # The same content: the crop's pixels are the frame's.
+    assert np.array_equal(out[3].image(), frames[3][y : y + h, x : x + w])
+    mask = out[0].valid_mask()
+    assert np.array_equal(mask > 0, truth[y : y + h, x : x + w] > 0) or (
+        ((mask > 0) != (truth[y : y + h, x : x + w] > 0)).mean() < 0.01
+    )
+    assert all(f.valid_mask_png == out[0].valid_mask_png for f in out)  # one mask for the run
+
+
+def test_a_typical_scope_is_placed_on_the_field_of_view_not_the_processor_frame():
+    frames, _ = processor_frames(SIZE, "octagon", CX, CY, R, n=8)
+    out = frames_from(FrameSource(FrameSourceConfig(prep=FramePrepConfig(fov="auto"))), captured(frames))
+    f = out[0]
+    assert f.K[0, 0] == pytest.approx(Intrinsics.default_for(f.width, f.height).fx)
+    assert f.K[0, 2] == pytest.approx((f.width - 1) / 2)
+
+
+def test_held_frames_keep_their_capture_stamps_and_truth():
+    frames, _ = processor_frames(SIZE, "circle", CX, CY, R, n=8)
+    clock = iter(range(1000, 2000, 10))
+    source = FrameSource(FrameSourceConfig(prep=FramePrepConfig(fov="auto")), clock_ns=lambda: next(clock))
+    items = [
+        CapturedImage(720, 576, i / 25, image_bgr=f, truth_T_world_cam=np.eye(4))
+        for i, f in enumerate(frames)
+    ]
+    outputs = []
+    for item in items:
+        outputs.append(source.update(item))
+    assert all(o == [] for o in outputs[:-1])  # held while the field of view is found
+    released = outputs[-1]
+    stamps = [Frame.from_msgpack(p).stamp_ns for s, p in released if s is Stream.FRAME]
+    truths = [TruthPose.from_msgpack(p).stamp_ns for s, p in released if s is Stream.TRUTH]
+    assert stamps == truths == list(range(1000, 1080, 10))
+
+
+def test_a_short_source_flushes_what_it_held():
+    frames, _ = processor_frames(SIZE, "circle", CX, CY, R, n=3)
+    out = frames_from(FrameSource(FrameSourceConfig(prep=FramePrepConfig(fov="auto"))), captured(frames))
+    assert len(out) == 3 and near(out[0].roi_xywh, BOX)
+
+
+def test_a_plain_image_passes_through_unchanged_under_auto(tmp_path):
+    rng = np.random.default_rng(0)
+    image = cv2.resize(rng.uniform(60, 200, (12, 12, 3)).astype(np.uint8), (256, 256))
+    ok, jpeg = cv2.imencode(".jpg", image)
+    item = CapturedImage(256, 256, 0.0, jpeg=jpeg.tobytes())
+    out = frames_from(FrameSource(FrameSourceConfig(prep=FramePrepConfig(fov="auto"))), [item] * 8)
+    assert all(f.encoding is FrameEncoding.JPEG and f.data == jpeg.tobytes() for f in out)
+    assert out[0].roi_xywh is None and out[0].valid_mask_png is None
+
+
+def test_roi_then_field_of_view_reports_the_crop_in_the_frame_as_received():
+    frames, _ = processor_frames(SIZE, "circle", CX, CY, R, n=8)
+    wide = [np.concatenate([np.zeros((576, 100, 3), np.uint8), f, f], axis=1) for f in frames]  # side by side
+    prep = FramePrepConfig(fov="auto", roi_xywh=(100, 0, 720, 576))
+    out = frames_from(FrameSource(FrameSourceConfig(prep=prep)), captured(wide))
+    x, y, w, h = (int(v) for v in out[0].roi_xywh)
+    assert near((x, y, w, h), (BOX[0] + 100, BOX[1], BOX[2], BOX[3]))
+    assert np.array_equal(out[0].image(), wide[0][y : y + h, x : x + w])
+
+
+def test_an_roi_outside_the_frame_is_a_config_error():
+    frames, _ = processor_frames(SIZE, "circle", CX, CY, R, n=1)
+    prep = FramePrep(FramePrepConfig(fov="none", roi_xywh=(600, 0, 300, 300)))
+    with pytest.raises(ConfigError, match="--roi 600,0,300,300 reaches outside the 720x576 frame"):
+        prep.update(frames[0], None, 0)
+
+
+def test_a_new_frame_size_finds_the_field_of_view_again():
+    small, _ = processor_frames((720, 480), "octagon", 250, 240, 210, n=8, seed=1)
+    large, _ = processor_frames((1920, 1080), "circle", 700, 540, 480, n=8, seed=2)
+    source = FrameSource(FrameSourceConfig(prep=FramePrepConfig(fov="auto")))
+    out = frames_from(source, captured(small) + captured(large, 1.0))
+    assert len(out) == 16
+    assert near(out[0].roi_xywh, (40, 30, 421, 421), 3)
+    assert near(out[-1].roi_xywh, (220, 60, 961, 961), 3)
+    assert source.prep.detections == 2
+
+
+def test_a_black_surround_that_lights_up_finds_the_field_of_view_again():
+    first, _ = processor_frames(SIZE, "circle", CX, CY, R, n=8)
+    second, _ = processor_frames(SIZE, "circle", 400, 288, 280, n=60, seed=3)  # another layout
+    source = FrameSource(FrameSourceConfig(prep=FramePrepConfig(fov="auto")))
+    out = frames_from(source, captured(first) + captured(second, 1.0))
+    assert source.prep.detections == 2
+    assert near(out[-1].roi_xywh, (120, 8, 561, 561), 3)
+
+
+def test_fov_none_publishes_the_whole_frame_and_a_file_mask_is_used(tmp_path):
+    frames, truth = processor_frames(SIZE, "circle", CX, CY, R, n=2)
+    out = frames_from(
+        FrameSource(FrameSourceConfig(prep=FramePrepConfig(fov="none", roi_xywh=(0, 0, 720, 576)))),
+        captured(frames),
+    )
+    assert (out[0].width, out[0].height) == SIZE and out[0].valid_mask_png is None
+    cv2.imwrite(str(tmp_path / "m.png"), truth)
+    out = frames_from(
+        FrameSource(FrameSourceConfig(prep=FramePrepConfig(fov=str(tmp_path / "m.png")))), captured(frames)
+    )
+    assert near(out[0].roi_xywh, BOX, 1)
+
+
+def test_interlaced_frames_are_found_and_deinterlaced():
+    frames, _ = processor_frames(SIZE, "circle", CX, CY, R, n=8)
+    combed = []
+    for a, b in zip(frames, frames[1:] + frames[:1], strict=True):  # two fields, 40 ms apart
+        c = a.copy()
+        c[1::2] = np.roll(b, 9, axis=1)[1::2]
+        combed.append(c)
+    gray = cv2.cvtColor(combed[0], cv2.COLOR_BGR2GRAY)
+    assert comb_ratio(gray) > 1.15 > comb_ratio(cv2.cvtColor(frames[0], cv2.COLOR_BGR2GRAY))
+    assert comb_ratio(cv2.cvtColor(deinterlace_fields(combed[0]), cv2.COLOR_BGR2GRAY)) < 1.15
+    prep = FramePrep(FramePrepConfig(fov="auto", deinterlace="auto"))
+    out = [p for f in combed for _t, p in prep.update(f, None, 0)]
+    assert prep._interlaced is True
+    assert comb_ratio(cv2.cvtColor(out[0].image_bgr, cv2.COLOR_BGR2GRAY)) < 1.15
+
+
+def test_progressive_video_is_not_deinterlaced():
+    frames, _ = processor_frames(SIZE, "circle", CX, CY, R, n=8)
+    prep = FramePrep(FramePrepConfig(fov="auto", deinterlace="auto"))
+    for f in frames:
+        prep.update(f, None, 0)
+    assert prep._interlaced is False
+
+
+def test_a_bad_deinterlace_mode_is_a_config_error():
+    with pytest.raises(ConfigError, match="--deinterlace"):
+        FramePrepConfig(deinterlace="sometimes")
