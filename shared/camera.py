@@ -1,4 +1,9 @@
-"""Pinhole intrinsics in pixels, OpenCV convention (x right, y down, z forward)."""
+"""Camera intrinsics in pixels, OpenCV convention (x right, y down, z forward).
+
+``K`` is always the pinhole matrix; ``dist`` and ``model`` say how the lens bends rays away from it:
+``"pinhole"`` is OpenCV's radial-tangential model (``cv2.calibrateCamera``: k1 k2 p1 p2 [k3 ...]),
+``"fisheye"`` OpenCV's equidistant fisheye model (``cv2.fisheye``: k1 k2 k3 k4).
+"""
 
 from __future__ import annotations
 
@@ -17,6 +22,10 @@ log = logging.getLogger(__name__)
 # 450 px is typical, which is this ratio of focal length to width.
 DEFAULT_FX_PER_WIDTH = 450.0 / 480.0
 
+# The lens models ``Intrinsics.model`` may name, and how many coefficients each takes.
+LENS_MODELS = ("pinhole", "fisheye")
+FISHEYE_COEFFICIENTS = 4
+
 
 @dataclasses.dataclass(frozen=True)
 class Intrinsics:
@@ -26,7 +35,16 @@ class Intrinsics:
     fy: float
     cx: float
     cy: float
-    dist: tuple[float, ...] = ()  # OpenCV distortion coefficients k1 k2 p1 p2 [k3]
+    dist: tuple[float, ...] = ()  # OpenCV distortion coefficients of ``model``
+    model: str = "pinhole"  # "pinhole": k1 k2 p1 p2 [k3 ...]; "fisheye": k1 k2 k3 k4
+
+    def __post_init__(self) -> None:
+        if self.model not in LENS_MODELS:
+            raise ConfigError(f"intrinsics: model {self.model!r} is not one of {', '.join(LENS_MODELS)}")
+        if self.model == "fisheye" and len(self.dist) not in (0, FISHEYE_COEFFICIENTS):
+            raise ConfigError(
+                f"intrinsics: the fisheye model takes 4 coefficients k1..k4, not {len(self.dist)}"
+            )
 
     @property
     def K(self) -> np.ndarray:
@@ -38,6 +56,8 @@ class Intrinsics:
         return cls(width, height, f, f, (width - 1) / 2, (height - 1) / 2)
 
     def scaled_to(self, width: int, height: int) -> Intrinsics:
+        # Both lens models apply their coefficients to normalised coordinates ((u - cx) / fx, ...),
+        # so a resize changes K only: dist and model carry over unchanged.
         sx, sy = width / self.width, height / self.height
         return dataclasses.replace(
             self,
@@ -65,6 +85,7 @@ class Intrinsics:
                     K[0, 2],
                     K[1, 2],
                     tuple(data.get("dist", ())),
+                    _model(data),
                 )
             return cls(
                 int(data["width"]),
@@ -74,6 +95,7 @@ class Intrinsics:
                 float(data["cx"]),
                 float(data["cy"]),
                 tuple(float(d) for d in data.get("dist", ())),
+                _model(data),
             )
         except (KeyError, TypeError, ValueError, IndexError) as exc:
             raise ConfigError(f"intrinsics: expected width, height and fx/fy/cx/cy or K: {exc}") from None
@@ -87,6 +109,14 @@ class Intrinsics:
             raise ConfigError(f"intrinsics file not found: {path}") from None
         except json.JSONDecodeError as exc:
             raise ConfigError(f"intrinsics file {path} is not JSON: {exc}") from None
+
+
+def _model(data: dict) -> str:
+    """The JSON's lens model; files written before the field existed are pinhole."""
+    model = data.get("model", "pinhole")
+    if model not in LENS_MODELS:
+        raise ConfigError(f"intrinsics: model {model!r} is not one of {', '.join(LENS_MODELS)}")
+    return model
 
 
 def parse_size(text: str) -> tuple[int, int]:

@@ -17,9 +17,13 @@ from tqdm import tqdm
 from shared.airway_map import AirwayMap
 from shared.errors import ConfigError
 from shared.trajectory import Trajectory, write_tum
+from sim.clinical import ClinicalLayout
+from sim.lumens import LumenBox
 from sim.simulation import DEPTH_PNG_SCALE_MM, SimConfig, SimFrame, Simulation
 
 log = logging.getLogger(__name__)
+
+CLINICAL_STREAM = 13  # the clinical layout's own random stream of a seed, apart from tree and fly-through
 
 
 def _prepare(out: str | Path) -> Path:
@@ -59,30 +63,59 @@ def airway_map(sim: Simulation) -> AirwayMap:
     return AirwayMap.from_tree(sim.tree, surface=surface)
 
 
-def write_sequence(config: SimConfig, out: str | Path, progress: bool = True) -> Path:
+def clinical_layout(config: SimConfig, frame_size: tuple[int, int] | None = None) -> ClinicalLayout:
+    """The video-processor layout a seed draws (``frame_size`` forces the frame's size)."""
+    rng = np.random.default_rng([config.seed, CLINICAL_STREAM])
+    return ClinicalLayout.random(rng, frame_size, source_size=(config.width, config.height))
+
+
+def clinical_lumen(box: LumenBox, layout: ClinicalLayout) -> LumenBox:
+    """A lumen box in the processor frame: its edges mapped and rounded, its area scaled."""
+    x1, y1, x2, y2 = (round(v) for v in layout.transform_box(box.box_xyxy))
+    sx, sy = layout.scale_xy
+    return dataclasses.replace(box, box_xyxy=(x1, y1, x2, y2), area_px=round(box.area_px * sx * sy))
+
+
+def write_sequence(
+    config: SimConfig, out: str | Path, progress: bool = True, clinical: ClinicalLayout | None = None
+) -> Path:
     """frames/*.png, depth/*.png (uint16, 0.01 mm), groundtruth.tum, intrinsics.json, lumens.jsonl,
     trajectory.csv (state and inputs), meta.json, airway.json (the map, with airway.surface.npz;
-    see :func:`airway_map`), and em.tum when EM noise is asked for."""
+    see :func:`airway_map`), and em.tum when EM noise is asked for.
+
+    With a ``clinical`` layout the frames are the video processor's (sim.clinical), and everything
+    in image coordinates goes with them: depth placed in the field of view (0 outside it), lumen
+    boxes and intrinsics mapped; clinical_layout.json records the layout and its true field of view.
+    """
     out = _prepare(out)
     (out / "frames").mkdir(exist_ok=True)
     (out / "depth").mkdir(exist_ok=True)
     sim = Simulation(config)
-    intrinsics = sim.intrinsics.to_json() | {"depth_scale_mm": DEPTH_PNG_SCALE_MM}
+    camera = clinical.intrinsics(sim.intrinsics) if clinical is not None else sim.intrinsics
+    intrinsics = camera.to_json() | {"depth_scale_mm": DEPTH_PNG_SCALE_MM}
     (out / "intrinsics.json").write_text(json.dumps(intrinsics, indent=2))
+    if clinical is not None:
+        (out / "clinical_layout.json").write_text(json.dumps(clinical.to_json(), indent=2))
+    processor = clinical.processor() if clinical is not None else None
     airway_map(sim).save(out / "airway.json")
     with open(out / "lumens.jsonl", "w") as lumens:
         for frame in tqdm(
             sim.frames(), total=len(sim), desc=f"sim seed {config.seed}", disable=not progress, unit="frame"
         ):
-            cv2.imwrite(str(out / "frames" / f"{frame.seq:06d}.png"), frame.image_bgr)
-            cv2.imwrite(str(out / "depth" / f"{frame.seq:06d}.png"), depth_to_png(frame.depth_mm))
+            image, depth, boxes = frame.image_bgr, frame.depth_mm, frame.lumens
+            if clinical is not None:
+                image = processor.compose(image, frame.t_s)
+                depth = clinical.place(depth, cv2.INTER_NEAREST)  # no depth blends across an edge
+                boxes = [clinical_lumen(b, clinical) for b in boxes]
+            cv2.imwrite(str(out / "frames" / f"{frame.seq:06d}.png"), image)
+            cv2.imwrite(str(out / "depth" / f"{frame.seq:06d}.png"), depth_to_png(depth))
             lumens.write(
                 json.dumps(
                     {
                         "seq": frame.seq,
                         "t": frame.t_s,
                         "branch": frame.branch,
-                        "lumens": [b.to_json() for b in frame.lumens],
+                        "lumens": [b.to_json() for b in boxes],
                     }
                 )
                 + "\n"
@@ -99,12 +132,15 @@ def write_sequence(config: SimConfig, out: str | Path, progress: bool = True) ->
         comments="",
         fmt="%.6f",
     )
+    appearance = dataclasses.asdict(sim.appearance)
+    if appearance["artefacts"] is None:  # a clean render: meta.json as it was before artefacts existed
+        del appearance["artefacts"]
     meta = {
         "config": config_json(config),
         "tree": sim.tree.stats(),
         "targets": list(f.targets),
         "target_lobes": [sim.tree[t].lobe for t in f.targets],
-        "appearance": dataclasses.asdict(sim.appearance),
+        "appearance": appearance,
         "containment_corrections": f.containment_corrections,
     }
     (out / "meta.json").write_text(json.dumps(meta, indent=2, default=float))

@@ -12,7 +12,10 @@ curve. Ground truth comes from the same rays: depth along the optical axis and
 the branch each pixel sees.
 
 Every appearance setting lives in :class:`Appearance`; :func:`randomized`
-draws one for domain randomisation.
+draws one for domain randomisation, including the clinical artefacts of
+:mod:`sim.appearance` (soft focus, smear, colour cast, flecks, bubbles, mucus,
+fluid, noise, compression) that are added after rendering. The default
+appearance has none of them.
 """
 
 from __future__ import annotations
@@ -23,6 +26,7 @@ import cv2
 import numpy as np
 
 from shared.camera import Intrinsics
+from sim.appearance import ArtefactParams, Artefacts, image_motion_px, random_artefacts
 from sim.mesh import AirwayMesh
 from sim.raycast import Hits, RayCaster
 
@@ -56,9 +60,10 @@ class Appearance:
     blur: float = 1.0  # motion-blur strength (0 off)
     contrast: float = 1.8  # power on linear intensity before the sRGB curve: darker distal lumens
     gamma: float = 2.2
+    artefacts: ArtefactParams | None = None  # clinical artefacts after rendering (None: a clean image)
 
 
-def randomized(rng: np.random.Generator) -> Appearance:
+def randomized(rng: np.random.Generator, artefacts: bool = False) -> Appearance:
     """Domain randomisation for training: colour, texture, light and camera effects."""
     # Pink to orange-red: green a quarter to a half of red, blue 0.6 to 1.0 of green.
     red = rng.uniform(0.62, 0.92)
@@ -85,6 +90,8 @@ def randomized(rng: np.random.Generator) -> Appearance:
         blur=rng.uniform(0.0, 2.0),
         contrast=rng.uniform(1.3, 2.4),
         gamma=rng.uniform(1.8, 2.6),
+        # Drawn last, so every setting above is what the same seed gave before artefacts existed.
+        artefacts=random_artefacts(rng) if artefacts else None,
     )
 
 
@@ -197,6 +204,11 @@ class Renderer:
             np.linspace(0, 1, 4096) ** (appearance.contrast / appearance.gamma) * 255 + 0.5
         ).astype(np.uint8)
         self._exposure: float | None = None
+        self._artefacts = (
+            Artefacts(appearance.artefacts, intrinsics.width, intrinsics.height)
+            if appearance.artefacts is not None
+            else None
+        )
 
     def _vignette_map(self) -> np.ndarray:
         intr = self.intrinsics
@@ -231,8 +243,11 @@ class Renderer:
         radiance = self._shade(hits, dirs_world, T_world_cam[:3, 3])
         linear = self._expose(radiance) * self._vignette.reshape(-1, 1)
         image = linear.reshape(h, w, 3)
-        if app.blur > 0 and previous_T_world_cam is not None:
-            median_depth = float(np.median(t[ok])) if ok.any() else 50.0
+        moved = previous_T_world_cam is not None
+        median_depth = 50.0
+        if moved and ok.any() and (app.blur > 0 or self._artefacts is not None):
+            median_depth = float(np.median(t[ok]))  # only the smears need it: a median is not free
+        if app.blur > 0 and moved:
             image = self._motion_blur(image, previous_T_world_cam, T_world_cam, median_depth)
         if app.noise_sigma > 0:
             shot = np.sqrt(np.clip(image, 0, 1)) * app.noise_sigma
@@ -242,6 +257,11 @@ class Renderer:
         levels = len(self._tone_lut) - 1
         index = (np.clip(image, 0, 1) * levels).astype(np.int32)
         bgr = np.ascontiguousarray(self._tone_lut[index][..., ::-1])
+        if self._artefacts is not None:
+            motion = None
+            if moved:
+                motion = image_motion_px(intr.K, previous_T_world_cam, T_world_cam, median_depth)
+            bgr = self._artefacts.apply(bgr, rng, motion)
         depth = np.where(ok, t * self.rays_cam[:, 2], 0.0).reshape(h, w).astype(np.float32)
         return RenderResult(
             bgr, depth, t.reshape(h, w).astype(np.float32), branch.reshape(h, w).astype(np.int32)

@@ -36,6 +36,9 @@ class SimConfig:
     tree: TreeParams = TreeParams()
     operator: OperatorParams = OperatorParams()
     randomize: bool = False  # domain-randomised appearance, drawn from the seed
+    # With randomize: the clinical artefacts of sim.appearance too (blur, cast, flecks, bubbles, mucus,
+    # fluid). Opt-in: the shipped weights and every benchmark figure so far are of the look without.
+    artefacts: bool = False
     breathing_mm: float = 0.0  # peak distal displacement of the breathing motion (the paper: up to 25)
     breathing_period_s: float = 4.0
     em_jitter_mm: float = 0.0  # EM-tracker noise on the recorded truth (about 0.5-1 mm)
@@ -91,7 +94,9 @@ class Simulation:
             raise ConfigError("a fly-through needs a centreline: pass one with the mesh")
         self.intrinsics = config.intrinsics()
         self.appearance = (
-            randomized(np.random.default_rng(config.seed + 7)) if config.randomize else Appearance()
+            randomized(np.random.default_rng(config.seed + 7), config.artefacts)
+            if config.randomize
+            else Appearance()
         )
         self.flight: FlyThrough = fly_through(
             self.tree, config.seed * 1009 + 1, config.duration_s, config.fps, config.operator
