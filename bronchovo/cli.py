@@ -9,6 +9,7 @@ import sys
 import threading
 from pathlib import Path
 
+from bronchovo import calibrate
 from shared.camera import parse_size
 from shared.errors import EXIT_CONFIG, BronchovoError, ConfigError
 from shared.service import install_stop_handlers, setup_logging
@@ -30,6 +31,19 @@ def _add_up(sub) -> None:
         help="sim:SEED | images:DIR | video:FILE | camera:INDEX | mcap:FILE (when the source runs here)",
     )
     p.add_argument("--sim-duration", type=float, default=None, help="for sim: seconds of fly-through")
+    p.add_argument(
+        "--intrinsics", default=None, metavar="FILE", help="the camera's calibration (bronchovo calibrate)"
+    )
+    p.add_argument(
+        "--fov",
+        default=None,
+        metavar="auto|none|FILE",
+        help="the source's field of view (default: auto for images, video and camera)",
+    )
+    p.add_argument(
+        "--roi", default=None, metavar="X,Y,W,H", help="the source uses only this part of the frame"
+    )
+    p.add_argument("--deinterlace", default=None, choices=("auto", "on", "off"), help="PAL/NTSC fields")
     p.add_argument("--only", default=None, help=f"comma-separated subset of {','.join(PIPELINE_ORDER)}")
     p.add_argument("--record", default=None, metavar="FILE", help="also run the recorder into this MCAP")
     p.add_argument("--duration", type=float, default=None, metavar="S", help="stop after S seconds")
@@ -119,6 +133,9 @@ def _cmd_up(args) -> int:
         source_args += ["--max-frames", str(args.max_frames)]
     if args.sim_duration is not None:
         source_args += ["--sim-duration", str(args.sim_duration)]
+    for flag in ("intrinsics", "fov", "roi", "deinterlace"):  # the source's camera and frame options
+        if getattr(args, flag) is not None:
+            source_args += [f"--{flag}", getattr(args, flag)]
     only = tuple(s.strip() for s in args.only.split(",") if s.strip()) if args.only else None
     airway = _airway_for_up(args)
     observer_args = ["--http-port", str(args.http_port)]
@@ -160,6 +177,9 @@ def _cmd_up(args) -> int:
         ports=_port_range(args.port_base, only),
         folders=record_folder,
         airway=airway,
+        intrinsics=args.intrinsics,
+        fov=args.fov,
+        roi=args.roi,
     )
     stop = threading.Event()
     install_stop_handlers(stop)
@@ -313,6 +333,14 @@ def _add_bench(sub) -> None:
         formatter_class=argparse.ArgumentDefaultsHelpFormatter,
     )
     navigation_arguments(nav)
+    from evaluation.bench_clinical import add_arguments as clinical_arguments
+
+    clin = verbs.add_parser(
+        "clinical",
+        help="the same fly-throughs as plain frames and in a video processor's layout (--fov auto)",
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    )
+    clinical_arguments(clin)
 
 
 def _cmd_bench(args) -> int:
@@ -355,6 +383,10 @@ def _cmd_bench(args) -> int:
         from evaluation.two_host import main as bench
 
         return bench(args.seed, args.json)
+    if args.bench_verb == "clinical":
+        from evaluation.bench_clinical import main as bench
+
+        return bench(_seed_list(args.seeds), args.duration, args.fps, args.json)
     if args.bench_verb == "navigation":
         from evaluation.bench_navigation import run as bench
 
@@ -384,6 +416,12 @@ def _add_sim_options(p, duration: float = 30.0) -> None:
     p.add_argument("--mesh", default=None, help="an external airway surface (STL/OBJ/PLY/OFF/VTK)")
     p.add_argument("--centreline", default=None, help="its centreline JSON (needed for a fly-through)")
     p.add_argument("--randomize", action="store_true", help="domain-randomised appearance from the seed")
+    p.add_argument(
+        "--artefacts",
+        action="store_true",
+        help="with --randomize: real-video artefacts too (soft focus, smear, colour cast, specular "
+        "flecks, bubbles, mucus, fluid, noise, compression)",
+    )
     p.add_argument("--breathing-mm", type=float, default=0.0, help="peak distal breathing displacement")
     p.add_argument("--breathing-period", type=float, default=4.0, help="seconds per breath")
     p.add_argument("--em-jitter-mm", type=float, default=0.0, help="EM-tracker jitter for em.tum")
@@ -415,6 +453,7 @@ def _sim_config(args):
         mesh_path=args.mesh,
         centreline_path=args.centreline,
         randomize=args.randomize,
+        artefacts=args.artefacts,
         breathing_mm=args.breathing_mm,
         breathing_period_s=args.breathing_period,
         em_jitter_mm=args.em_jitter_mm,
@@ -447,6 +486,15 @@ def _add_sim(sub) -> None:
     )
     _add_sim_options(seq)
     seq.add_argument("--out", required=True, help="output folder")
+    seq.add_argument(
+        "--clinical",
+        action="store_true",
+        help="frames as a video processor shows them (field of view on black, burnt-in text, "
+        "maybe interlaced), the layout drawn from the seed; depth, boxes and intrinsics follow",
+    )
+    seq.add_argument(
+        "--clinical-size", default=None, metavar="WxH", help="its frame size (implies --clinical)"
+    )
     ds = verbs.add_parser(
         "dataset", help="an ultralytics-ready lumen dataset with depth pairs", formatter_class=fmt
     )
@@ -474,7 +522,12 @@ def _cmd_sim(args) -> int:
     from sim import outputs
 
     if args.sim_verb == "sequence":
-        out = outputs.write_sequence(_sim_config(args), args.out)
+        config = _sim_config(args)
+        clinical = None
+        if args.clinical or args.clinical_size:
+            size = parse_size(args.clinical_size) if args.clinical_size else None
+            clinical = outputs.clinical_layout(config, size)
+        out = outputs.write_sequence(config, args.out, clinical=clinical)
         print(f"wrote {out}")
     elif args.sim_verb == "dataset":
         out = outputs.write_yolo_dataset(
@@ -714,6 +767,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_eval(sub)
     _add_replay(sub)
     _add_health(sub)
+    calibrate.add_parser(sub)
     return parser
 
 
@@ -727,6 +781,7 @@ COMMANDS = {
     "eval": _cmd_eval,
     "replay": _cmd_replay,
     "health": _cmd_health,
+    "calibrate": calibrate.run,
 }
 
 

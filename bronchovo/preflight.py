@@ -44,18 +44,23 @@ def check_up(
     files: dict[str, str] | None = None,
     folders: dict[str, str] | None = None,
     airway: str | None = None,
+    intrinsics: str | None = None,
+    fov: str | None = None,
+    roi: str | None = None,
 ) -> None:
     """Every check that applies to the services this host runs; raises the first ConfigError.
 
     ``ports`` are the fixed Zenoh ports (``--port-base``); free ones are picked otherwise.
     ``files`` and ``folders`` map a description to a path that must exist (the folder a recording
-    goes into); ``airway``, the observer's map, must load.
+    goes into); ``airway``, the observer's map, must load; the source's ``intrinsics`` must load,
+    a ``fov`` mask file must be there and ``roi`` must parse.
     """
     services = tuple(services)
     if "source" in services and source:
         from services.source.service import check_spec
 
         check_spec(source)
+        check_source_options(intrinsics, fov, roi)
     for name in DEFAULT_WEIGHT_FILES:
         if name in services:  # `up` passes no --weights: each loads the shipped ones
             check_file(default_weights(name), f"{name} weights")
@@ -72,3 +77,17 @@ def check_up(
         from shared.airway_map import AirwayMap
 
         AirwayMap.load(airway)
+
+
+def check_source_options(intrinsics: str | None, fov: str | None, roi: str | None) -> None:
+    """The source's camera and frame options, as far as they can be checked before a frame arrives."""
+    if intrinsics:
+        from shared.camera import Intrinsics
+
+        Intrinsics.load(intrinsics)
+    if fov and fov not in ("auto", "none") and not Path(fov).is_file():
+        raise ConfigError(f"--fov {fov}: file not found (or give auto or none)")
+    if roi:
+        from shared.fov import parse_roi
+
+        parse_roi(roi)

@@ -81,7 +81,7 @@ class FieldOfView:
 def black_level(gray: np.ndarray) -> float:
     """The processor's black: the frame's darkest decile (the mask is at least a tenth of any layout
     with a field of view; a frame without one reads its darkest image pixels, which is no harm)."""
-    return float(np.percentile(gray, 10))
+    return float(np.percentile(gray[::4, ::4], 10))  # a sixteenth of the pixels says the same
 
 
 def detect_field_of_view(frames_bgr: list[np.ndarray]) -> FieldOfView:
@@ -307,6 +307,26 @@ def valid_mask(fov_mask: np.ndarray, overlay_mask: np.ndarray | None) -> np.ndar
     if overlay_mask is None:
         return fov_mask
     return np.where(overlay_mask > 0, 0, fov_mask).astype(np.uint8)
+
+
+def fill_invalid(image_bgr: np.ndarray, mask: np.ndarray | None) -> np.ndarray:
+    """The image with its invalid pixels painted the valid pixels' mean colour, for a network.
+
+    The detector and the depth network were trained on frames that are image to the edge: black
+    corners read as dark lumens to both (seen: a box on each corner of an octagon and one over the
+    whole view), a flat wall-coloured corner reads as nothing. The published frame is not changed.
+    """
+    if mask is None or mask.shape != image_bgr.shape[:2]:
+        return image_bgr
+    invalid = mask == 0
+    if not invalid.any():
+        return image_bgr
+    valid = ~invalid
+    sample = image_bgr[::4, ::4][valid[::4, ::4]]
+    colour = sample.mean(axis=0) if len(sample) else np.zeros(3)
+    out = image_bgr.copy()
+    out[invalid] = np.round(colour).astype(np.uint8)
+    return out
 
 
 def inner_mask(mask: np.ndarray, margin_px: int) -> np.ndarray:

@@ -259,7 +259,8 @@ class Frame(Message):
     roi_xywh: np.ndarray | None = spec(
         Optional(Array(("int64",), (4,))),
         "when the source cropped the frame to its field of view: x, y, w, h of the crop, px of the "
-        "frame as received (after --roi and undistortion); w, h are this frame's width and height",
+        "frame as received (after --roi and undistortion); this frame is that crop, scaled down as a "
+        "whole when it was larger than the source's --max-side",
         default=None,
     )
     valid_mask_png: bytes | None = spec(
@@ -274,8 +275,10 @@ class Frame(Message):
         if self.roi_xywh is not None:
             x, y, w, h = (int(v) for v in self.roi_xywh)
             check(x >= 0 and y >= 0, "roi_xywh", f"a crop at ({x}, {y}) starts outside the frame")
+            # The frame is the crop, or the crop scaled down as a whole (the source's --max-side).
+            same_shape = w > 0 and h > 0 and abs(w * self.height - h * self.width) <= max(w, h, 2) * 2
             check(
-                (w, h) == (self.width, self.height),
+                same_shape and w >= self.width - 1 and h >= self.height - 1,
                 "roi_xywh",
                 f"a {w}x{h} crop for a {self.width}x{self.height} frame",
             )

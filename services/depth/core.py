@@ -9,6 +9,7 @@ from collections.abc import Callable
 import numpy as np
 
 from services.depth.heading import vanishing_heading
+from shared.fov import fill_invalid
 from shared.messages import DepthEncoding, DepthMap, Frame, Heading, LumenTracks
 
 # Frames whose depth waits for its lumens (and lumens for their depth); the
@@ -58,8 +59,8 @@ class DepthCore:
         self.counters = JoinCounters()
 
     def update_frame(self, frame: Frame) -> tuple[DepthMap, Heading | None]:
-        depth_mm = self.estimate_depth_mm(frame.image())
         mask = frame.valid_mask()
+        depth_mm = self.estimate_depth_mm(fill_invalid(frame.image(), mask))
         if mask is not None and mask.shape == depth_mm.shape:
             # Off the field of view (black, "deep" to a network) or on an overlay: no depth, which
             # every consumer reads as 0, so the heading's deepest pixels come from the image alone.

@@ -6,6 +6,7 @@ import numpy as np
 
 from services.detector.model import LumenDetector
 from services.detector.sort import SortParams, SortTracker
+from shared.fov import fill_invalid
 from shared.messages import Frame, LumenTrack, LumenTracks
 
 
@@ -23,9 +24,9 @@ class DetectorCore:
         self.outside_mask = 0  # detections dropped for lying off the frame's valid pixels
 
     def update(self, frame: Frame) -> LumenTracks:
-        detections = self.detector.detect(frame.image())
-        boxes, scores, classes = detections.boxes_xyxy, detections.scores, detections.classes
         mask = frame.valid_mask()
+        detections = self.detector.detect(fill_invalid(frame.image(), mask))
+        boxes, scores, classes = detections.boxes_xyxy, detections.scores, detections.classes
         if mask is not None and len(boxes):
             # A box centred on the black around the field of view, or on a burnt-in overlay, is not a
             # lumen (dark corners look like one); dropped before SORT, so no track is fed by it.

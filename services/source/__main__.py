@@ -61,6 +61,12 @@ def build_parser():
         help="PAL/NTSC fields: auto (when the first frames are combed), on, off",
     )
     parser.add_argument(
+        "--max-side",
+        type=int,
+        default=FramePrepConfig.max_side,
+        help="a larger field of view is scaled down to this many px on its longer side (0: never)",
+    )
+    parser.add_argument(
         "--no-overlays", action="store_true", help="do not look for burnt-in graphics to mask"
     )
     parser.add_argument("--size", default=None, help="for camera: the capture size to ask for, WxH")
@@ -109,6 +115,7 @@ def prep_config(args) -> FramePrepConfig:
         roi_xywh=parse_roi(args.roi) if args.roi else None,
         deinterlace=deinterlace,
         overlays=not args.no_overlays,
+        max_side=args.max_side or None,
     )
 
 

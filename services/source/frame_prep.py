@@ -8,7 +8,8 @@ What a capture device delivers is not what the stages need. In order, per frame:
 3. undistortion, when the intrinsics carry distortion coefficients: every stage then sees a pinhole
    image with the published K (one remap here instead of a distortion model in each stage);
 4. the field of view (``--fov auto|none|FILE``): found from the first frames, the frame cropped to
-   its bounding box, the intrinsics shifted with the crop;
+   its bounding box, the intrinsics shifted with the crop; a crop larger than ``--max-side`` (a
+   1080p processor's view is ~1000 px) is scaled down, the intrinsics with it;
 5. the overlays: burnt-in graphics on the image, found as static pixels while the scene moves.
 
 The result is the image, its K, the crop in pixels of the frame as received (``roi_xywh``; after
@@ -60,6 +61,9 @@ class FramePrepConfig:
     deinterlace: str = "off"  # auto, on or off
     warmup_frames: int = 8  # frames held to find the field of view from
     overlays: bool = True  # find and mask burnt-in graphics inside the field of view
+    # The published image's longer side at most (scaled down, K with it): the networks run at 256 px
+    # and the VO's cost grows with the pixels (bench clinical: 512 px cost a third of the frame rate).
+    max_side: int | None = 320
 
     def __post_init__(self) -> None:
         if self.deinterlace not in DEINTERLACE_MODES:
@@ -111,6 +115,8 @@ class FramePrep:
         self._pending: list[tuple[object, np.ndarray, Intrinsics | None]] = []
         self._fov: FieldOfView | None = None
         self._fov_size: tuple[int, int] | None = None
+        self._fov_mask: np.ndarray | None = None  # the field of view's mask at the published size
+        self._out_size: tuple[int, int] = (0, 0)
         self._interlaced: bool | None = {"on": True, "off": False}.get(config.deinterlace)
         self._overlays = OverlayFinder() if config.overlays and config.fov != FOV_NONE else None
         self._mask: np.ndarray | None = None
@@ -205,7 +211,17 @@ class FramePrep:
         self._relit_checks = 0
         if self._overlays is not None:
             self._overlays.reset()
-        self._set_mask(None if fov.is_whole_frame else fov.cropped(x, y, w, h).mask)
+        # The published size: the crop, scaled down to max_side (the camera rate; every network
+        # here runs at 256 to 320 px, and the VO's cost grows with the pixels).
+        # (With --fov none the whole frame is wanted as it is.)
+        scaled = self.config.max_side and self.config.fov != FOV_NONE
+        scale = min(1.0, self.config.max_side / max(w, h)) if scaled else 1.0
+        self._out_size = (max(16, round(w * scale)), max(16, round(h * scale)))
+        mask = None if fov.is_whole_frame else fov.cropped(x, y, w, h).mask
+        if mask is not None and self._out_size != (w, h):
+            mask = cv2.resize(mask, self._out_size, interpolation=cv2.INTER_NEAREST)
+        self._fov_mask = mask
+        self._set_mask(mask)
 
     def _outside_lit(self, gray: np.ndarray) -> float:
         outside = self._fov.mask == 0
@@ -236,28 +252,28 @@ class FramePrep:
         image, intr = self._undistort(image, intrinsics)
         fov = self._fov
         x, y, w, h = fov.bbox_xywh
-        if fov.is_whole_frame:
-            crop, roi = image, None
-        else:
-            crop = image[y : y + h, x : x + w]
-            roi = (x, y, w, h)
+        crop = image if fov.is_whole_frame else image[y : y + h, x : x + w]
         if intr is None:  # a typical scope: its image is the field of view, not the processor's frame
-            intr = Intrinsics.default_for(crop.shape[1], crop.shape[0])
-        elif roi is not None:
+            intr = Intrinsics.default_for(w, h)
+        elif not fov.is_whole_frame:
             intr = dataclasses.replace(intr, width=w, height=h, cx=intr.cx - x, cy=intr.cy - y)
+        out_w, out_h = self._out_size
+        if (out_w, out_h) != (w, h):
+            crop = cv2.resize(crop, (out_w, out_h), interpolation=cv2.INTER_AREA)
+            intr = intr.scaled_to(out_w, out_h)
+        cropped = not fov.is_whole_frame or (out_w, out_h) != (w, h)
+        roi = (x, y, w, h) if cropped else None
         if self.config.roi_xywh is not None:
             rx, ry, _rw, _rh = self.config.roi_xywh
-            x0, y0 = (0, 0) if roi is None else roi[:2]
-            roi = (rx + x0, ry + y0, crop.shape[1], crop.shape[0])
-        fov_mask = None if fov.is_whole_frame else fov.cropped(x, y, w, h).mask
+            roi = (rx + x, ry + y, w, h)
         if self._overlays is not None:
             gray = cv2.cvtColor(crop, cv2.COLOR_BGR2GRAY)
-            inside = fov_mask if fov_mask is not None else np.full(gray.shape, 255, np.uint8)
+            inside = self._fov_mask if self._fov_mask is not None else np.full(gray.shape, 255, np.uint8)
             overlay = self._overlays.update(gray, inside)
             if overlay is not None:
                 n = int((overlay > 0).sum())
                 if n:
                     log.info("source: %d px of burnt-in overlay inside the field of view masked", n)
-                self._set_mask(valid_mask(inside, overlay) if (n or fov_mask is not None) else None)
+                self._set_mask(valid_mask(inside, overlay) if (n or self._fov_mask is not None) else None)
         unchanged = crop is captured and self.config.roi_xywh is None
         return PreparedImage(np.ascontiguousarray(crop), intr, roi, self._mask, self.mask_version, unchanged)

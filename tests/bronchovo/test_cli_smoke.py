@@ -11,6 +11,7 @@ of this module). ``test_every_verb_is_named_in_this_table`` fails on a verb miss
 | `up --dry-run` | tests/e2e/test_backbone.py::test_dry_run_prints_the_commands |
 | `record info` | tests/e2e/test_backbone.py::test_record_info_reads_the_recording |
 | `health` | tests/bronchovo/test_health.py::test_liveliness_says_which_services_are_up |
+| `calibrate` | test_calibrate_prints_its_figures_and_writes_intrinsics_the_source_loads |
 | `eval` | tests/evaluation/test_trajectory_eval.py::test_eval_scores_tum_files_writes_json_and_plots |
 | `replay` | tests/e2e/test_replay.py::test_a_live_run_and_its_replay_agree_and_replays_repeat |
 | `sim sequence` | tests/sim/test_outputs.py::test_sim_sequence_writes_every_output |
@@ -33,6 +34,7 @@ of this module). ``test_every_verb_is_named_in_this_table`` fails on a verb miss
 | `bench two-host` | tests/e2e/test_two_host.py::test_the_pipeline_works_across_the_link |
 | `bench observer` | test_bench_observer_prints_each_presets_rmse_and_the_update_cost |
 | `bench navigation` | tests/evaluation/test_bench_navigation.py::test_every_row_is_scored_in_the_map_frame |
+| `bench clinical` | test_bench_clinical_prints_plain_and_clinical_figures_and_their_difference |
 
 `bench faults` and `bench two-host` are run there through the functions the verbs call
 (``run_drill``, ``run``), with shorter phases; their printers are not. `bench two-host` is skipped
@@ -54,6 +56,9 @@ from pathlib import Path
 import pytest
 
 from bronchovo.cli import build_parser
+from shared.calibration import Board
+from shared.camera import Intrinsics
+from tests.calibration_helpers import render_board_views, write_views
 from tests.helpers import REPO, run_cli
 
 TIMEOUT_S = 240
@@ -135,6 +140,24 @@ def test_sim_tree_prints_the_statistics_of_a_generated_tree():
     assert stats["branches"] > stats["leaves"] > 0 and stats["generations"] >= 1
     angles = stats["branch_angle_deg"]
     assert finite(angles["min"], angles["mean"], angles["max"]) and angles["min"] <= angles["max"]
+
+
+# --- calibrate ------------------------------------------------------------------------------------
+
+
+def test_calibrate_prints_its_figures_and_writes_intrinsics_the_source_loads(tmp_path):
+    truth = Intrinsics(320, 240, 280.0, 282.0, 161.3, 118.7, (-0.25, 0.08, 0.0, 0.0, 0.0))
+    board = tmp_path / "board"
+    write_views(board, render_board_views(truth, Board(9, 6, 3.0), 6, seed=1))
+    out = bronchovo(
+        "calibrate", str(board), "--board", "9x6", "--square-mm", "3", "--out", str(tmp_path / "k.json")
+    )
+    assert re.search(r"views: 6 images read, board found in 6, 6 fitted, \d+ used", out)
+    assert re.search(rf"RMS reprojection error {NUMBER} px, mean per-view error {NUMBER} px", out)
+    assert re.search(rf"fx {NUMBER} fy {NUMBER} cx {NUMBER} cy {NUMBER} px at 320x240", out)
+    assert re.search(rf"dist( {NUMBER}){{5}}$", out, re.MULTILINE)
+    intr = Intrinsics.load(tmp_path / "k.json")
+    assert intr.model == "pinhole" and len(intr.dist) == 5 and finite(intr.fx, intr.fy, intr.cx, intr.cy)
 
 
 # --- train ----------------------------------------------------------------------------------------
@@ -262,6 +285,18 @@ def test_bench_vo_prints_each_backends_fps_and_ate_and_the_cues_correlation(tmp_
         assert re.search(rf"{backend} mean ATE {NUMBER} mm, tracked \d+%, VO \d+ fps", out)
         assert finite(s["mean_ate_sim3_mm"], s["vo_fps"], s["looming_ms"])
     assert "looming cue against the true forward speed" in out
+
+
+def test_bench_clinical_prints_plain_and_clinical_figures_and_their_difference(tmp_path):
+    json_path = str(tmp_path / "c.json")
+    out = bronchovo("bench", "clinical", "--seeds", "0", "--duration", "1", "--json", json_path)
+    result = json.loads((tmp_path / "c.json").read_text())
+    for name in ("plain", "clinical"):
+        m = result["mean"][name]
+        assert finite(m["recall"], m["precision"], m["vo_ate_mm"], m["fps"])
+        assert re.search(rf"mean +{name}: recall {NUMBER} precision {NUMBER} VO ATE {NUMBER} mm", out)
+    assert result["seeds"][0]["layout"]["found_fov_xywh"] is not None  # the source cropped
+    assert re.search(rf"clinical - plain: recall \+?{NUMBER} points", out)
 
 
 def test_bench_accuracy_writes_the_table_the_json_and_the_plots(tmp_path):

@@ -41,7 +41,8 @@ def test_auto_crops_to_the_field_of_view_and_the_intrinsics_follow(tmp_path):
     frames, truth = processor_frames(SIZE, "circle", CX, CY, R, n=12)
     calib = Intrinsics(720, 576, 400.0, 410.0, 310.0, 280.0)
     (tmp_path / "k.json").write_text(__import__("json").dumps(calib.to_json()))
-    source = FrameSource(FrameSourceConfig(str(tmp_path / "k.json"), prep=FramePrepConfig(fov="auto")))
+    prep = FramePrepConfig(fov="auto", max_side=None)  # the crop as it is (scaling: its own test)
+    source = FrameSource(FrameSourceConfig(str(tmp_path / "k.json"), prep=prep))
     out = frames_from(source, captured(frames))
     assert [f.seq for f in out] == list(range(12))  # every frame, in order, the warm-up ones too
     x, y, w, h = (int(v) for v in out[0].roi_xywh)
@@ -104,7 +105,7 @@ def test_a_plain_image_passes_through_unchanged_under_auto(tmp_path):
 def test_roi_then_field_of_view_reports_the_crop_in_the_frame_as_received():
     frames, _ = processor_frames(SIZE, "circle", CX, CY, R, n=8)
     wide = [np.concatenate([np.zeros((576, 100, 3), np.uint8), f, f], axis=1) for f in frames]  # side by side
-    prep = FramePrepConfig(fov="auto", roi_xywh=(100, 0, 720, 576))
+    prep = FramePrepConfig(fov="auto", roi_xywh=(100, 0, 720, 576), max_side=None)
     out = frames_from(FrameSource(FrameSourceConfig(prep=prep)), captured(wide))
     x, y, w, h = (int(v) for v in out[0].roi_xywh)
     assert near((x, y, w, h), (BOX[0] + 100, BOX[1], BOX[2], BOX[3]))
@@ -179,3 +180,20 @@ def test_progressive_video_is_not_deinterlaced():
 def test_a_bad_deinterlace_mode_is_a_config_error():
     with pytest.raises(ConfigError, match="--deinterlace"):
         FramePrepConfig(deinterlace="sometimes")
+
+
+def test_a_large_field_of_view_is_scaled_down_and_its_intrinsics_with_it():
+    frames, truth = processor_frames((1920, 1080), "circle", 700, 540, 480, n=8)
+    calib = Intrinsics(1920, 1080, 1000.0, 1000.0, 700.0, 540.0)
+    prep = FramePrep(FramePrepConfig(fov="auto", max_side=480))
+    out = [p for f in frames for _t, p in prep.update(f, calib, 0)]
+    x, y, w, h = out[0].roi_xywh
+    assert near((x, y, w, h), (220, 60, 961, 961), 3)  # the crop, in the frame as received
+    assert out[0].image_bgr.shape[:2] == (480, 480) and out[0].mask.shape == (480, 480)
+    s = 480 / w
+    assert out[0].intrinsics.fx == pytest.approx(1000.0 * s, rel=1e-3)
+    assert out[0].intrinsics.cx == pytest.approx((700.0 - x + 0.5) * s - 0.5, abs=0.01)
+    frame = Frame.from_image(
+        out[0].image_bgr, seq=0, stamp_ns=1, K=out[0].intrinsics.K, roi_xywh=out[0].roi_xywh
+    )  # the published frame accepts a crop scaled as a whole
+    assert frame.width == 480
