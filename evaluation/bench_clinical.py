@@ -15,7 +15,9 @@ against the simulator's truth, which the pipeline never reads:
 
 - the detector's recall and precision (its raw boxes on the published frame, less those off the
   valid pixels, as the detector service keeps them), IoU >= 0.5 against the simulator's lumen
-  boxes mapped into the same frame;
+  boxes mapped into the same frame; a lumen centred off the layout's view (a circle hides the
+  square image's corners) is not in the clinical frame to be found, and is left out
+  (``hidden_lumens`` says how many);
 - VO ATE after Sim(3) alignment (the VO has no metric scale);
 - the heading's angle to the true airway direction (the axis of the branch the tip is in);
 - the pipeline's frames per second on this machine (source preparation included for clinical).
@@ -123,7 +125,7 @@ def _truth_boxes(f, layout, frame: Frame) -> np.ndarray:
 def _score(sim: Simulation, sim_frames: list, frames: list[Frame], layout, extra_s: float) -> dict:
     pipeline = OfflinePipeline()
     detector = pipeline.perception.detector.detector
-    tp = n_pred = n_truth = 0
+    tp = n_pred = n_truth = hidden = 0
     headings: list[float] = []
     vo_xyz, truth_xyz = [], []
     start = time.perf_counter()
@@ -134,6 +136,10 @@ def _score(sim: Simulation, sim_frames: list, frames: list[Frame], layout, extra
         if mask is not None and len(boxes):
             boxes = boxes[centres_inside(boxes, mask)]
         truth = _truth_boxes(f, layout, frame)
+        if mask is not None and len(truth):  # a lumen the layout hides (off its view) is not there
+            visible = centres_inside(truth, mask)
+            hidden += int((~visible).sum())
+            truth = truth[visible]
         tp += _match(np.asarray(boxes, np.float64).reshape(-1, 4), truth)
         n_pred += len(boxes)
         n_truth += len(truth)
@@ -149,6 +155,7 @@ def _score(sim: Simulation, sim_frames: list, frames: list[Frame], layout, extra
     return {
         "frames": len(frames),
         "recall": tp / max(n_truth, 1),
+        "hidden_lumens": hidden / max(n_truth + hidden, 1),  # of the simulator's, off the view
         "precision": tp / max(n_pred, 1),
         "vo_ate_mm": vo_ate.rmse_mm,
         "heading_median_deg": float(np.median(headings)) if headings else math.nan,

@@ -79,6 +79,11 @@ class FrameSource:
             return self._replay(item)
         return [(m.STREAM, m.to_msgpack()) for m in self._capture(item)]
 
+    def prime(self, items: list[CapturedImage]) -> None:
+        """Look at a file's first images before any is published (FramePrep.prime)."""
+        images = [i.image_bgr if i.image_bgr is not None else _decode(i) for i in items]
+        self.prep.prime(images)
+
     def finish(self) -> list[tuple[Stream, bytes]]:
         """Frames the field-of-view search still holds when the reader ends."""
         return [(m.STREAM, m.to_msgpack()) for t, p in self.prep.flush() for m in self._messages(t, p)]

@@ -14,8 +14,9 @@ What a capture device delivers is not what the stages need. In order, per frame:
 
 The result is the image, its K, the crop in pixels of the frame as received (``roi_xywh``; after
 undistortion, whose output has the received size) and the valid-pixel mask, which the Frame carries
-to every stage. ``auto`` holds the first ``warmup_frames`` frames (a fraction of a second) to find
-the field of view from all of them, then releases them in order, each with its own capture stamp.
+to every stage. ``auto`` finds the field of view from the first ``warmup_frames`` frames: a file's
+are read ahead (:meth:`FramePrep.prime`); a camera's are held (a fraction of a second), then
+released in order, each with its own capture stamp.
 The field of view is found again when the frame size changes, or when the black around it lights
 up (another processor, another layout).
 """
@@ -174,6 +175,15 @@ class FramePrep:
             held, self._pending = self._pending, []
             return [(t, self._prepare(im, i)) for t, im, i in held]
         return [(token, self._prepare(image, intrinsics))]
+
+    def prime(self, images_bgr: list[np.ndarray]) -> None:
+        """Find the field of view from frames read ahead (a file: its first frames can be looked at
+        before any is published, so none is held back and the first ones keep their pace)."""
+        if self.config.is_identity or self._fov is not None or not images_bgr:
+            return
+        cropped = [self._roi(im) for im in images_bgr]
+        same = [im for im in cropped if im.shape == cropped[0].shape]
+        self._find_fov(same)
 
     def flush(self):
         """Frames still held (the source ended during the warm-up): prepared with what they show."""

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import itertools
 import logging
 import threading
 from collections.abc import Iterator
@@ -98,6 +99,17 @@ def default_fov(spec: str) -> str:
     return "auto" if kind in ("images", "video", "camera") else "none"
 
 
+def _read_ahead(reader: Iterator, core: FrameSource, config: SourceConfig) -> Iterator:
+    """For a file under --fov auto: its first frames, looked at before any is published, then all of
+    them in order (a camera's cannot be: the source holds those instead; see frame_prep)."""
+    prep = config.frame_source.prep
+    if prep.fov != "auto" or parse_spec(config.spec)[0] not in ("images", "video"):
+        return reader
+    head = list(itertools.islice(reader, prep.warmup_frames))
+    core.prime(head)
+    return itertools.chain(head, reader)
+
+
 def _media_time(item) -> float:
     if isinstance(item, readers.RecordedMessage):
         return item.log_time_ns / 1e9
@@ -123,6 +135,7 @@ def run(bus: Bus, config: SourceConfig, stop: threading.Event) -> None:
         # second, once, for them to settle before frame 0.
         stop.wait(SUBSCRIBER_SETTLE_S)
     core = FrameSource(config.frame_source)
+    reader = _read_ahead(reader, core, config)
     pacer = Pacer(config.rate, stop)
     frames = 0
 

@@ -197,3 +197,33 @@ def test_a_large_field_of_view_is_scaled_down_and_its_intrinsics_with_it():
         out[0].image_bgr, seq=0, stamp_ns=1, K=out[0].intrinsics.K, roi_xywh=out[0].roi_xywh
     )  # the published frame accepts a crop scaled as a whole
     assert frame.width == 480
+
+
+def test_a_file_is_read_ahead_so_no_frame_is_held_back(tmp_path, monkeypatch):
+    import threading
+
+    import services.source.service as service
+    from shared.fake_bus import FakeBus
+
+    frames, _ = processor_frames(SIZE, "circle", CX, CY, R, n=10)
+    for i, f in enumerate(frames):
+        cv2.imwrite(str(tmp_path / f"{i:03d}.png"), f)
+    outputs_per_image: list[int] = []
+    cores: list[FrameSource] = []
+
+    class Counting(FrameSource):
+        def __init__(self, config):
+            super().__init__(config)
+            cores.append(self)
+
+        def update(self, item):
+            out = super().update(item)
+            outputs_per_image.append(sum(s is Stream.FRAME for s, _ in out))
+            return out
+
+    monkeypatch.setattr(service, "FrameSource", Counting)
+    prep = FramePrepConfig(fov="auto")
+    config = service.SourceConfig(f"images:{tmp_path}", frame_source=FrameSourceConfig(prep=prep), linger_s=0)
+    service.run(FakeBus(), config, threading.Event())
+    assert outputs_per_image == [1] * 10  # each image its frame at once: none held for the warm-up
+    assert cores[0].prep.detections == 1 and near(cores[0].prep._fov.bbox_xywh, BOX)
