@@ -600,6 +600,12 @@ def _add_train(sub) -> None:
     det.add_argument(
         "--stage1", default=None, help="start from these stage-1 weights instead of training them"
     )
+    det.add_argument(
+        "--init",
+        default=None,
+        metavar="WEIGHTS",
+        help="fine-tune these weights (.pt) instead of from scratch",
+    )
     det.add_argument("--finetune-epochs", type=int, default=4)
     det.add_argument("--label-weight", type=int, default=2, help="labelled images count this many times")
     dep = verbs.add_parser("depth", help="the depth U-Net on simulator depth pairs", formatter_class=fmt)
@@ -608,6 +614,8 @@ def _add_train(sub) -> None:
     dep.add_argument("--epochs", type=int, default=15)
     dep.add_argument("--batch", type=int, default=16)
     dep.add_argument("--threads", type=int, default=2)
+    dep.add_argument("--init", default=None, metavar="WEIGHTS", help="fine-tune these weights (.pt)")
+    dep.add_argument("--lr", type=float, default=2e-3, help="peak learning rate (one-cycle)")
 
 
 def _cmd_train(args) -> int:
@@ -617,7 +625,9 @@ def _cmd_train(args) -> int:
         from services.depth.network import DepthTrainParams, train_depth
 
         card = train_depth(
-            args.data, args.out, DepthTrainParams(args.epochs, args.batch, threads=args.threads)
+            args.data,
+            args.out,
+            DepthTrainParams(args.epochs, args.batch, args.lr, threads=args.threads, init=args.init),
         )
         print(json.dumps(card["val_metrics"], indent=2))
         return 0
@@ -647,6 +657,7 @@ def _cmd_train(args) -> int:
         args.finetune_epochs,
         args.label_weight,
         args.stage1,
+        args.init,
     )
     metrics = {"stage1": validate(result.stage1, args.data, args.imgsz)}
     chosen = "stage1"

@@ -158,6 +158,7 @@ class DepthTrainParams:
     lr: float = 2e-3
     threads: int = 2
     seed: int = 0
+    init: str | None = None  # weights to fine-tune from (a checkpoint of this network), else random
 
 
 def evaluate(model: DepthNet, dataset: DepthPairs) -> dict[str, dict[str, float]]:
@@ -184,7 +185,7 @@ def train_depth(
     train = DepthPairs(dataset_root, "train", augment=True)
     val = DepthPairs(dataset_root, "val")
     loader = torch.utils.data.DataLoader(train, batch_size=params.batch, shuffle=True, num_workers=0)
-    model = DepthNet()
+    model = load_depth_net(params.init, threads=params.threads).train() if params.init else DepthNet()
     optimiser = torch.optim.AdamW(model.parameters(), lr=params.lr, weight_decay=1e-4)
     schedule = torch.optim.lr_scheduler.OneCycleLR(
         optimiser, params.lr, total_steps=params.epochs * len(loader)
@@ -213,6 +214,7 @@ def train_depth(
         "epochs": params.epochs,
         "batch": params.batch,
         "lr": params.lr,
+        "init": params.init,
         "seconds": time.time() - t0,
         "val_metrics": metrics,
         "parameters": sum(p.numel() for p in model.parameters()),

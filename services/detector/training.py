@@ -206,13 +206,21 @@ def train_two_stage(
     finetune_epochs: int,
     label_weight: int,
     stage1: str | Path | None = None,
+    init: str | Path | None = None,
 ) -> TwoStageResult:
     """Stage 1 on labels (or given stage-1 weights); stage 2, when an unlabelled folder is given,
-    on labels plus pseudo-labels."""
+    on labels plus pseudo-labels. With ``init``, stage 1 fine-tunes those weights (the fine-tune's
+    learning rate, no warm-up) instead of training from scratch."""
     runs = Path(runs)
     if unlabelled_dir is not None and not Path(unlabelled_dir).is_dir():
         raise ConfigError(f"unlabelled folder not found: {unlabelled_dir}")
-    if stage1 is None:
+    if init is not None and not Path(init).is_file():
+        raise ConfigError(f"weights to fine-tune not found: {init}")
+    if stage1 is None and init is not None:
+        stage1 = train_yolo(
+            data_yaml, runs / "stage1", dataclasses.replace(params, **FINETUNE), init=str(init)
+        )
+    elif stage1 is None:
         stage1 = train_yolo(data_yaml, runs / "stage1", params)
     elif not Path(stage1).is_file():
         raise ConfigError(f"stage-1 weights not found: {stage1}")
