@@ -204,6 +204,34 @@ def test_train_depth_writes_weights_and_prints_validation_metrics(tiny_dataset, 
     assert card["train_images"] == card["val_images"] == 2 and card["epochs"] == 1
 
 
+def test_train_depth_init_fine_tunes_the_given_weights(tiny_dataset, tmp_path):
+    import torch
+
+    shipped = REPO / "models" / "depth_unet.pt"
+    weights = tmp_path / "depth.pt"
+    bronchovo(
+        "train", "depth", "--data", str(tiny_dataset), "--out", str(weights), "--init", str(shipped),
+        "--epochs", "1", "--batch", "2", "--threads", "1", "--lr", "1e-7",
+    )  # fmt: skip
+    before = torch.load(shipped, weights_only=True)["state_dict"]
+    after = torch.load(weights, weights_only=True)["state_dict"]
+    # At a negligible learning rate the weights are the shipped ones: they were loaded, not drawn
+    # (batch norm's running statistics still follow the new batches).
+    learnt = [k for k in before if not k.endswith(("running_mean", "running_var", "num_batches_tracked"))]
+    assert learnt and all(torch.allclose(before[k], after[k], atol=1e-4) for k in learnt)
+    assert json.loads(weights.with_suffix(".json").read_text())["init"] == str(shipped)
+
+
+def test_train_detector_init_must_exist(tmp_path):
+    from services.detector.training import TrainParams, train_two_stage
+    from shared.errors import ConfigError
+
+    with pytest.raises(ConfigError, match="weights to fine-tune not found"):
+        train_two_stage(
+            tmp_path / "d.yaml", tmp_path, TrainParams(), None, 0.25, 1, 2, init=tmp_path / "x.pt"
+        )
+
+
 # --- bench ----------------------------------------------------------------------------------------
 
 BUS_SIZES = (1000, 200_000, 1_000_000)
