@@ -24,6 +24,7 @@ Conventions: masks are uint8, 255 where the pixel is valid image, 0 elsewhere; b
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 from pathlib import Path
 
@@ -310,23 +311,42 @@ def valid_mask(fov_mask: np.ndarray, overlay_mask: np.ndarray | None) -> np.ndar
 
 
 def fill_invalid(image_bgr: np.ndarray, mask: np.ndarray | None) -> np.ndarray:
-    """The image with its invalid pixels painted the valid pixels' mean colour, for a network.
+    """The image with its invalid pixels filled by the valid image mirrored across the mask's edge,
+    for a network.
 
-    The detector and the depth network were trained on frames that are image to the edge: black
-    corners read as dark lumens to both (seen: a box on each corner of an octagon and one over the
-    whole view), a flat wall-coloured corner reads as nothing. The published frame is not changed.
+    The detector and the depth network were trained on frames that are image to the edge. What the
+    corners hold decides what they see: on a fly-through inside a circle, the shipped detector
+    missed 3 of 294 wholly visible lumens on the plain frames, 105 with the corners black, 51 with
+    them painted the view's mean colour, and 3 with the image mirrored into them (the wall goes on
+    as a wall). The published frame is not changed.
     """
-    if mask is None or mask.shape != image_bgr.shape[:2]:
+    if mask is None or mask.shape != image_bgr.shape[:2] or mask.all():
         return image_bgr
-    invalid = mask == 0
-    if not invalid.any():
-        return image_bgr
-    valid = ~invalid
-    sample = image_bgr[::4, ::4][valid[::4, ::4]]
-    colour = sample.mean(axis=0) if len(sample) else np.zeros(3)
-    out = image_bgr.copy()
-    out[invalid] = np.round(colour).astype(np.uint8)
-    return out
+    map_x, map_y = _mirror_maps(mask.tobytes(), mask.shape)
+    return cv2.remap(image_bgr, map_x, map_y, cv2.INTER_NEAREST)
+
+
+@functools.lru_cache(maxsize=4)
+def _mirror_maps(mask_bytes: bytes, shape: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
+    """Per pixel, where to read: itself when valid, else its mirror image 2b - p across the nearest
+    valid pixel b (or b itself where the mirror falls off the valid pixels, deep in a corner)."""
+    valid = np.frombuffer(mask_bytes, np.uint8).reshape(shape) > 0
+    h, w = shape
+    _dist, labels = cv2.distanceTransformWithLabels(
+        (~valid).astype(np.uint8), cv2.DIST_L2, 5, labelType=cv2.DIST_LABEL_PIXEL
+    )
+    # Labels number the valid (zero) pixels in scan order from 1: label k is the k-th valid pixel.
+    order = np.flatnonzero(valid.ravel())
+    nearest = order[np.clip(labels.ravel() - 1, 0, len(order) - 1)]
+    by, bx = np.divmod(nearest, w)
+    py, px = np.divmod(np.arange(h * w), w)
+    my, mx = 2 * by - py, 2 * bx - px
+    inside = (my >= 0) & (my < h) & (mx >= 0) & (mx < w)
+    ok = inside.copy()
+    ok[inside] = valid[my[inside], mx[inside]]
+    sy, sx = np.where(ok, my, by), np.where(ok, mx, bx)
+    sy, sx = np.where(valid.ravel(), py, sy), np.where(valid.ravel(), px, sx)
+    return sx.reshape(shape).astype(np.float32), sy.reshape(shape).astype(np.float32)
 
 
 def inner_mask(mask: np.ndarray, margin_px: int) -> np.ndarray:

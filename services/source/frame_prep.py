@@ -62,9 +62,10 @@ class FramePrepConfig:
     deinterlace: str = "off"  # auto, on or off
     warmup_frames: int = 8  # frames held to find the field of view from
     overlays: bool = True  # find and mask burnt-in graphics inside the field of view
-    # The published image's longer side at most (scaled down, K with it): the networks run at 256 px
-    # and the VO's cost grows with the pixels (bench clinical: 512 px cost a third of the frame rate).
-    max_side: int | None = 320
+    # The published image's longer side at most (scaled down, K with it): the networks run at 256 px,
+    # every figure of the VO was measured at 256 px, and its cost grows with the pixels (bench
+    # clinical: 320 px cost 13 % of the frame rate, 512 px a third).
+    max_side: int | None = 256
 
     def __post_init__(self) -> None:
         if self.deinterlace not in DEINTERLACE_MODES:

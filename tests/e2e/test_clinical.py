@@ -39,13 +39,13 @@ def test_a_clinical_layout_is_cropped_masked_and_tracked_through_every_service(t
             by_stream[stream].append(payload)
     frames = [Frame.from_msgpack(p) for p in by_stream[Stream.FRAME]]
     assert len(frames) == 40
-    # The crop is the layout's field of view (px of the processor frame), the frame at most 320 px.
+    # The crop is the layout's field of view (px of the processor frame), the frame at most 256 px.
     x, y, w, h = layout["fov_bbox_xywh"]
     found = frames[0].roi_xywh
     edges = np.abs(np.array([found[0], found[1], found[0] + found[2], found[1] + found[3]])
                    - np.array([x, y, x + w, y + h]))  # fmt: skip
     assert edges.max() <= 3, (found, layout["fov_bbox_xywh"])
-    assert max(frames[0].width, frames[0].height) <= 320
+    assert max(frames[0].width, frames[0].height) <= 256
     mask = frames[0].valid_mask()
     assert mask is not None and 0.6 < (mask > 0).mean() < 0.95  # an octagon or circle in its box
     by_seq = {f.seq: f for f in frames}

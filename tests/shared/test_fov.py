@@ -153,3 +153,22 @@ def test_a_circle_cut_by_the_frame_is_still_found():
     frames, truth = processor_frames((1920, 1080), "circle", 800, 540, 600, text=False)  # cut top and bottom
     fov = detect_field_of_view(frames)
     assert border_error_px(fov.mask, truth) <= 2.0
+
+
+@pytest.mark.parametrize("shape", ["circle", "octagon"])
+def test_invalid_pixels_are_filled_with_the_image_mirrored_across_the_edge(shape):
+    from shared.fov import fill_invalid
+
+    mask = layout_mask((200, 200), shape, 100, 100, 99)
+    image = scene(200, 200, np.random.default_rng(2), (100, 100), 20)
+    image[mask == 0] = 0
+    filled = fill_invalid(image, mask)
+    assert np.array_equal(filled[mask > 0], image[mask > 0])  # the image itself is untouched
+    assert (filled[mask == 0].max(axis=1) >= 70).all()  # every corner pixel now holds wall (70-220)
+    # Just outside the edge is what lies just inside it, mirrored: on the left, column 0 <- column 2.
+    row = 100
+    assert np.array_equal(filled[row, 0], image[row, 2]) or mask[row, 0] > 0
+    assert (
+        fill_invalid(image, None) is image
+        and fill_invalid(image, np.full((200, 200), 255, np.uint8)) is image
+    )
