@@ -45,7 +45,7 @@ def build_parser():
         default=None,
         help="the field of view: auto (found from the first frames; the default for images, video and "
         "camera), none (the whole frame), or a mask FILE (an image, white = valid, or JSON with "
-        '"polygon" or "circle" in px of the frame as received)',
+        '"polygon" or "circle" in px of the frame after --roi and undistortion)',
     )
     parser.add_argument(
         "--roi",

@@ -82,7 +82,11 @@ class FrameSource:
     def prime(self, items: list[CapturedImage]) -> None:
         """Look at a file's first images before any is published (FramePrep.prime)."""
         images = [i.image_bgr if i.image_bgr is not None else _decode(i) for i in items]
-        self.prep.prime(images)
+        if images:
+            roi = self.config.prep.roi_xywh
+            height, width = images[0].shape[:2]
+            size = (roi[2], roi[3]) if roi else (width, height)
+            self.prep.prime(images, self._calibration(*size))
 
     def finish(self) -> list[tuple[Stream, bytes]]:
         """Frames the field-of-view search still holds when the reader ends."""

@@ -165,40 +165,42 @@ class FramePrep:
             log.info("source: the frame is now %dx%d: finding its field of view again", *size)
             self._fov = None
         if self._fov is not None:
-            self._maybe_recheck(image)  # may forget the field of view: this frame starts the search
+            self._maybe_recheck(
+                image, intrinsics
+            )  # may forget the field of view: this frame starts the search
         if self._fov is None and self._pending and self._pending[0][1].shape[:2] != image.shape[:2]:
             self._release_size_change()
         if self._fov is None:
             self._pending.append((token, image, intrinsics))
             if self.config.fov == FOV_AUTO and len(self._pending) < self.config.warmup_frames:
                 return []
-            self._find_fov([im for _t, im, _i in self._pending])
+            self._find_fov([im for _t, im, _i in self._pending], intrinsics)
             held, self._pending = self._pending, []
             return [(t, self._prepare(im, i)) for t, im, i in held]
         return [(token, self._prepare(image, intrinsics))]
 
-    def prime(self, images_bgr: list[np.ndarray]) -> None:
+    def prime(self, images_bgr: list[np.ndarray], intrinsics: Intrinsics | None = None) -> None:
         """Find the field of view from frames read ahead (a file: its first frames can be looked at
         before any is published, so none is held back and the first ones keep their pace)."""
         if self.config.is_identity or self._fov is not None or not images_bgr:
             return
         cropped = [self._roi(im) for im in images_bgr]
         same = [im for im in cropped if im.shape == cropped[0].shape]
-        self._find_fov(same)
+        self._find_fov(same, intrinsics)
 
     def flush(self):
         """Frames still held (the source ended during the warm-up): prepared with what they show."""
         if not self._pending:
             return []
-        self._find_fov([im for _t, im, _i in self._pending])
+        self._find_fov([im for _t, im, _i in self._pending], self._pending[-1][2])
         held, self._pending = self._pending, []
         return [(t, self._prepare(im, i)) for t, im, i in held]
 
     def _release_size_change(self) -> None:
         # Held frames of the old size would be dropped silently otherwise: decide on them alone.
-        self._find_fov([im for _t, im, _i in self._pending])
+        self._find_fov([im for _t, im, _i in self._pending], self._pending[-1][2])
 
-    def _find_fov(self, images: list[np.ndarray]) -> None:
+    def _find_fov(self, images: list[np.ndarray], intrinsics: Intrinsics | None) -> None:
         if self._interlaced is None:
             ratios = [comb_ratio(cv2.cvtColor(im, cv2.COLOR_BGR2GRAY)) for im in images]
             self._interlaced = float(np.median(ratios)) > COMB_RATIO
@@ -207,8 +209,10 @@ class FramePrep:
                     "source: interlaced video (comb ratio %.2f): deinterlacing", float(np.median(ratios))
                 )
         height, width = images[0].shape[:2]
+        # The region is found in the image the stages get: deinterlaced and undistorted.
+        images = [self._undistort(self._deinterlace(im), intrinsics)[0] for im in images]
         if self.config.fov == FOV_AUTO:
-            fov = detect_field_of_view([self._deinterlace(im) for im in images])
+            fov = detect_field_of_view(images)
         elif self.config.fov == FOV_NONE:
             fov = FieldOfView.whole(width, height)
         else:
@@ -240,10 +244,11 @@ class FramePrep:
             return 0.0
         return float((gray[outside] > black_level(gray) + _LIT).mean())
 
-    def _maybe_recheck(self, image: np.ndarray) -> None:
+    def _maybe_recheck(self, image: np.ndarray, intrinsics: Intrinsics | None) -> None:
         self._frames += 1
         if self.config.fov != FOV_AUTO or self._frames % RECHECK_EVERY:
             return
+        image = self._undistort(self._deinterlace(image), intrinsics)[0]
         lit = self._outside_lit(cv2.cvtColor(image, cv2.COLOR_BGR2GRAY))
         self._relit_checks = self._relit_checks + 1 if lit > self._outside_lit_share + RELIT_SHARE else 0
         if self._relit_checks >= RELIT_CHECKS:

@@ -227,3 +227,17 @@ def test_a_file_is_read_ahead_so_no_frame_is_held_back(tmp_path, monkeypatch):
     service.run(FakeBus(), config, threading.Event())
     assert outputs_per_image == [1] * 10  # each image its frame at once: none held for the warm-up
     assert cores[0].prep.detections == 1 and near(cores[0].prep._fov.bbox_xywh, BOX)
+
+
+def test_intrinsics_with_distortion_are_undistorted_before_the_field_of_view():
+    frames, _ = processor_frames(SIZE, "circle", CX, CY, R, n=8)
+    calib = Intrinsics(720, 576, 420.0, 420.0, 300.0, 288.0, dist=(-0.3, 0.1, 0.0, 0.0, 0.0))
+    prep = FramePrep(FramePrepConfig(fov="auto", max_side=None))
+    out = [p for f in frames for _t, p in prep.update(f, calib, 0)]
+    assert out[0].intrinsics.dist == () or not any(out[0].intrinsics.dist)  # a pinhole image now
+    from shared.calibration import Undistorter
+
+    undistorted = Undistorter.for_intrinsics(calib).apply(frames[0])
+    x, y, w, h = out[0].roi_xywh
+    assert np.array_equal(out[0].image_bgr, undistorted[y : y + h, x : x + w])
+    assert not np.array_equal(out[0].image_bgr, frames[0][y : y + h, x : x + w])
