@@ -20,7 +20,8 @@ against the simulator's truth, which the pipeline never reads:
   (``hidden_lumens`` says how many);
 - VO ATE after Sim(3) alignment (the VO has no metric scale);
 - the heading's angle to the true airway direction (the axis of the branch the tip is in);
-- the pipeline's frames per second on this machine (source preparation included for clinical).
+- the stages' frames per second on this machine (detector, depth, VO, observer in one process),
+  and the source's preparation per frame (``source_prep_ms``: its own process in a live run).
 
 The targets (issue 13): recall and precision within 3 points of plain, VO ATE within 10 %, the
 heading's median within 1 degree, fps unchanged.
@@ -150,7 +151,7 @@ def _score(sim: Simulation, sim_frames: list, frames: list[Frame], layout, extra
             elif isinstance(m, VoPose):
                 vo_xyz.append(m.T_world_cam[:3, 3])
                 truth_xyz.append(f.T_world_cam[:3, 3])
-    run_s = time.perf_counter() - start + extra_s
+    run_s = time.perf_counter() - start
     vo_ate = ate(np.array(vo_xyz), np.array(truth_xyz), with_scale=True)
     return {
         "frames": len(frames),
@@ -161,6 +162,8 @@ def _score(sim: Simulation, sim_frames: list, frames: list[Frame], layout, extra
         "heading_median_deg": float(np.median(headings)) if headings else math.nan,
         "heading_valid": len(headings) / max(len(frames), 1),
         "fps": len(frames) / run_s,
+        # The source's own work per frame (its own process live, so not in the stages' fps).
+        "source_prep_ms": 1000 * extra_s / max(len(frames), 1),
     }
 
 
@@ -199,7 +202,7 @@ def main(seeds: list[int], duration_s: float, fps: float, json_path: str | None)
     print(f"bench clinical: seeds {seeds}, {duration_s:g} s at {fps:g} fps; plain frames against the same")
     print("fly-through in a video processor's layout through the source's --fov auto (held-out layouts)")
     header = f"{'seed':<6}{'layout':<22}{'fov err px':>11}{'run':>10}{'recall':>8}{'prec':>7}"
-    print(header + f"{'VO ATE mm':>11}{'head med':>10}{'fps':>7}")
+    print(header + f"{'VO ATE mm':>11}{'head med':>10}{'fps':>7}{'prep ms':>9}")
     for r in rows:
         lay = r["layout"]
         found = lay["found_fov_xywh"]
@@ -213,7 +216,7 @@ def main(seeds: list[int], duration_s: float, fps: float, json_path: str | None)
                 f"{r['seed']:<6}{desc if name == 'clinical' else '':<22}"
                 f"{'' if name == 'plain' else f'{err:.0f}':>11}{name:>10}"
                 f"{s['recall']:>8.3f}{s['precision']:>7.3f}{s['vo_ate_mm']:>11.2f}"
-                f"{s['heading_median_deg']:>10.2f}{s['fps']:>7.1f}"
+                f"{s['heading_median_deg']:>10.2f}{s['fps']:>7.1f}{s['source_prep_ms']:>9.1f}"
             )
     for name in ("plain", "clinical"):
         m = mean[name]
