@@ -33,6 +33,7 @@ from shared.camera import Intrinsics
 from shared.errors import ConfigError
 from shared.fov import LIT_ABOVE_BLACK as _LIT
 from shared.fov import (
+    MIN_AREA_SHARE,
     FieldOfView,
     OverlayFinder,
     black_level,
@@ -86,6 +87,12 @@ class PreparedImage:
     unchanged: bool = False  # the image is the one captured, pixel for pixel (a JPEG may pass through)
 
 
+def _lit_share(gray: np.ndarray) -> float:
+    """The share of the frame lit above its black level (a black frame: next to none)."""
+    small = gray[::4, ::4]
+    return float((small > black_level(gray) + _LIT).mean())
+
+
 def deinterlace_fields(image: np.ndarray) -> np.ndarray:
     """One field kept (the even rows), the other's rows interpolated from it: no combing, half the
     vertical detail, no frame delay."""
@@ -126,6 +133,7 @@ class FramePrep:
         self._frames = 0
         self._relit_checks = 0
         self._outside_lit_share = 0.0
+        self._dark = False  # the field of view was looked for on black frames
         self._undistorters: dict[Intrinsics, object] = {}
         self.detections = 0  # times the field of view was found (1 + re-detections)
 
@@ -223,6 +231,9 @@ class FramePrep:
         log.info("source: field of view %dx%d at (%d, %d) in the %dx%d frame", w, h, x, y, width, height)
         gray = cv2.cvtColor(images[-1], cv2.COLOR_BGR2GRAY)
         self._outside_lit_share = self._outside_lit(gray)
+        # Found on black frames (the light off, a processor's "no signal"): not a layout, so the
+        # search goes on once the image comes.
+        self._dark = _lit_share(gray) < MIN_AREA_SHARE
         self._relit_checks = 0
         if self._overlays is not None:
             self._overlays.reset()
@@ -249,10 +260,15 @@ class FramePrep:
         if self.config.fov != FOV_AUTO or self._frames % RECHECK_EVERY:
             return
         image = self._undistort(self._deinterlace(image), intrinsics)[0]
-        lit = self._outside_lit(cv2.cvtColor(image, cv2.COLOR_BGR2GRAY))
-        self._relit_checks = self._relit_checks + 1 if lit > self._outside_lit_share + RELIT_SHARE else 0
+        gray = cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
+        if self._dark:
+            relit = _lit_share(gray) >= MIN_AREA_SHARE
+        else:
+            relit = self._outside_lit(gray) > self._outside_lit_share + RELIT_SHARE
+        self._relit_checks = self._relit_checks + 1 if relit else 0
         if self._relit_checks >= RELIT_CHECKS:
-            log.info("source: the black around the field of view lit up: finding it again")
+            why = "the image came" if self._dark else "the black around the field of view lit up"
+            log.info("source: %s: finding the field of view again", why)
             self._fov = None
 
     def _set_mask(self, mask: np.ndarray | None) -> None:

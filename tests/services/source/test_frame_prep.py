@@ -241,3 +241,12 @@ def test_intrinsics_with_distortion_are_undistorted_before_the_field_of_view():
     x, y, w, h = out[0].roi_xywh
     assert np.array_equal(out[0].image_bgr, undistorted[y : y + h, x : x + w])
     assert not np.array_equal(out[0].image_bgr, frames[0][y : y + h, x : x + w])
+
+
+def test_black_frames_at_the_start_do_not_settle_the_field_of_view():
+    black = [np.random.default_rng(i).integers(0, 4, (576, 720, 3)).astype(np.uint8) for i in range(8)]
+    frames, _ = processor_frames(SIZE, "circle", CX, CY, R, n=60)
+    source = FrameSource(FrameSourceConfig(prep=FramePrepConfig(fov="auto", max_side=None)))
+    out = frames_from(source, captured(black) + captured(frames, 1.0))
+    assert out[0].roi_xywh is None  # the light was off: the whole frame, for now
+    assert source.prep.detections == 2 and near(out[-1].roi_xywh, BOX)
