@@ -427,7 +427,10 @@ def mutated(draw, stream: Stream, base: st.SearchStrategy[Message] | None = None
             raw["type"] = None
         must = ("type",)
     elif kind == "drop":
-        path = draw(st.sampled_from([p for p, _, _ in fields]))
+        # An Optional field with a None default may be left out (recordings from before it): only a
+        # required one's absence must be refused.
+        required = [p for p, _, _ in fields if not _may_be_absent(cls, p)]
+        path = draw(st.sampled_from(required))
         _delete(raw, path)
         must = (_dotted(path),)
     elif kind == "extra":
@@ -583,6 +586,19 @@ def mutated(draw, stream: Stream, base: st.SearchStrategy[Message] | None = None
 
 def _not_one(value) -> bool:
     return not (type(value) is int and value == SCHEMA_VERSION)
+
+
+def _may_be_absent(cls: type, path: tuple) -> bool:
+    """Whether the message type at ``path``'s parent lets its last key be left out."""
+    node_cls = cls
+    for key in path[:-1]:
+        if isinstance(key, int):
+            continue
+        spec = dict(codec._specs(node_cls))[key]
+        spec = spec.inner if isinstance(spec, codec.Optional) else spec
+        spec = spec.item if isinstance(spec, codec.ListOf) else spec
+        node_cls = spec.cls
+    return path[-1] in codec._absent_allowed(node_cls)
 
 
 def _is_optional(cls: type, path: tuple) -> bool:
