@@ -164,28 +164,26 @@ class FramePrep:
         return deinterlace_fields(image) if self._interlaced else image
 
     def update(self, image_bgr: np.ndarray, intrinsics: Intrinsics | None, token: object):
-        if self.config.is_identity and (intrinsics is None or not any(intrinsics.dist)):
-            intr = intrinsics or Intrinsics.default_for(image_bgr.shape[1], image_bgr.shape[0])
-            return [(token, PreparedImage(image_bgr, intr, None, None, 0))]
         image = self._roi(image_bgr)
         size = (image.shape[1], image.shape[0])
         if self._fov is not None and size != self._fov_size:
             log.info("source: the frame is now %dx%d: finding its field of view again", *size)
             self._fov = None
         if self._fov is not None:
-            self._maybe_recheck(
-                image, intrinsics
-            )  # may forget the field of view: this frame starts the search
-        if self._fov is None and self._pending and self._pending[0][1].shape[:2] != image.shape[:2]:
-            self._release_size_change()
-        if self._fov is None:
-            self._pending.append((token, image, intrinsics))
-            if self.config.fov == FOV_AUTO and len(self._pending) < self.config.warmup_frames:
-                return []
-            self._find_fov([im for _t, im, _i in self._pending], intrinsics)
-            held, self._pending = self._pending, []
-            return [(t, self._prepare(im, i)) for t, im, i in held]
-        return [(token, self._prepare(image, intrinsics))]
+            # This may forget the field of view: then this frame starts the search.
+            self._maybe_recheck(image, intrinsics)
+        released = []
+        if self._fov is None and self._pending and self._pending[0][1].shape != image.shape:
+            # Frames of the old size held for the search: decided on alone and released, and the
+            # search starts again at this frame.
+            released = self.flush()
+            self._fov = None
+        if self._fov is not None:
+            return [*released, (token, self._prepare(image, intrinsics))]
+        self._pending.append((token, image, intrinsics))
+        if self.config.fov == FOV_AUTO and len(self._pending) < self.config.warmup_frames:
+            return released
+        return released + self.flush()
 
     def prime(self, images_bgr: list[np.ndarray], intrinsics: Intrinsics | None = None) -> None:
         """Find the field of view from frames read ahead (a file: its first frames can be looked at
@@ -197,25 +195,21 @@ class FramePrep:
         self._find_fov(same, intrinsics)
 
     def flush(self):
-        """Frames still held (the source ended during the warm-up): prepared with what they show."""
+        """Frames still held (the source ended during the warm-up, or the search is over): the field
+        of view found from them, and each prepared with it."""
         if not self._pending:
             return []
         self._find_fov([im for _t, im, _i in self._pending], self._pending[-1][2])
         held, self._pending = self._pending, []
         return [(t, self._prepare(im, i)) for t, im, i in held]
 
-    def _release_size_change(self) -> None:
-        # Held frames of the old size would be dropped silently otherwise: decide on them alone.
-        self._find_fov([im for _t, im, _i in self._pending], self._pending[-1][2])
-
     def _find_fov(self, images: list[np.ndarray], intrinsics: Intrinsics | None) -> None:
         if self._interlaced is None:
             ratios = [comb_ratio(cv2.cvtColor(im, cv2.COLOR_BGR2GRAY)) for im in images]
-            self._interlaced = float(np.median(ratios)) > COMB_RATIO
+            ratio = float(np.median(ratios))
+            self._interlaced = ratio > COMB_RATIO
             if self._interlaced:
-                log.info(
-                    "source: interlaced video (comb ratio %.2f): deinterlacing", float(np.median(ratios))
-                )
+                log.info("source: interlaced video (comb ratio %.2f): deinterlacing", ratio)
         height, width = images[0].shape[:2]
         # The region is found in the image the stages get: deinterlaced and undistorted.
         images = [self._undistort(self._deinterlace(im), intrinsics)[0] for im in images]
@@ -237,9 +231,8 @@ class FramePrep:
         self._relit_checks = 0
         if self._overlays is not None:
             self._overlays.reset()
-        # The published size: the crop, scaled down to max_side (the camera rate; every network
-        # here runs at 256 to 320 px, and the VO's cost grows with the pixels).
-        # (With --fov none the whole frame is wanted as it is.)
+        # The published size: the crop, scaled down to max_side (see FramePrepConfig); with
+        # --fov none the whole frame is wanted as it is.
         scaled = self.config.max_side and self.config.fov != FOV_NONE
         scale = min(1.0, self.config.max_side / max(w, h)) if scaled else 1.0
         self._out_size = (max(16, round(w * scale)), max(16, round(h * scale)))

@@ -250,3 +250,14 @@ def test_black_frames_at_the_start_do_not_settle_the_field_of_view():
     out = frames_from(source, captured(black) + captured(frames, 1.0))
     assert out[0].roi_xywh is None  # the light was off: the whole frame, for now
     assert source.prep.detections == 2 and near(out[-1].roi_xywh, BOX)
+
+
+def test_a_new_frame_size_during_the_search_releases_the_held_frames_with_their_own_view():
+    small, _ = processor_frames((720, 480), "octagon", 250, 240, 210, n=3, seed=1)
+    large, _ = processor_frames((1920, 1080), "circle", 700, 540, 480, n=8, seed=2)
+    prep = FramePrep(FramePrepConfig(fov="auto", max_side=None))
+    out = [(t, p) for i, f in enumerate(small + large) for t, p in prep.update(f, None, i)]
+    assert [t for t, _p in out] == list(range(11))  # every frame, once, in order
+    assert all(near(p.roi_xywh, (40, 30, 421, 421), 3) for _t, p in out[:3])
+    assert all(near(p.roi_xywh, (220, 60, 961, 961), 3) for _t, p in out[3:])
+    assert prep.detections == 2
