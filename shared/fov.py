@@ -54,12 +54,13 @@ class FieldOfView:
     def size(self) -> tuple[int, int]:
         return self.mask.shape[1], self.mask.shape[0]
 
-    @property
+    # Both are read for every frame the source prepares: worked out once from the mask (frozen).
+    @functools.cached_property
     def bbox_xywh(self) -> tuple[int, int, int, int]:
         x, y, w, h = cv2.boundingRect((self.mask > 0).astype(np.uint8))
         return int(x), int(y), int(w), int(h)
 
-    @property
+    @functools.cached_property
     def is_whole_frame(self) -> bool:
         return bool((self.mask > 0).all())
 
