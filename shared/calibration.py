@@ -23,10 +23,10 @@ import numpy as np
 
 from shared.camera import LENS_MODELS, Intrinsics
 from shared.errors import ConfigError
+from shared.image_files import image_files
 
 log = logging.getLogger(__name__)
 
-IMAGE_SUFFIXES = {".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff"}
 # Fewer views than this leave the five-plus distortion coefficients and the extrinsics of every
 # view poorly constrained; OpenCV itself accepts fewer and returns nonsense.
 MIN_VIEWS = 5
@@ -134,10 +134,7 @@ def read_images(path: str | Path, every: int | None = None) -> Iterator[tuple[st
     if every is not None and every < 1:
         raise ConfigError(f"--every {every}: must be 1 or more")
     if path.is_dir():
-        files = sorted(p for p in path.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)
-        if not files:
-            raise ConfigError(f"no images ({', '.join(sorted(IMAGE_SUFFIXES))}) in {path}")
-        return _folder_images(files[:: every or 1])
+        return _folder_images(image_files(path)[:: every or 1])
     if not path.is_file():
         raise ConfigError(f"calibration video or folder not found: {path}")
     capture = cv2.VideoCapture(str(path))

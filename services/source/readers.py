@@ -16,11 +16,11 @@ import cv2
 import numpy as np
 
 from shared.errors import BronchovoError, ConfigError
+from shared.image_files import image_files
 from shared.messages import Stream
 
 log = logging.getLogger(__name__)
 
-IMAGE_SUFFIXES = {".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff"}
 JPEG_SUFFIXES = {".jpg", ".jpeg"}
 
 
@@ -61,10 +61,7 @@ def image_folder(folder: str | Path, fps: float) -> Iterator[CapturedImage]:
     folder = Path(folder)
     if not folder.is_dir():
         raise ConfigError(f"image folder not found: {folder}")
-    files = sorted(p for p in folder.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)
-    if not files:
-        raise ConfigError(f"no images ({', '.join(sorted(IMAGE_SUFFIXES))}) in {folder}")
-    return _read_images(files, fps)
+    return _read_images(image_files(folder), fps)
 
 
 def _read_images(files: list[Path], fps: float) -> Iterator[CapturedImage]:
