@@ -350,6 +350,22 @@ def _mirror_maps(mask_bytes: bytes, shape: tuple[int, int]) -> tuple[np.ndarray,
     return sx.reshape(shape).astype(np.float32), sy.reshape(shape).astype(np.float32)
 
 
+def on_valid_pixels(mask: np.ndarray | None, pts: np.ndarray) -> np.ndarray:
+    """Which points (N, 2 px) lie on valid pixels of ``mask``: all when there is no mask, none that
+    is off the image or not finite."""
+    pts = np.asarray(pts, np.float64).reshape(-1, 2)
+    if mask is None:
+        return np.ones(len(pts), bool)
+    h, w = mask.shape
+    ok = np.isfinite(pts).all(axis=1)
+    u = np.zeros(len(pts), int)
+    v = np.zeros(len(pts), int)
+    u[ok], v[ok] = np.round(pts[ok, 0]).astype(int), np.round(pts[ok, 1]).astype(int)
+    ok &= (u >= 0) & (u < w) & (v >= 0) & (v < h)
+    ok[ok] = mask[v[ok], u[ok]] > 0
+    return ok
+
+
 def inner_mask(mask: np.ndarray, margin_px: int) -> np.ndarray:
     """The mask shrunk by ``margin_px``: where a feature's patch lies wholly on valid pixels (a
     corner detector fires on the mask's own edge, which never moves)."""

@@ -6,7 +6,7 @@ import numpy as np
 
 from services.detector.model import LumenDetector
 from services.detector.sort import SortParams, SortTracker
-from shared.fov import fill_invalid
+from shared.fov import fill_invalid, on_valid_pixels
 from shared.messages import Frame, LumenTrack, LumenTracks
 
 
@@ -44,10 +44,10 @@ class DetectorCore:
 
 
 def centres_inside(boxes_xyxy: np.ndarray, mask: np.ndarray) -> np.ndarray:
-    """Which boxes have their centre on a valid pixel of ``mask`` (uint8, 255 valid)."""
+    """Which boxes have their centre on a valid pixel of ``mask`` (uint8, 255 valid); a centre off
+    the image is read at the image's edge (a box may reach past it)."""
     h, w = mask.shape
     boxes = np.asarray(boxes_xyxy, dtype=np.float64).reshape(-1, 4)
-    u = np.clip(np.round((boxes[:, 0] + boxes[:, 2]) / 2), 0, w - 1).astype(int)
-    v = np.clip(np.round((boxes[:, 1] + boxes[:, 3]) / 2), 0, h - 1).astype(int)
-    ok = np.isfinite(boxes).all(1)
-    return ok & (mask[v, u] > 0)
+    centres = np.column_stack([(boxes[:, 0] + boxes[:, 2]) / 2, (boxes[:, 1] + boxes[:, 3]) / 2])
+    centres = np.clip(centres, 0, [w - 1, h - 1])
+    return np.isfinite(boxes).all(1) & on_valid_pixels(mask, centres)

@@ -23,6 +23,8 @@ import dataclasses
 import cv2
 import numpy as np
 
+from shared.fov import on_valid_pixels
+
 BACKENDS = ("orb", "sift", "flow")
 
 
@@ -52,19 +54,6 @@ KLT_PARAMS = dict(
 # view's own edge (static, so it drags the VO towards no motion), and a KLT window or ORB patch
 # that reaches the black measures the mask, not the scene. The KLT window is 21 px, ORB's 15 px.
 FEATURE_MARGIN_PX = 10
-
-
-def on_mask(mask: np.ndarray | None, pts: np.ndarray) -> np.ndarray:
-    """Which points lie on valid pixels of ``mask`` (all of them when there is no mask)."""
-    pts = np.asarray(pts, np.float64).reshape(-1, 2)
-    if mask is None:
-        return np.ones(len(pts), bool)
-    h, w = mask.shape
-    u = np.round(pts[:, 0]).astype(int)
-    v = np.round(pts[:, 1]).astype(int)
-    ok = (u >= 0) & (u < w) & (v >= 0) & (v < h)
-    ok[ok] = mask[v[ok], u[ok]] > 0
-    return ok
 
 
 def track_klt(prev: np.ndarray, gray: np.ndarray, pts: np.ndarray, fb_max_px: float):
@@ -202,7 +191,7 @@ class FlowMatcher:
             p1, ok = track_klt(self._prev, gray, self._alive_pts, self.fb_max_px)
             h, w = gray.shape
             ok &= (p1[:, 0] >= 0) & (p1[:, 0] < w) & (p1[:, 1] >= 0) & (p1[:, 1] < h)
-            ok &= on_mask(self._usable_mask(gray), p1)  # a track that slid onto the mask is lost
+            ok &= on_valid_pixels(self._usable_mask(gray), p1)  # a track that slid onto the mask is lost
             self._alive_idx, self._alive_pts = self._alive_idx[ok], p1[ok].astype(np.float32)
         self._prev = gray
         return Matches(self._alive_idx, self._ref_pts[self._alive_idx], self._alive_pts.copy())

@@ -34,7 +34,8 @@ from typing import Literal
 import cv2
 import numpy as np
 
-from services.vo.features import on_mask, sample_depth, track_klt
+from services.vo.features import sample_depth, track_klt
+from shared.fov import on_valid_pixels
 
 
 @dataclasses.dataclass(frozen=True)
@@ -97,7 +98,7 @@ class LoomingEstimator:
             return LoomingCue(0.0, 0.0, None, 0, False)
         p0 = found.reshape(-1, 2).astype(np.float32)
         p1, ok = track_klt(prev, gray, p0, c.fb_max_px)
-        ok &= on_mask(mask, p1)  # only the scene's own pixels loom
+        ok &= on_valid_pixels(mask, p1)  # only the scene's own pixels loom
         p0, p1 = p0[ok].astype(np.float64), p1[ok].astype(np.float64)
         if len(p0) < c.min_features:
             return LoomingCue(0.0, 0.0, None, len(p0), False)

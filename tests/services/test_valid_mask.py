@@ -149,3 +149,10 @@ def test_looming_uses_only_pixels_inside_the_mask():
     plain = LoomingEstimator(frames[0].K)
     plain.update(grays[0], 0.0)
     assert 0 < cue.n_features < plain.update(grays[1], 0.04).n_features
+
+
+def test_a_box_that_is_not_finite_is_not_inside():
+    from services.detector.core import centres_inside
+
+    boxes = np.array([[90.0, 90, 110, 110], [np.nan, 0, 10, 10], [-40.0, 95, -20, 105]])
+    assert list(centres_inside(boxes, circle_mask())) == [True, False, False]
