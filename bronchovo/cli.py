@@ -90,6 +90,12 @@ def _add_up(sub) -> None:
         "simulated airway of a sim:SEED source, as `sim sequence` writes it to airway.json",
     )
     p.add_argument("--target", default=None, metavar="X,Y,Z", help="with --airway: a target in map mm")
+    p.add_argument(
+        "--start-view",
+        default=None,
+        choices=("head", "face", "unknown"),
+        help="with --airway: how the scope is held at the start (the observer's --start-view; default head)",
+    )
     p.add_argument("--dry-run", action="store_true", help="print the exact commands and exit")
 
 
@@ -143,6 +149,8 @@ def _cmd_up(args) -> int:
         observer_args += ["--airway", airway]
     if args.target:
         observer_args += ["--target", args.target]
+    if args.start_view:
+        observer_args += ["--start-view", args.start_view]
     service_args = {"observer": tuple(observer_args)}
     if airway:
         service_args["recorder"] = ("--airway", airway)

@@ -175,6 +175,23 @@ class AirwayMap:
     def leaves(self) -> list[int]:
         return [b.id for b in self.branches if not b.children]
 
+    def patient_right(self) -> np.ndarray | None:
+        """The patient's right as a unit vector in the map's frame, or None when the map cannot say.
+
+        From the frame's name where it gives patient directions (``"sim"``, ``"LPS"``,
+        ``"RAS"``, ...), else from the main bronchi's labels (RMB's far end against
+        LMB's). This is what lets the default registration use the view a clinician
+        starts in (see ``services/observer/map_localiser.Registration.default``).
+        """
+        axes = frame_axes(self.frame)
+        if axes is not None:
+            return axes[0]
+        if "RMB" not in self._by_label or "LMB" not in self._by_label:
+            return None
+        d = self.by_label("RMB").end_mm - self.by_label("LMB").end_mm
+        norm = float(np.linalg.norm(d))
+        return d / norm if norm > 1e-9 else None
+
     def by_label(self, label: str) -> MapBranch:
         try:
             return self.branches[self._by_label[label]]

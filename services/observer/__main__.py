@@ -89,6 +89,15 @@ def build_parser():
         help="with --airway: point pairs instead of the default start (in the trachea, looking down it), "
         'as JSON {"world": [[x,y,z], ...], "map": [[x,y,z], ...]}, at least 3 pairs',
     )
+    parser.add_argument(
+        "--start-view",
+        default="head",
+        choices=("head", "face", "unknown"),
+        help="with --airway: how the scope is held at the start, which gives the roll about the trachea. "
+        "head (default): the standard view from the patient's head, anterior up and the patient's right "
+        "on the image's right; face: facing the patient, turned half a turn; unknown: the roll is found "
+        "at the first carina (less reliable: two main bronchi that look alike can swap)",
+    )
     return parser
 
 
@@ -129,15 +138,24 @@ def build_navigator(args):
         for flag in ("target", "registration", "airway_surface"):
             if getattr(args, flag) is not None:
                 raise ConfigError(f"--{flag.replace('_', '-')} needs --airway")
+        if args.start_view != "head":
+            raise ConfigError("--start-view needs --airway")
         return None
+    from services.observer.map_localiser import MapLocaliserConfig
     from services.observer.map_mode import MapNavigator
     from shared.airway_map import AirwayMap
 
     airway = AirwayMap.load(args.airway, surface=args.airway_surface)
     target = None if args.target is None else parse_point(args.target, "--target")
     registration = None if args.registration is None else read_registration(args.registration, airway)
-    log.info("observer: localising in the airway map %s (%d branches)", args.airway, len(airway))
-    return lambda: MapNavigator(airway, target, registration=registration)
+    config = MapLocaliserConfig(start_view=args.start_view)
+    log.info(
+        "observer: localising in the airway map %s (%d branches), start view %s",
+        args.airway,
+        len(airway),
+        args.start_view if registration is None else "from point pairs",
+    )
+    return lambda: MapNavigator(airway, target, config=config, registration=registration)
 
 
 def checkpoint_path(args, env: Mapping[str, str] | None = None) -> Path | None:

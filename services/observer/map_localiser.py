@@ -66,6 +66,7 @@ scope at the start (``VoPose.T_world_cam``).
 from __future__ import annotations
 
 import dataclasses
+import logging
 import math
 from typing import Any
 
@@ -73,6 +74,8 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from shared.airway_map import AirwayMap
+
+log = logging.getLogger(__name__)
 
 Status = str  # "ok", "ambiguous" or "lost"
 
@@ -89,6 +92,8 @@ class MapLocaliserConfig:
     start_s_sigma_mm: float = 3.0  # how well "just inside" is known
     start_offset_frac: float = 0.25  # of the radius: a start near the axis, not at the wall
     start_tilt_rad: float = 0.05  # how far "looking down it" may be off the trachea's axis
+    start_view: str = "head"  # the view the clinician starts in (START_VIEWS): the roll about the trachea
+    start_roll_sigma_rad: float = 0.35  # how well that view is held (20 degrees)
     # Motion noise.
     speed_sigma_frac: float = 0.15  # looming speed error, a fraction of the speed
     speed_sigma_mm_s: float = 0.4  # and an absolute floor (pauses still wobble)
@@ -101,8 +106,20 @@ class MapLocaliserConfig:
     speed_walk_mm_s2: float = 1.5  # how fast a particle's own speed wanders with no looming cue
     blind_speed_mm_s: float = 3.0  # the spread of speeds a blind particle may take (operator: 2-6)
     offset_walk_mm: float = 0.6  # per sqrt(s): lateral drift the VO does not see
-    rot_walk_rad: float = 0.01  # per sqrt(s): the VO's rotation drift per particle
+    jump_per_s: float = 0.2  # share of the particles a second that jump along the airway
+    jump_sigma_mm: float = 8.0  # by this much (normal)
+    # The VO's rotation error, measured on bench navigation's recordings against the truth: per frame
+    # (10 fps) a median of 0.3 degrees when it barely turns, growing with the turn (0.5 at 1-2 degrees,
+    # 1.0 at 4-8, p90 4); so each step's noise is a walk plus a share of the VO's own turn.
+    rot_walk_rad: float = 0.016  # per sqrt(s): the VO's rotation noise per particle
+    rot_turn_frac: float = 0.3  # and this share of the VO's turn on the step
     rot_walk_blind_rad: float = 0.06  # per sqrt(s) while the VO is not tracking
+    # A VO that turns more than this on one step is not believed (seen: re-initialisations that jump
+    # by 25 degrees); nor is its step across frames it did not track (seen: off by as much as the true
+    # turn, or more). The particles' cameras then hold their orientation, with the blind walk.
+    vo_max_turn_rad_s: float = 1.4  # 80 degrees a second (8 a frame at 10 fps; the sim's tip turns <= 45)
+    heading_reset_per_s: float = 0.3  # share of the particles a second turned toward the heading
+    heading_reset_max_rad: float = 0.2  # by at most this much
     # Measurement model.
     ray_sigma_rad: float = 0.12  # a lumen ray's spread around the predicted opening (~7 deg)
     heading_sigma_rad: float = 0.15  # the heading against the predicted one (it mixes the lumens)
@@ -116,6 +133,13 @@ class MapLocaliserConfig:
     ray_sigma_near_rad: float = 0.15  # added to ray_sigma_rad at the carina itself
     near_carina_radii: float = 2.0  # (growing from this many parent radii before the branch end)
     ray_outlier: float = 0.05  # floor of a ray's likelihood: a false or misplaced detection
+    # Each lumen's median depth (the heading's ray weight) against the distance to the opening it is
+    # read as: an absolute cue of how far the next carina is, which the looming speed (off by 0.5x
+    # to 1.3x by sequence on the sim) and the rays' directions cannot give.
+    lumen_depth_power: float = 1.0
+    lumen_depth_sigma_log: float = 0.5  # (MAD 0.15 on the fit; 0.25 lost more carinas than 0.5 on the bench)
+    lumen_depth_floor_mm: float = 14.0  # the median depth of a box right at its opening
+    lumen_depth_outlier: float = 0.1
     # A child opening's centre is seen this many child radii into it near the carina (within
     # depth_near_radii parent radii of the branch end), and child_depth_far_radii from depth_far_radii
     # away or more, linearly between: fitted on sim evaluation seeds 300, 304 and 309, the measured
@@ -168,20 +192,33 @@ def _orthonormal(axis: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return e1, np.cross(axis, e1)
 
 
+# The views a clinician starts in, as the roll about the trachea of the image's axes against the
+# patient's: "head" (the operator at the patient's head: the image's up is anterior, the patient's
+# right on the image's right, as the simulator's operator starts) and "face" (facing the patient:
+# turned half a turn). "unknown": the roll is left to the first carina.
+START_VIEWS: dict[str, float | None] = {"head": 0.0, "face": math.pi, "unknown": None}
+
+
 @dataclasses.dataclass(frozen=True, eq=False)
 class Registration:
     """``T_map_world``: where the estimator's world (the VO's, x along the scope at the start) sits in
     the map.
 
-    ``roll_known`` says whether the rotation about the world x axis is known: in
-    the default registration it is not (nobody knows how the scope is rolled in
-    the patient at the start) and the filter spreads its particles over it, to be
-    fixed at the first carina, where the two main bronchi's openings are seen.
+    ``roll_known`` says whether the rotation about the world x axis is known to within
+    ``roll_sigma_rad``. In the default registration it is known from the view the clinician
+    starts in (``START_VIEWS``: bronchoscopists start with the scope held in the standard
+    orientation, and a robotic scope knows its roll), to within a generous 20 degrees that the
+    first carina then refines. With ``view="unknown"`` (or a map that gives no patient
+    directions) it is not, and the filter spreads its particles over the whole turn, to be
+    fixed at the first carina, where the two main bronchi's openings are seen; two bronchi that
+    look alike from the trachea leave a mirror reading there that can take the wrong lung (seen
+    on ``bench navigation``: the ``map_unknown_roll`` row).
     """
 
     T_map_world: np.ndarray
     roll_known: bool = False
     source: str = "default"
+    roll_sigma_rad: float = 0.05  # the spread of the roll when it is known
 
     def __post_init__(self) -> None:
         T = np.asarray(self.T_map_world, dtype=np.float64)
@@ -190,20 +227,41 @@ class Registration:
         R = T[:3, :3]
         if not np.allclose(R.T @ R, np.eye(3), atol=1e-6) or np.linalg.det(R) < 0:
             raise ValueError("T_map_world's rotation must be a proper rotation")
+        if not (math.isfinite(self.roll_sigma_rad) and self.roll_sigma_rad >= 0):
+            raise ValueError("roll_sigma_rad must be finite and non-negative")
         object.__setattr__(self, "T_map_world", T)
 
     @classmethod
-    def default(cls, airway: AirwayMap, entry_mm: float = 5.0) -> Registration:
+    def default(
+        cls, airway: AirwayMap, entry_mm: float = 5.0, view: str = "head", roll_sigma_rad: float = 0.35
+    ) -> Registration:
         """The clinician's start: just inside the trachea (``entry_mm`` past its first centreline point),
-        looking down it. World x is the trachea's tangent there; the roll about it is unknown."""
+        looking down it, in ``view`` (a ``START_VIEWS`` key). World x is the trachea's tangent there;
+        world y is the image's right at the start and world z its down (the VO's world)."""
+        if view not in START_VIEWS:
+            raise ValueError(f"view {view!r}: expected one of {', '.join(START_VIEWS)}")
         trachea = airway[airway.root]
         point, tangent, _r = airway.point_at(trachea.id, entry_mm)
         tangent = np.asarray(tangent, float) / np.linalg.norm(tangent)
-        e1, e2 = _orthonormal(tangent)
         T = np.eye(4)
-        T[:3, :3] = np.column_stack([tangent, e1, e2])
         T[:3, 3] = point
-        return cls(T, roll_known=False, source="default")
+        roll = START_VIEWS[view]
+        right = airway.patient_right() if roll is not None else None
+        if right is not None:
+            right = right - (right @ tangent) * tangent
+            right = right / np.linalg.norm(right) if np.linalg.norm(right) > 1e-6 else None
+        if right is None:
+            if roll is not None:
+                log.warning("airway map %s gives no patient directions: the start roll is left open", airway)
+            e1, e2 = _orthonormal(tangent)
+            T[:3, :3] = np.column_stack([tangent, e1, e2])
+            return cls(T, roll_known=False, source="default (roll unknown)")
+        # Image right = the patient's right, image down = posterior (= tangent x right, the trachea
+        # running inferior), then turned by the view's roll about the trachea.
+        e1, e2 = right, np.cross(tangent, right)
+        c, s = math.cos(roll), math.sin(roll)
+        T[:3, :3] = np.column_stack([tangent, c * e1 + s * e2, -s * e1 + c * e2])
+        return cls(T, roll_known=True, source=f"default ({view} view)", roll_sigma_rad=roll_sigma_rad)
 
     @classmethod
     def from_point_pairs(cls, world_pts: np.ndarray, map_pts: np.ndarray) -> Registration:
@@ -423,7 +481,9 @@ class MapLocaliser:
     ) -> None:
         self.airway = airway
         self.config = config
-        self.registration = registration or Registration.default(airway, config.start_s_mm)
+        self.registration = registration or Registration.default(
+            airway, config.start_s_mm, config.start_view, config.start_roll_sigma_rad
+        )
         self.geo = _Geometry(airway, config)
         self.rng = np.random.default_rng(seed)
         self._init_particles()
@@ -431,6 +491,7 @@ class MapLocaliser:
         self.last_measured_s: float | None = None  # observer time of the last step with any measurement
         self.R_world_cam_vo: np.ndarray | None = None  # the VO's last orientation
         self.p_world_vo: np.ndarray | None = None  # and position (VO units)
+        self.vo_continuous = False  # whether the last step had the VO's pose (so this step's is a step)
         self.vo_scale = math.nan  # mm per VO unit, learnt from frames with both cues
         self.w_slow = math.nan
         self.w_fast = math.nan
@@ -456,7 +517,11 @@ class MapLocaliser:
         _, tan, rad = self.geo.at(self.b, self.s)
         self.o = self._perpendicular(rng.normal(0.0, c.start_offset_frac * rad[0] / 2, (n, 3)), tan)
         # R_map_world: the registration, rolled about the world x axis (unknown roll) and tilted a little.
-        roll = rng.uniform(-math.pi, math.pi, n) if not reg.roll_known else rng.normal(0.0, 0.05, n)
+        roll = (
+            rng.uniform(-math.pi, math.pi, n)
+            if not reg.roll_known
+            else rng.normal(0.0, reg.roll_sigma_rad, n)
+        )
         rotvec = np.zeros((n, 3))
         rotvec[:, 0] = roll
         tilt = rng.normal(0.0, c.start_tilt_rad, (n, 2))
@@ -509,7 +574,9 @@ class MapLocaliser:
                 self._reinject(c.reinject_after_blind, spread_s=True)
             self.blind = False
             self.last_measured_s = t_s
-            self._weight(dt, d, rays, ids)
+            if d is not None:
+                self._turn_toward_heading(d, dt)
+            self._weight(dt, d, rays, ids, weights)
         elif gap > c.blind_after_s:
             self.blind = True
         self._clamp_to_wall()
@@ -530,10 +597,10 @@ class MapLocaliser:
             return np.zeros((0, 3)), np.zeros(0, np.int64), np.zeros(0)
         if len(ids) != len(rays):
             ids = np.full(len(rays), -1, np.int64)
-        if len(w) != len(rays):
-            w = np.ones(len(rays))
+        if len(w) != len(rays):  # no weights: no lumen depths (NaN), the rays still count
+            w = np.full(len(rays), np.nan)
         norm = np.linalg.norm(rays, axis=1)
-        ok = np.isfinite(rays).all(1) & (norm > 1e-9) & np.isfinite(w)
+        ok = np.isfinite(rays).all(1) & (norm > 1e-9)
         rays = rays[ok] / norm[ok, None]
         ok2 = rays[:, 2] > 0  # a ray through the image looks forward
         return rays[ok2], ids[ok][ok2], w[ok][ok2]
@@ -542,20 +609,33 @@ class MapLocaliser:
         self, dt: float, T_vo: np.ndarray | None, d: np.ndarray | None, speed: float | None
     ) -> None:
         c, rng, n = self.config, self.rng, self.config.n_particles
-        # The VO's step, in its world: rotation carried exactly, translation as a direction.
+        # The VO's step, in its world: rotation carried (with noise that grows with the turn), translation
+        # as a direction; a step it did not track, or an implausible turn, is not believed (see config).
         step_world = None
         vo_ok = T_vo is not None
+        turn_sigma, hold = 0.0, False
         if vo_ok:
-            if self.p_world_vo is not None:
-                step_world = T_vo[:3, 3] - self.p_world_vo
+            if self.R_world_cam_vo is not None:
+                dR = self.R_world_cam_vo.T @ T_vo[:3, :3]
+                turn = math.acos(float(np.clip((np.trace(dR) - 1.0) / 2.0, -1.0, 1.0)))
+                hold = not self.vo_continuous or turn > c.vo_max_turn_rad_s * max(dt, 1.0 / 30.0)
+                if hold:
+                    # Each particle's camera stays where it was: R_map_world R_old = R'_map_world R_new.
+                    self.R = self.R @ (self.R_world_cam_vo @ T_vo[:3, :3].T)
+                else:
+                    turn_sigma = c.rot_turn_frac * turn
+                    if self.p_world_vo is not None:
+                        step_world = T_vo[:3, 3] - self.p_world_vo
             self.R_world_cam_vo = T_vo[:3, :3].copy()
             self.p_world_vo = T_vo[:3, 3].copy()
+        self.vo_continuous = vo_ok
         if dt <= 0:
             return
         R_vo = self.R_world_cam_vo if self.R_world_cam_vo is not None else self._R_vo_start()
         self.log_kappa = self.log_kappa + rng.normal(0.0, c.kappa_walk_log * math.sqrt(dt), n)
-        # Orientation drift of each particle's registration.
-        sig = (c.rot_walk_rad if vo_ok else c.rot_walk_blind_rad) * math.sqrt(dt)
+        # Orientation noise of each particle's registration.
+        walk = (c.rot_walk_rad if vo_ok and not hold else c.rot_walk_blind_rad) * math.sqrt(dt)
+        sig = math.hypot(walk, turn_sigma)
         self.R = self.R @ Rotation.from_rotvec(rng.normal(0.0, sig, (n, 3))).as_matrix()
         forward_map = self.R @ R_vo[:, 2]  # each particle's camera axis in the map (N, 3)
         # Speed: the looming cue (metric, signed along the optical axis), or the VO scaled by mm/VO unit.
@@ -597,6 +677,13 @@ class MapLocaliser:
             self.o + (move - ds[:, None] * tan) + rng.normal(0.0, c.offset_walk_mm * math.sqrt(dt), (n, 3))
         )
         self.s = self.s + ds
+        # A few particles a second jump along the airway. The speed cues fail for seconds at a time
+        # (seen: the looming cue at or below zero while the scope goes on at 5 mm/s through a carina),
+        # and a cloud that only follows them never reaches where the scope went, however much better
+        # that place fits (seen: +1.5 log-likelihood a frame for 7 s). The jumps keep a few particles
+        # there; the weights then decide.
+        jump = rng.random(n) < min(1.0, c.jump_per_s * dt)
+        self.s[jump] += rng.normal(0.0, c.jump_sigma_mm, int(jump.sum()))
         self._cross_branches(d, forward_map)
         _, tan, _ = self.geo.at(self.b, self.s)
         self.o = self._perpendicular(self.o, tan)
@@ -647,7 +734,8 @@ class MapLocaliser:
         return self.R @ R_vo
 
     def _predicted(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """Each particle's predicted lumens in the map: (positions (N,3), rays (N, K+1, 3), mask, p_visible).
+        """Each particle's predicted lumens in the map: (positions (N,3), rays (N, K+1, 3), mask, p_visible,
+        distances (N, K+1) mm).
 
         Slot 0 is the far lumen of the particle's branch; slots 1..K its children's openings.
         """
@@ -671,14 +759,47 @@ class MapLocaliser:
         mask = np.concatenate([np.ones((len(p), 1), bool), geo.children[self.b] >= 0], axis=1)
         x = (to_end - c.visible_radii * r_end) / (c.visible_width_radii * r_end)
         p_vis = np.where(geo.n_children[self.b] > 0, 1.0 / (1.0 + np.exp(np.clip(x, -30, 30))), 0.0)
-        return p, rays, mask, p_vis
+        return p, rays, mask, p_vis, dist
 
-    def _weight(self, dt: float, d: np.ndarray | None, rays: np.ndarray, ids: np.ndarray) -> None:
+    def _turn_toward_heading(self, d: np.ndarray, dt: float) -> None:
+        """Sensor resetting (Lenser and Veloso 2000) for the orientation: a few particles a second have
+        their camera turned, about their own position, so that the measured heading points where they
+        expect the airway ahead; the rest keep the VO's orientation.
+
+        The VO's rotation fails in bursts (seen: 25 to 35 degrees off within two seconds of a fast
+        turn, or across a re-initialisation) that no walk of the particles covers; the heading, which
+        needs no history, brings such a cloud back within a few frames, and the weights then judge
+        the turned particles like any other.
+        """
+        c, rng, n = self.config, self.rng, self.config.n_particles
+        k = int(rng.binomial(n, min(1.0, c.heading_reset_per_s * dt)))
+        if k <= 0:
+            return
+        idx = rng.choice(n, size=k, replace=False)
+        _p, pred, _mask, p_vis, _dist = self._predicted()
+        # Where the particle expects the heading: its far lumen, or between its children's openings.
+        kids = np.where((self.geo.children[self.b[idx]] >= 0)[..., None], pred[idx, 1:], 0.0).sum(1)
+        nk = np.linalg.norm(kids, axis=1, keepdims=True)
+        kids = np.where(nk > 1e-9, kids / np.maximum(nk, 1e-9), pred[idx, 0])
+        want = np.where((p_vis[idx] > 0.5)[:, None], kids, pred[idx, 0])
+        have = self._R_map_cam()[idx] @ d
+        axis = np.cross(have, want)
+        sin = np.linalg.norm(axis, axis=1)
+        ang = np.arctan2(sin, np.einsum("ij,ij->i", have, want))
+        # Only small turns: a large one would put the particle on another reading of the view (the
+        # other child's axis, a mirror roll) that the VO's orientation, not the heading, must rule out.
+        ang = np.where(ang <= c.heading_reset_max_rad, ang, 0.0)
+        turn = Rotation.from_rotvec(axis / np.maximum(sin, 1e-12)[:, None] * ang[:, None]).as_matrix()
+        self.R[idx] = turn @ self.R[idx]  # turned in the map, about the particle's own camera centre
+
+    def _weight(
+        self, dt: float, d: np.ndarray | None, rays: np.ndarray, ids: np.ndarray, ray_weights: np.ndarray
+    ) -> None:
         c = self.config
         if d is None and len(rays) == 0:
             return
         R_mc = self._R_map_cam()
-        _p, pred, mask, p_vis = self._predicted()
+        _p, pred, mask, p_vis, pred_dist = self._predicted()
         # Near a carina the openings' centres are poorly modelled (seen: 6-20 deg off within 2 radii),
         # so the rays' spread widens there rather than letting model error decide the branch.
         to_end_r = (self.geo.length[self.b] - self.s) / self.geo.end_radius[self.b]
@@ -697,12 +818,22 @@ class MapLocaliser:
             rays_map = np.einsum("nij,mj->nmi", R_mc, rays)  # (N, M, 3)
             cos = np.einsum("nmi,nki->nmk", rays_map, pred)  # (N, M, K+1)
             cos_far = cos[:, :, 0]
-            cos_kids = np.where(kid_mask[:, None, :], cos, -1.0).max(2)
+            kid_cos = np.where(kid_mask[:, None, :], cos, -2.0)
+            kid_slot = kid_cos.argmax(2)  # (N, M): the opening each ray is read as
+            cos_kids = np.take_along_axis(kid_cos, kid_slot[..., None], 2)[..., 0]
             cos_kids = np.where(n_kids[:, None] > 0, cos_kids, cos_far)
+            kid_slot = np.where(n_kids[:, None] > 0, kid_slot, 0)
             floor = c.ray_outlier
             temper = c.ray_power / math.sqrt(m)  # m rays of one frame are not m independent looks
             loglik_far += temper * np.log((1 - floor) * np.exp(kap_r * (cos_far - 1)) + floor).sum(1)
             loglik_kids += temper * np.log((1 - floor) * np.exp(kap_r * (cos_kids - 1)) + floor).sum(1)
+            if c.lumen_depth_power > 0:
+                seen = self._lumen_depths(ray_weights)
+                far_dist = np.broadcast_to(pred_dist[:, :1], kid_slot.shape)
+                kid_dist = np.take_along_axis(pred_dist, kid_slot, 1)
+                temper_d = c.lumen_depth_power / math.sqrt(m)
+                loglik_far += temper_d * self._depth_loglik(seen, far_dist)
+                loglik_kids += temper_d * self._depth_loglik(seen, kid_dist)
             loglik_far += math.log(self._count_p(m, 1))
             count_kids = np.array([self._count_p(m, k) for k in range(self.geo.kmax + 1)])
             loglik_kids += np.log(count_kids[np.maximum(n_kids, 1)])
@@ -728,6 +859,31 @@ class MapLocaliser:
         # each frame counts as only a part of an independent look: the filter commits over seconds.
         loglik = c.likelihood_power * loglik + self._track_votes(ids)
         self._apply(loglik, dt)
+
+    def _lumen_depths(self, ray_weights: np.ndarray) -> np.ndarray:
+        """Each lumen's median depth in its box, mm, from the heading's weight 1/(eps + median depth);
+        NaN where the weight gives none."""
+        w = np.asarray(ray_weights, dtype=np.float64)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            depth = 1.0 / w
+        return np.where(np.isfinite(depth) & (depth > 0.5) & (depth < 500.0), depth, np.nan)
+
+    def _depth_loglik(self, seen_mm: np.ndarray, predicted_mm: np.ndarray) -> np.ndarray:
+        """Sum over lumens of the robust log-likelihood of each box's median depth given the distance
+        to the opening it is read as (N, M) -> (N,).
+
+        A box's median depth is not the distance to the opening's centre: close to an opening the box
+        holds the airway beyond it, so the median levels off at about ``lumen_depth_floor_mm`` (fitted
+        on sim seeds 300, 301, 304, 309 and 318 against the truth's distances: the median depth is
+        about ``sqrt(distance^2 + 14^2)``, in log within 0.15 MAD).
+        """
+        if np.isnan(seen_mm).all():
+            return np.zeros(predicted_mm.shape[0])
+        c = self.config
+        model = np.sqrt(predicted_mm**2 + c.lumen_depth_floor_mm**2)
+        z = (np.log(seen_mm)[None, :] - np.log(model)) / c.lumen_depth_sigma_log
+        lik = (1 - c.lumen_depth_outlier) * np.exp(-0.5 * z * z) + c.lumen_depth_outlier
+        return np.where(np.isnan(z), 0.0, np.log(lik)).sum(1)
 
     def _count_p(self, m: int, k: int) -> float:
         c = self.config
@@ -879,7 +1035,7 @@ class MapLocaliser:
             return
         w = np.exp(self.logw[sel])
         R_mc = self._R_map_cam()[sel]
-        p, _pred, _mask, _pv = self._predicted()
+        p, _pred, _mask, _pv, _dist = self._predicted()
         p = p[sel]
         kids = geo.children[bi]
         kids = kids[kids >= 0]
@@ -979,6 +1135,7 @@ class MapLocaliser:
             "last_measured_s": self.last_measured_s,
             "R_world_cam_vo": opt(self.R_world_cam_vo),
             "p_world_vo": opt(self.p_world_vo),
+            "vo_continuous": self.vo_continuous,
             "vo_scale": None if math.isnan(self.vo_scale) else self.vo_scale,
             "w_slow": None if math.isnan(self.w_slow) else self.w_slow,
             "w_fast": None if math.isnan(self.w_fast) else self.w_fast,
@@ -990,6 +1147,7 @@ class MapLocaliser:
                 "T_map_world": self.registration.T_map_world.tolist(),
                 "roll_known": self.registration.roll_known,
                 "source": self.registration.source,
+                "roll_sigma_rad": self.registration.roll_sigma_rad,
             },
         }
 
@@ -1000,7 +1158,14 @@ class MapLocaliser:
         """A localiser resumed from :meth:`state_dict` (with the same map and config)."""
         reg = d["registration"]
         out = cls(
-            airway, config, Registration(np.array(reg["T_map_world"]), reg["roll_known"], reg["source"])
+            airway,
+            config,
+            Registration(
+                np.array(reg["T_map_world"]),
+                reg["roll_known"],
+                reg["source"],
+                reg.get("roll_sigma_rad", 0.05),
+            ),
         )
         n = len(d["s"])
         if n != config.n_particles:
@@ -1017,6 +1182,7 @@ class MapLocaliser:
         out.last_measured_s = d["last_measured_s"]
         out.R_world_cam_vo = None if d["R_world_cam_vo"] is None else np.array(d["R_world_cam_vo"], float)
         out.p_world_vo = None if d["p_world_vo"] is None else np.array(d["p_world_vo"], float)
+        out.vo_continuous = bool(d.get("vo_continuous", out.p_world_vo is not None))
         out.vo_scale = math.nan if d["vo_scale"] is None else float(d["vo_scale"])
         out.w_slow = math.nan if d["w_slow"] is None else float(d["w_slow"])
         out.w_fast = math.nan if d["w_fast"] is None else float(d["w_fast"])

@@ -3,7 +3,8 @@
 The path follows the centreline from just inside the trachea into the right main bronchus (the
 wider child), the camera looking along it. The measurements are what the perception would give
 there, with seeded noise: the VO's pose (its world is the registration's, in VO units half a mm),
-the lumen rays to the child openings ahead, their weighted mean as the heading, and the looming
+the lumen rays to the child openings ahead, their weights (one over each box's median depth),
+their weighted mean as the heading, and the looming
 speed. The truth is used to make the inputs and to score, never given to the localiser.
 """
 
@@ -14,6 +15,7 @@ import math
 
 import numpy as np
 import pytest
+from scipy.spatial.transform import Rotation
 
 from services.observer.map_localiser import (
     MapEstimate,
@@ -28,6 +30,7 @@ from sim.tree import generate_tree
 FPS = 10.0
 SPEED_MM_S = 4.0
 VO_UNITS_PER_MM = 0.5
+TURN_MM = 5.0  # the camera's turn into a child is spread over twice this
 
 
 @pytest.fixture(scope="module")
@@ -64,25 +67,36 @@ def _openings(airway: AirwayMap, branch: int, p: np.ndarray) -> list[np.ndarray]
     return [q for q in out if np.linalg.norm(q - p) > 1.0]
 
 
-def synthetic_run(airway: AirwayMap, duration_s: float, seed: int = 0, child_index: int = 0):
-    """(truth T_map_cam per frame, true branch per frame, measurement tuples per frame)."""
+def synthetic_run(
+    airway: AirwayMap, duration_s: float, seed: int = 0, child_index: int = 0, speed_gain: float = 1.0
+):
+    """(truth T_map_cam per frame, true branch per frame, measurement tuples per frame); the looming
+    speed reads ``speed_gain`` times the true speed."""
     rng = np.random.default_rng(seed)
     reg = Registration.default(airway)
     trachea = airway[airway.root]
     child = trachea.children[child_index]
     # The route: trachea from 5 mm, then the child; arc length along the route.
     s_route = 5.0 + SPEED_MM_S * np.arange(int(duration_s * FPS)) / FPS
+
+    def on_route(s: float) -> tuple[int, float]:
+        if s <= trachea.length_mm:
+            return trachea.id, s
+        c = airway[child]
+        axis = (c.end_mm - c.start_mm) / c.length_mm
+        entry = float((trachea.end_mm - c.start_mm) @ axis)  # the child starts before the trachea ends
+        return child, s - trachea.length_mm + entry
+
+    def point(s: float) -> np.ndarray:
+        return np.asarray(airway.point_at(*on_route(s))[0])
+
     truth, branches, inputs = [], [], []
     for k, s in enumerate(s_route):
-        if s <= trachea.length_mm:
-            b, s_b = trachea.id, s
-        else:
-            c = airway[child]
-            axis = (c.end_mm - c.start_mm) / c.length_mm
-            entry = float((trachea.end_mm - c.start_mm) @ axis)  # the child starts before the trachea ends
-            b, s_b = child, s - trachea.length_mm + entry
-        p, tan, _r = airway.point_at(b, s_b)
-        R = _frame(np.asarray(tan))
+        b, s_b = on_route(s)
+        p = point(s)
+        # The camera looks along the route smoothed over a few mm, so it turns into the child over
+        # about two seconds, as a steered tip does, not in one frame.
+        R = _frame(point(s + TURN_MM) - point(max(s - TURN_MM, 0.0)))
         if k == 0:
             R = reg.T_map_world[:3, :3] @ R_BODY_CAM  # the start: looking down the trachea, roll 0
         T = np.eye(4)
@@ -100,11 +114,14 @@ def synthetic_run(airway: AirwayMap, duration_s: float, seed: int = 0, child_ind
             rays.append(r / np.linalg.norm(r))
         rays = np.array(rays).reshape(-1, 3)
         rays = rays[rays[:, 2] > 0.05]
-        weights = np.array([1.0 / np.linalg.norm(q - p) for q in targets])[: len(rays)]
+        # The heading's weight is 1 / the box's median depth, which levels off near an opening (the
+        # law the localiser's config states, as fitted to the real perception on the sim).
+        floor = MapLocaliserConfig().lumen_depth_floor_mm
+        weights = np.array([1.0 / math.hypot(np.linalg.norm(q - p), floor) for q in targets])[: len(rays)]
         d = (weights[:, None] * rays).sum(0) if len(rays) else None
         d = d / np.linalg.norm(d) if d is not None else None
         ids = np.arange(len(rays), dtype=np.int64) + (10 if b != trachea.id else 0)
-        speed = SPEED_MM_S * (1 + rng.normal(0.0, 0.05))
+        speed = speed_gain * SPEED_MM_S * (1 + rng.normal(0.0, 0.05))
         inputs.append((k / FPS, T_vo, d, rays, ids, weights, speed))
     return np.array(truth), np.array(branches), inputs
 
@@ -141,8 +158,65 @@ def test_at_the_carina_the_particles_go_into_the_child_whose_lumen_the_heading_f
         assert err.max() < 6.0
 
 
-def test_with_the_default_registration_the_roll_is_open_and_the_estimate_stays_on_the_trachea(airway):
-    loc = MapLocaliser(airway, seed=3)
+def test_with_the_speed_cue_at_half_the_true_speed_the_lumen_depths_keep_the_place_along_the_trachea(airway):
+    """The looming cue is off by 0.5x for whole sequences on the sim; the distance to the carina that
+    each lumen's depth gives is what holds the estimate, and without it the estimate falls behind."""
+    truth, _b, inputs = synthetic_run(airway, 12.0, seed=11, speed_gain=0.5)
+
+    def final_error(config: MapLocaliserConfig) -> float:
+        est = _run(MapLocaliser(airway, config, registration=_known_roll(airway), seed=12), inputs)
+        return float(np.mean(np.linalg.norm(est[-1].position_mm - truth[-1, :3, 3])))
+
+    with_depths = final_error(MapLocaliserConfig())
+    without = final_error(MapLocaliserConfig(lumen_depth_power=0.0, jump_per_s=0.0))
+    assert with_depths < 6.0, with_depths
+    assert without > 2 * with_depths, (without, with_depths)
+
+
+def test_a_vo_that_jumps_on_a_reinitialisation_does_not_turn_the_estimate(airway):
+    """The VO loses track for three frames and comes back turned 25 degrees (seen on the sim); the
+    particles hold their cameras across the gap instead of taking the jump."""
+    truth, _b, inputs = synthetic_run(airway, 8.0, seed=13)
+    jump = Rotation.from_rotvec([0.0, 0.0, math.radians(25.0)]).as_matrix()
+    out = []
+    for i, x in enumerate(inputs):
+        T_vo = x[1]
+        if 40 <= i < 43:
+            T_vo = None
+        elif i >= 43:
+            T_vo = T_vo.copy()
+            T_vo[:3, :3] = jump @ T_vo[:3, :3]
+        out.append((x[0], T_vo, *x[2:]))
+    est = _run(MapLocaliser(airway, registration=_known_roll(airway), seed=14), out)
+    R_err = [e.T_map_cam[:3, :3].T @ t[:3, :3] for e, t in zip(est, truth, strict=True)]
+    deg = [math.degrees(Rotation.from_matrix(R).magnitude()) for R in R_err]
+    assert max(deg[43:]) < 8.0, max(deg[43:])
+
+
+def test_a_vo_whose_rotation_drifts_is_brought_back_by_the_heading(airway):
+    """The VO's orientation drifts 3 degrees a second about the image's x axis; turning a few particles
+    toward the measured heading keeps the estimate's camera within a few degrees of the truth, where
+    without it the error grows with the drift (about 10 degrees after 12 s)."""
+    truth, _b, inputs = synthetic_run(airway, 12.0, seed=15)
+    out = []
+    for x in inputs:
+        T_vo = x[1].copy()
+        T_vo[:3, :3] = T_vo[:3, :3] @ Rotation.from_rotvec([math.radians(3.0) * x[0], 0.0, 0.0]).as_matrix()
+        out.append((x[0], T_vo, *x[2:]))
+
+    def final_error_deg(config: MapLocaliserConfig) -> float:
+        est = _run(MapLocaliser(airway, config, registration=_known_roll(airway), seed=16), out)
+        R = est[-1].T_map_cam[:3, :3].T @ truth[-1, :3, :3]
+        return math.degrees(Rotation.from_matrix(R).magnitude())
+
+    with_resets = final_error_deg(MapLocaliserConfig())
+    assert with_resets < 5.0
+    assert final_error_deg(MapLocaliserConfig(heading_reset_per_s=0.0)) > 2 * with_resets
+
+
+def test_with_an_unknown_start_view_the_roll_is_open_and_the_estimate_stays_on_the_trachea(airway):
+    loc = MapLocaliser(airway, MapLocaliserConfig(start_view="unknown"), seed=3)
+    assert not loc.registration.roll_known
     R_rel = np.einsum("ji,njk->nik", loc.registration.T_map_world[:3, :3], loc.R)
     roll = np.arctan2(R_rel[:, 2, 1], R_rel[:, 1, 1])
     # The particles' roll covers the circle: each quarter holds a fair share.
@@ -246,7 +320,32 @@ def test_the_default_registration_puts_the_world_origin_just_inside_the_trachea(
     p, tan, _r = airway.point_at(trachea.id, 5.0)
     np.testing.assert_allclose(reg.T_map_world[:3, 3], p)
     np.testing.assert_allclose(reg.T_map_world[:3, 0], tan / np.linalg.norm(tan))
-    assert not reg.roll_known
+
+
+def test_the_start_view_sets_the_roll_from_the_patients_right(airway):
+    """Head view: the image's right (world y) is the patient's right and its down (world z) posterior;
+    the face view is that turned half a turn; unknown leaves the roll open."""
+    tan = Registration.default(airway).T_map_world[:3, 0]
+    right = airway.patient_right()
+    right = right - (right @ tan) * tan
+    right /= np.linalg.norm(right)
+    head = Registration.default(airway, view="head")
+    assert head.roll_known and head.roll_sigma_rad == pytest.approx(0.35)
+    np.testing.assert_allclose(head.T_map_world[:3, 1], right, atol=1e-9)
+    np.testing.assert_allclose(head.T_map_world[:3, 2], np.cross(tan, right), atol=1e-9)
+    face = Registration.default(airway, view="face")
+    np.testing.assert_allclose(face.T_map_world[:3, 1], -right, atol=1e-9)
+    assert not Registration.default(airway, view="unknown").roll_known
+    with pytest.raises(ValueError, match="view"):
+        Registration.default(airway, view="sideways")
+
+
+def test_the_patient_right_comes_from_the_frame_or_else_the_main_bronchi(airway):
+    np.testing.assert_allclose(airway.patient_right(), [0.0, 1.0, 0.0])  # the sim frame: RMB toward +y
+    unnamed = AirwayMap(airway.branches, frame="XYZ", source="test")  # a frame that names no directions
+    rmb, lmb = airway.by_label("RMB"), airway.by_label("LMB")
+    expected = (rmb.end_mm - lmb.end_mm) / np.linalg.norm(rmb.end_mm - lmb.end_mm)
+    np.testing.assert_allclose(unnamed.patient_right(), expected)
 
 
 def test_the_config_has_a_particle_count_the_filter_runs_with(airway):

@@ -102,11 +102,23 @@ def test_the_map_aided_estimate_survives_a_checkpoint(airway):
         (["--airway", "/no/airway.json"], "/no/airway.json"),
         (["--target", "1,2,3"], "--target needs --airway"),
         (["--registration", "pairs.json"], "--registration needs --airway"),
+        (["--start-view", "face"], "--start-view needs --airway"),
     ],
 )
 def test_a_bad_map_flag_is_one_configuration_error(flags, says):
     with pytest.raises(ConfigError, match=says):
         build_core(build_parser().parse_args(flags))
+
+
+def test_the_start_view_flag_sets_the_roll_the_localiser_starts_from(airway):
+    """head: the roll known from the standard view; face: half a turn from it; unknown: left open."""
+    regs = {}
+    for view in ("head", "face", "unknown"):
+        core = _core(airway, "--start-view", view)
+        core.update(_vo(0, p=(5.0, 0.0, 0.0), R=R_BODY_CAM), now_s=0.0)
+        regs[view] = core.navigator.localiser.registration
+    assert regs["head"].roll_known and regs["face"].roll_known and not regs["unknown"].roll_known
+    np.testing.assert_allclose(regs["face"].T_map_world[:3, 1], -regs["head"].T_map_world[:3, 1], atol=1e-9)
 
 
 def test_a_bad_target_or_registration_names_the_flag(airway, tmp_path):
