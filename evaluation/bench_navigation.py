@@ -17,7 +17,11 @@ Rows:
   ``services/observer/map_localiser.Registration``);
 - ``observer``: the paper's observer as the observer service builds it from its
   default flags, its world put into the map the same way;
-- ``map``: the map-aided localiser (``services/observer/map_localiser.py``).
+- ``map``: the map-aided localiser (``services/observer/map_localiser.py``), from the default
+  start: in the trachea, in the standard view from the patient's head (the simulator's operator
+  starts so), the roll held to within 20 degrees;
+- ``map_unknown_roll``: the same with the start view unknown (``--start-view unknown``): the roll
+  about the trachea found at the first carina.
 
 Scores, per frame, in the map frame with no alignment: against
 ``SimFrame.T_airway_cam`` (the tip in the airway's own static frame, breathing
@@ -422,12 +426,16 @@ def evaluate(rec: Recorded, config=None) -> dict:
     rows["observer"]["relocalise_s"] = relocalisation_s(
         T_obs_b, [[int(b)] for b in b_obs_b], rec, truth_branch, blackout
     )
-    # The map-aided localiser.
-    T_map, tops, map_s = run_map(rec, airway, messages, config=config)
-    rows["map"] = _scores(T_map, rec, tops, truth_branch)
-    rows["map"]["fps"] = float(1.0 / max(map_s.mean(), 1e-9))
-    T_map_b, tops_b, _ = run_map(rec, airway, messages, blackout, config=config)
-    rows["map"]["relocalise_s"] = relocalisation_s(T_map_b, tops_b, rec, truth_branch, blackout)
+    # The map-aided localiser, from the default start view, and with the roll at the start unknown.
+    from services.observer.map_localiser import MapLocaliserConfig
+
+    config = config or MapLocaliserConfig()
+    for row, cfg in (("map", config), ("map_unknown_roll", dataclasses.replace(config, start_view="unknown"))):
+        T_map, tops, map_s = run_map(rec, airway, messages, config=cfg)
+        rows[row] = _scores(T_map, rec, tops, truth_branch)
+        rows[row]["fps"] = float(1.0 / max(map_s.mean(), 1e-9))
+        T_map_b, tops_b, _ = run_map(rec, airway, messages, blackout, config=cfg)
+        rows[row]["relocalise_s"] = relocalisation_s(T_map_b, tops_b, rec, truth_branch, blackout)
     lobes = sorted({airway[int(b)].lobe for b in truth_branch} - {"trachea", "RMB", "LMB", "BI"})
     return {
         "seed": rec.seed,
@@ -440,7 +448,7 @@ def evaluate(rec: Recorded, config=None) -> dict:
     }
 
 
-ROWS = ("vo", "observer", "map")
+ROWS = ("vo", "observer", "map", "map_unknown_roll")
 MEAN_KEYS = (
     "ate_mm",
     "ate_rmse_mm",

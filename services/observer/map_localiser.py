@@ -120,6 +120,8 @@ class MapLocaliserConfig:
     vo_max_turn_rad_s: float = 1.4  # 80 degrees a second (8 a frame at 10 fps; the sim's tip turns <= 45)
     heading_reset_per_s: float = 0.3  # share of the particles a second turned toward the heading
     heading_reset_max_rad: float = 0.2  # by at most this much
+    heading_reset_after_gap: float = 0.3  # share turned on the step after the VO's gap or jump
+    heading_reset_after_gap_max_rad: float = 0.45  # by at most this much
     # Measurement model.
     ray_sigma_rad: float = 0.12  # a lumen ray's spread around the predicted opening (~7 deg)
     heading_sigma_rad: float = 0.15  # the heading against the predicted one (it mixes the lumens)
@@ -492,6 +494,7 @@ class MapLocaliser:
         self.R_world_cam_vo: np.ndarray | None = None  # the VO's last orientation
         self.p_world_vo: np.ndarray | None = None  # and position (VO units)
         self.vo_continuous = False  # whether the last step had the VO's pose (so this step's is a step)
+        self.vo_held = False  # whether this step's VO rotation was not believed (a gap or a jump)
         self.vo_scale = math.nan  # mm per VO unit, learnt from frames with both cues
         self.w_slow = math.nan
         self.w_fast = math.nan
@@ -575,7 +578,10 @@ class MapLocaliser:
             self.blind = False
             self.last_measured_s = t_s
             if d is not None:
-                self._turn_toward_heading(d, dt)
+                if self.vo_held:  # the orientation is least certain just after the VO's gap or jump
+                    self._turn_toward_heading(d, c.heading_reset_after_gap, c.heading_reset_after_gap_max_rad)
+                else:
+                    self._turn_toward_heading(d, c.heading_reset_per_s * dt, c.heading_reset_max_rad)
             self._weight(dt, d, rays, ids, weights)
         elif gap > c.blind_after_s:
             self.blind = True
@@ -629,6 +635,7 @@ class MapLocaliser:
             self.R_world_cam_vo = T_vo[:3, :3].copy()
             self.p_world_vo = T_vo[:3, 3].copy()
         self.vo_continuous = vo_ok
+        self.vo_held = hold
         if dt <= 0:
             return
         R_vo = self.R_world_cam_vo if self.R_world_cam_vo is not None else self._R_vo_start()
@@ -761,7 +768,7 @@ class MapLocaliser:
         p_vis = np.where(geo.n_children[self.b] > 0, 1.0 / (1.0 + np.exp(np.clip(x, -30, 30))), 0.0)
         return p, rays, mask, p_vis, dist
 
-    def _turn_toward_heading(self, d: np.ndarray, dt: float) -> None:
+    def _turn_toward_heading(self, d: np.ndarray, share: float, max_rad: float) -> None:
         """Sensor resetting (Lenser and Veloso 2000) for the orientation: a few particles a second have
         their camera turned, about their own position, so that the measured heading points where they
         expect the airway ahead; the rest keep the VO's orientation.
@@ -771,8 +778,8 @@ class MapLocaliser:
         needs no history, brings such a cloud back within a few frames, and the weights then judge
         the turned particles like any other.
         """
-        c, rng, n = self.config, self.rng, self.config.n_particles
-        k = int(rng.binomial(n, min(1.0, c.heading_reset_per_s * dt)))
+        rng, n = self.rng, self.config.n_particles
+        k = int(rng.binomial(n, min(1.0, share)))
         if k <= 0:
             return
         idx = rng.choice(n, size=k, replace=False)
@@ -788,7 +795,7 @@ class MapLocaliser:
         ang = np.arctan2(sin, np.einsum("ij,ij->i", have, want))
         # Only small turns: a large one would put the particle on another reading of the view (the
         # other child's axis, a mirror roll) that the VO's orientation, not the heading, must rule out.
-        ang = np.where(ang <= c.heading_reset_max_rad, ang, 0.0)
+        ang = np.where(ang <= max_rad, ang, 0.0)
         turn = Rotation.from_rotvec(axis / np.maximum(sin, 1e-12)[:, None] * ang[:, None]).as_matrix()
         self.R[idx] = turn @ self.R[idx]  # turned in the map, about the particle's own camera centre
 

@@ -22,7 +22,7 @@ def test_every_row_is_scored_in_the_map_frame(tmp_path, monkeypatch):
     )  # fmt: skip
     assert done.returncode == 0, done.stderr
     result = json.loads(out.read_text())
-    assert set(result["mean"]) == {"vo", "observer", "map"}
+    assert set(result["mean"]) == {"vo", "observer", "map", "map_unknown_roll"}
     for row in result["mean"].values():
         for key in ("ate_mm", "within_5mm", "within_10mm", "branch_top1", "fps"):
             assert key in row
