@@ -139,7 +139,10 @@ class MapLocaliserConfig:
     # read as: an absolute cue of how far the next carina is, which the looming speed (off by 0.5x
     # to 1.3x by sequence on the sim) and the rays' directions cannot give.
     lumen_depth_power: float = 1.0
-    lumen_depth_sigma_log: float = 0.5  # (MAD 0.15 on the fit; 0.25 lost more carinas than 0.5 on the bench)
+    # (MAD 0.15 on the fit.) Chosen on bench navigation's 9 procedures and seeds 320-323: 0.25 either
+    # way lost more carinas; 0.5 either way lost one of 320-323 by reading a deep view as far away.
+    lumen_depth_sigma_log: float = 0.35
+    lumen_depth_sigma_deeper_log: float = 0.7  # the same for a box that reads deeper than its model
     lumen_depth_floor_mm: float = 14.0  # the median depth of a box right at its opening
     lumen_depth_outlier: float = 0.1
     # A child opening's centre is seen this many child radii into it near the carina (within
@@ -888,7 +891,11 @@ class MapLocaliser:
             return np.zeros(predicted_mm.shape[0])
         c = self.config
         model = np.sqrt(predicted_mm**2 + c.lumen_depth_floor_mm**2)
-        z = (np.log(seen_mm)[None, :] - np.log(model)) / c.lumen_depth_sigma_log
+        # A box that looks through the opening into the airway beyond reads deeper than its opening
+        # (seen: 60-70 mm at a carina whose openings were 15 mm away), never much shallower, so a
+        # deeper reading costs less than a shallower one.
+        r = np.log(seen_mm)[None, :] - np.log(model)
+        z = r / np.where(r > 0, c.lumen_depth_sigma_deeper_log, c.lumen_depth_sigma_log)
         lik = (1 - c.lumen_depth_outlier) * np.exp(-0.5 * z * z) + c.lumen_depth_outlier
         return np.where(np.isnan(z), 0.0, np.log(lik)).sum(1)
 

@@ -173,6 +173,19 @@ def test_with_the_speed_cue_at_half_the_true_speed_the_lumen_depths_keep_the_pla
     assert without > 2 * with_depths, (without, with_depths)
 
 
+def test_a_lumen_read_deeper_than_its_opening_costs_less_than_one_read_shallower(airway):
+    """A box can look through its opening into the airway beyond (deeper), never much in front of it."""
+    loc = MapLocaliser(airway, seed=0)
+    predicted = np.array([[30.0], [30.0], [30.0]])
+    model = math.hypot(30.0, loc.config.lumen_depth_floor_mm)
+    ll = loc._depth_loglik(np.array([model]), predicted)[0]
+    deeper = loc._depth_loglik(np.array([2.0 * model]), predicted)[0]
+    shallower = loc._depth_loglik(np.array([0.5 * model]), predicted)[0]
+    assert ll > deeper > shallower
+    # No depth (a heading without weights) says nothing.
+    assert loc._depth_loglik(np.array([np.nan]), predicted).tolist() == [0.0, 0.0, 0.0]
+
+
 def test_a_vo_that_jumps_on_a_reinitialisation_does_not_turn_the_estimate(airway):
     """The VO loses track for three frames and comes back turned 25 degrees (seen on the sim); the
     particles hold their cameras across the gap instead of taking the jump."""
