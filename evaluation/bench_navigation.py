@@ -430,7 +430,8 @@ def evaluate(rec: Recorded, config=None) -> dict:
     from services.observer.map_localiser import MapLocaliserConfig
 
     config = config or MapLocaliserConfig()
-    for row, cfg in (("map", config), ("map_unknown_roll", dataclasses.replace(config, start_view="unknown"))):
+    unknown_roll = dataclasses.replace(config, start_view="unknown")
+    for row, cfg in (("map", config), ("map_unknown_roll", unknown_roll)):
         T_map, tops, map_s = run_map(rec, airway, messages, config=cfg)
         rows[row] = _scores(T_map, rec, tops, truth_branch)
         rows[row]["fps"] = float(1.0 / max(map_s.mean(), 1e-9))
