@@ -64,7 +64,7 @@ def build_parser():
         "--max-side",
         type=int,
         default=FramePrepConfig.max_side,
-        help="a larger field of view is scaled down to this many px on its longer side (0: never)",
+        help="a larger field of view is scaled down to this many px squared of valid pixels (0: never)",
     )
     parser.add_argument(
         "--no-overlays", action="store_true", help="do not look for burnt-in graphics to mask"

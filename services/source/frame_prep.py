@@ -8,8 +8,9 @@ What a capture device delivers is not what the stages need. In order, per frame:
 3. undistortion, when the intrinsics carry distortion coefficients: every stage then sees a pinhole
    image with the published K (one remap here instead of a distortion model in each stage);
 4. the field of view (``--fov auto|none|FILE``): found from the first frames, the frame cropped to
-   its bounding box, the intrinsics shifted with the crop; a crop larger than ``--max-side`` (a
-   1080p processor's view is ~1000 px) is scaled down, the intrinsics with it;
+   its bounding box, the intrinsics shifted with the crop; a view with more valid pixels than
+   ``--max-side`` squared (a 1080p processor's view is ~1000 px across) is scaled down, the
+   intrinsics with it;
 5. the overlays: burnt-in graphics on the image, found as static pixels while the scene moves.
 
 The result is the image, its K, the crop in pixels of the frame as received (``roi_xywh``; after
@@ -63,9 +64,12 @@ class FramePrepConfig:
     deinterlace: str = "off"  # auto, on or off
     warmup_frames: int = 8  # frames held to find the field of view from
     overlays: bool = True  # find and mask burnt-in graphics inside the field of view
-    # The published image's longer side at most (scaled down, K with it): the networks run at 256 px,
-    # every figure of the VO was measured at 256 px, and its cost grows with the pixels (bench
-    # clinical: 320 px cost 13 % of the frame rate, 512 px a third).
+    # The published view's valid pixels at most max_side squared (scaled down, K with it): a square
+    # view max_side on a side, a circle's box about 1.13 times that. The networks run at 256 px, every
+    # figure of the VO was measured on 256x256 px of scene, and its cost grows with the pixels. A
+    # budget in pixels rather than in the box's side keeps the scene the VO sees: with the box at
+    # 256 px a circle shows 21 % fewer pixels than the square frame, and the VO scored 1.16x the
+    # plain frames' ATE on bench clinical's seeds 0-3, against 0.75x with the budget.
     max_side: int | None = 256
 
     def __post_init__(self) -> None:
@@ -231,12 +235,13 @@ class FramePrep:
         self._relit_checks = 0
         if self._overlays is not None:
             self._overlays.reset()
-        # The published size: the crop, scaled down to max_side (see FramePrepConfig); with
-        # --fov none the whole frame is wanted as it is.
-        scaled = self.config.max_side and self.config.fov != FOV_NONE
-        scale = min(1.0, self.config.max_side / max(w, h)) if scaled else 1.0
-        self._out_size = (max(16, round(w * scale)), max(16, round(h * scale)))
         mask = None if fov.is_whole_frame else fov.cropped(x, y, w, h).mask
+        # The published size: the crop scaled down so that its valid pixels are at most max_side
+        # squared (see FramePrepConfig); with --fov none the whole frame is wanted as it is.
+        scaled = self.config.max_side and self.config.fov != FOV_NONE
+        valid_px = w * h if mask is None else max(1, int(np.count_nonzero(mask)))
+        scale = min(1.0, self.config.max_side / np.sqrt(valid_px)) if scaled else 1.0
+        self._out_size = (max(16, round(w * scale)), max(16, round(h * scale)))
         if mask is not None and self._out_size != (w, h):
             mask = cv2.resize(mask, self._out_size, interpolation=cv2.INTER_NEAREST)
         self._fov_mask = mask

@@ -39,15 +39,16 @@ def test_a_clinical_layout_is_cropped_masked_and_tracked_through_every_service(t
             by_stream[stream].append(payload)
     frames = [Frame.from_msgpack(p) for p in by_stream[Stream.FRAME]]
     assert len(frames) == 40
-    # The crop is the layout's field of view (px of the processor frame), the frame at most 256 px.
+    # The crop is the layout's field of view (px of the processor frame), scaled to at most 256 x 256
+    # valid pixels.
     x, y, w, h = layout["fov_bbox_xywh"]
     found = frames[0].roi_xywh
     edges = np.abs(np.array([found[0], found[1], found[0] + found[2], found[1] + found[3]])
                    - np.array([x, y, x + w, y + h]))  # fmt: skip
     assert edges.max() <= 3, (found, layout["fov_bbox_xywh"])
-    assert max(frames[0].width, frames[0].height) <= 256
     mask = frames[0].valid_mask()
     assert mask is not None and 0.6 < (mask > 0).mean() < 0.95  # an octagon or circle in its box
+    assert 0.97 * 256 * 256 < np.count_nonzero(mask) < 1.03 * 256 * 256
     by_seq = {f.seq: f for f in frames}
     lumens = [LumenTracks.from_msgpack(p) for p in by_stream[Stream.LUMENS]]
     boxes = [t.box_xyxy for m in lumens for t in m.tracks]

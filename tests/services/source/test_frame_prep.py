@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import cv2
 import numpy as np
 import pytest
@@ -182,21 +184,26 @@ def test_a_bad_deinterlace_mode_is_a_config_error():
         FramePrepConfig(deinterlace="sometimes")
 
 
-def test_a_large_field_of_view_is_scaled_down_and_its_intrinsics_with_it():
+def test_a_large_field_of_view_is_scaled_down_to_the_pixel_budget_and_its_intrinsics_with_it():
     frames, truth = processor_frames((1920, 1080), "circle", 700, 540, 480, n=8)
     calib = Intrinsics(1920, 1080, 1000.0, 1000.0, 700.0, 540.0)
     prep = FramePrep(FramePrepConfig(fov="auto", max_side=480))
     out = [p for f in frames for _t, p in prep.update(f, calib, 0)]
     x, y, w, h = out[0].roi_xywh
     assert near((x, y, w, h), (220, 60, 961, 961), 3)  # the crop, in the frame as received
-    assert out[0].image_bgr.shape[:2] == (480, 480) and out[0].mask.shape == (480, 480)
-    s = 480 / w
+    # Scaled so that the circle holds 480 x 480 valid pixels, as many as a square view 480 px across:
+    # its box is then 480 / sqrt(pi / 4) = 542 px.
+    side = out[0].image_bgr.shape[0]
+    assert out[0].image_bgr.shape[:2] == (side, side) and out[0].mask.shape == (side, side)
+    assert side == pytest.approx(480 / math.sqrt(math.pi / 4), abs=3)
+    assert np.count_nonzero(out[0].mask) == pytest.approx(480 * 480, rel=0.02)
+    s = side / w
     assert out[0].intrinsics.fx == pytest.approx(1000.0 * s, rel=1e-3)
     assert out[0].intrinsics.cx == pytest.approx((700.0 - x + 0.5) * s - 0.5, abs=0.01)
     frame = Frame.from_image(
         out[0].image_bgr, seq=0, stamp_ns=1, K=out[0].intrinsics.K, roi_xywh=out[0].roi_xywh
     )  # the published frame accepts a crop scaled as a whole
-    assert frame.width == 480
+    assert frame.width == side
 
 
 def test_a_file_is_read_ahead_so_no_frame_is_held_back(tmp_path, monkeypatch):
