@@ -151,10 +151,12 @@ def _cache_key(seed: int, duration_s: float, external: bool, width: int, generat
     h.update(f"{CACHE_VERSION}:{seed}:{duration_s}:{external}:{width}:{BREATHING_MM}:{FPS}".encode())
     if generations != 7:
         h.update(f":g{generations}".encode())
-    for name in sorted(os.listdir(models_dir())):  # new weights: new perception outputs
+    # New weights: new perception outputs. Their content, not their file times, so that a fresh clone
+    # of the same weights finds the recordings already made.
+    for name in sorted(os.listdir(models_dir())):
         p = models_dir() / name
         if p.is_file():
-            h.update(f"{name}:{p.stat().st_size}:{int(p.stat().st_mtime)}".encode())
+            h.update(f"{name}:".encode() + hashlib.sha256(p.read_bytes()).digest())
     return h.hexdigest()[:16]
 
 
