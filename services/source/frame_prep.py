@@ -68,8 +68,8 @@ class FramePrepConfig:
     # view max_side on a side, a circle's box about 1.13 times that. The networks run at 256 px, every
     # figure of the VO was measured on 256x256 px of scene, and its cost grows with the pixels. A
     # budget in pixels rather than in the box's side keeps the scene the VO sees: with the box at
-    # 256 px a circle shows 21 % fewer pixels than the square frame, and the VO scored 1.16x the
-    # plain frames' ATE on bench clinical's seeds 0-3, against 0.75x with the budget.
+    # 256 px a circle shows 21 % fewer pixels than the square frame, and the VO scored 1.18x the
+    # plain frames' ATE on bench clinical's seeds 0-7, against 0.92x with the budget.
     max_side: int | None = 256
 
     def __post_init__(self) -> None:
