@@ -10,9 +10,10 @@ better-normalised cues are kept beside it:
 
 - ``rho_rate_median``: median of ``rho_dot / rho`` = ``v_z / Z`` (1/s), free of
   the feature layout but still scaled by the unknown depth;
-- ``speed_mm_s``: median of ``rho_dot * Z / rho`` = ``v_z`` (mm/s), the
-  depth-aware cue, with Z read from the depth service's map of the earlier
-  frame; None without one. (A least-squares fit of the full motion field with
+- ``speed_mm_s``: median of ``rho_dot * Z0 / rho1`` = ``v_z`` (mm/s), the
+  depth-aware cue, with Z0 read from the depth service's map of the earlier
+  frame and rho1 the radius in the later one (``rho_dot * Z0 / rho0`` would read
+  ``v_z * Z0 / Z1``); None without one. (A least-squares fit of the full motion field with
   known depth was tried as well and tracked speed far worse, r 0.25 against
   0.89 on seed 0: the median shrugs off the features whose depth is wrong.)
 
@@ -121,8 +122,11 @@ class LoomingEstimator:
         rate = rho_dot[away] / rho0[away]
         speed = None
         if has_z is not None and (has_z & away).sum() >= c.min_features:
-            # Z along the optical axis, of the feature in the earlier frame: rho_dot Z / rho = v_z.
-            speed = float(np.median(rate[has_z[away]] * z[away & has_z]))
+            # Z0 along the optical axis, of the feature in the earlier frame. rho = f X / Z, so
+            # (rho1 - rho0) / rho1 = 1 - Z1 / Z0 = v_z dt / Z0, and rho_dot Z0 / rho1 = v_z exactly;
+            # dividing by rho0 instead reads v_z Z0 / Z1 (+3 % at 6 mm/s and 10 fps 20 mm away).
+            both = away & has_z & (rho1 > 0)
+            speed = float(np.median(rho_dot[both] / rho1[both] * z[both]))
         return LoomingCue(
             float(np.median(rho_dot[seen])),
             float(np.median(rate)) if rate.size else 0.0,

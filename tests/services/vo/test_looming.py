@@ -62,3 +62,25 @@ def test_no_depth_means_no_metric_cue_and_a_blank_frame_is_invalid(sim_run):
     assert est.update(blank, 0.0) is None
     cue = est.update(blank, 0.1)
     assert not cue.valid and cue.n_features == 0
+
+
+def test_the_depth_aware_cue_is_unbiased_on_a_plane_coming_straight_at_the_camera():
+    """A fronto-parallel textured plane at Z0 = 10 mm, the camera moving 0.6 mm toward it (6 mm/s at
+    10 fps): every feature's image radius grows by Z0 / Z1. The depth of the earlier frame is Z0, so
+    the cue must divide the radial step by the later radius, rho1 (rho_dot Z0 / rho1 = v); dividing by
+    rho0 reads v Z0 / Z1, 6.38 mm/s here."""
+    import cv2
+
+    rng = np.random.default_rng(3)
+    texture = cv2.GaussianBlur(rng.uniform(0, 255, (256, 256)).astype(np.float32), (0, 0), 2.0)
+    first = cv2.normalize(texture, None, 0, 255, cv2.NORM_MINMAX).astype(np.uint8)
+    K = np.array([[200.0, 0.0, 128.0], [0.0, 200.0, 128.0], [0.0, 0.0, 1.0]])
+    z0, v, dt = 10.0, 6.0, 0.1
+    zoom = z0 / (z0 - v * dt)
+    M = np.array([[zoom, 0.0, 128.0 * (1 - zoom)], [0.0, zoom, 128.0 * (1 - zoom)]])
+    second = cv2.warpAffine(first, M, (256, 256), flags=cv2.INTER_CUBIC, borderMode=cv2.BORDER_REFLECT)
+    est = LoomingEstimator(K)
+    est.update(first, 0.0)
+    cue = est.update(second, dt, np.full((256, 256), z0, np.float32))
+    assert cue.valid and cue.speed_mm_s is not None
+    assert abs(cue.speed_mm_s - v) < 0.02 * v
