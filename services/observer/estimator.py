@@ -20,12 +20,22 @@ vector turned by 90 degrees about ``d_hat``: for a small error ``d_m = d_hat + d
 (``delta`` tangent) it gives ``J^T (d_hat x delta)``, a step perpendicular to
 the error, so the printed law makes the estimate circle the measurement
 instead of converging (tests/services/observer/test_estimator.py shows it from
-a 60 degree error). We therefore use the gradient law; ``orientation_law="printed"``
-keeps the printed one for that comparison only. ``"geodesic"`` is a variant
-that rotates ``d_hat`` towards ``d_m`` on the sphere at rate ``alpha_o * angle``
-and so has no singularity at ``theta = 0``, where ``J``'s phi column vanishes
-and the gradient law can no longer turn the azimuth; the world x axis (the
-trachea's direction, where every run starts) is exactly that pole.
+a 60 degree error). ``orientation_law="printed"`` keeps the printed one for that
+comparison only.
+
+Two readings of "gradient descent on ``V_o``" follow. ``"gradient"`` descends in
+the angles, ``eta' = alpha_o J^T d_m``, which moves ``d_hat`` at
+``alpha_o J J^T``: the phi column of ``J`` has norm sin(theta), so the azimuth
+corrects at ``alpha_o sin^2 theta`` and not at all at ``theta = 0``. That pole is
+the world x axis, the trachea's direction, where every run starts: from a 90
+degree azimuth error at theta = 0.1 the gradient law runs into the pole and
+parks 5.7 degrees off for good (tests/services/observer/test_estimator.py).
+``"geodesic"`` descends on the sphere itself (the Riemannian gradient of
+``V_o``: ``d_hat`` turns toward ``d_m`` along the great circle, at
+``alpha_o * angle``), the same direction and, for small errors, the same rate
+as the angle gradient away from the pole, with no pole at all. It is the
+default, so the ``paper`` preset is the paper's gains with the descent its
+text describes; ``"gradient"`` stays selectable for comparison.
 
 Discretisation (the paper: "forward-Euler updates, clamp angle and speed
 increments, and low-pass filter the error terms"): each step integrates the
@@ -71,7 +81,8 @@ class ObserverGains:
     max_angle_step_rad: float = 0.2  # clamp on |delta phi|, |delta theta| per substep
     max_speed_step_mm_s: float = 5.0  # clamp on |delta v_hat| per substep
     max_gap_substeps: int = 40  # a gap longer than this many dt is integrated as only this long
-    orientation_law: OrientationLaw = "gradient"
+    # The descent on the sphere (module doc): the angle gradient has a pole where every run starts.
+    orientation_law: OrientationLaw = "geodesic"
 
     def __post_init__(self) -> None:
         if self.orientation_law not in ("gradient", "printed", "geodesic"):
@@ -262,8 +273,9 @@ class HighGainObserver:
             e_par = dx * ep[0] + dy * ep[1] + dz * ep[2]
             e_perp = (ep[0] - e_par * dx, ep[1] - e_par * dy, ep[2] - e_par * dz)
             e_p = (ep[0], ep[1], ep[2])
-        else:
+        else:  # a dropout: the channel's filter restarts at its next sample instead of blending a stale one
             e_p, e_par, e_perp = (0.0, 0.0, 0.0), 0.0, (0.0, 0.0, 0.0)
+            self._fresh[0] = True
 
         # Speed residual r_v = v_tilde - kappa_hat v_hat.
         if v_tilde is not None:
@@ -273,6 +285,7 @@ class HighGainObserver:
             r_v = self._rv
         else:
             r_v = 0.0
+            self._fresh[2] = True
 
         # Orientation: e_d = d_hat x d_m (the paper's, reported) and the law's own error vector.
         if d_m is not None:
@@ -289,6 +302,7 @@ class HighGainObserver:
             self._fresh[1] = False
         else:
             e_d = (0.0, 0.0, 0.0)
+            self._fresh[1] = True
 
         # Euler step of every law from the same (pre-step) estimates.
         k_par_e = g.k_par * e_par
@@ -311,7 +325,11 @@ class HighGainObserver:
         ex, ey, ez = self._ed
         limit = g.max_angle_step_rad
         if g.orientation_law == "geodesic":
-            # Rotate d_hat towards the tangent error by alpha_o * h * angle (|e| = sin angle).
+            # Rotate d_hat towards the tangent error by alpha_o * h * angle (|e| = sin angle). The
+            # low-passed error was built at earlier d_hat's, so only its part in the tangent plane at
+            # this one counts: along d_hat it would make cos d + sin u a non-unit vector.
+            c = ex * dx + ey * dy + ez * dz
+            ex, ey, ez = ex - c * dx, ey - c * dy, ez - c * dz
             s = math.sqrt(ex * ex + ey * ey + ez * ez)
             if s < 1e-12:
                 return
@@ -350,8 +368,6 @@ class HighGainObserver:
 # evaluation seeds 100 and 101, which `bronchovo bench accuracy` does not use.
 PRESETS: dict[str, ObserverGains] = {
     "paper": ObserverGains(),
-    "tuned": ObserverGains(alpha_p=0.25, k_par=2.0, alpha_v=1.0, orientation_law="geodesic"),
-    "drift": ObserverGains(
-        alpha_o=5.0, alpha_p=0.02, k_par=0.05, alpha_v=0.0, l_kappa=0.0, orientation_law="geodesic"
-    ),
+    "tuned": ObserverGains(alpha_p=0.25, k_par=2.0, alpha_v=1.0),
+    "drift": ObserverGains(alpha_o=5.0, alpha_p=0.02, k_par=0.05, alpha_v=0.0, l_kappa=0.0),
 }

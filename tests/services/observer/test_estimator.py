@@ -160,3 +160,58 @@ def test_a_long_gap_coasts_a_bounded_time_and_a_repeated_stamp_moves_nothing():
     assert np.all(np.abs(s.position) < 20.0)  # explicit Euler stayed stable
     again = obs.update(20.0, p_m=[0.0, 10.0, 0.0])
     assert np.allclose(again.position, s.position)
+
+
+def test_the_geodesic_step_uses_only_the_tangent_part_of_the_filtered_error():
+    # The low-passed error was built while d_hat pointed elsewhere, so it has a part along the current
+    # d_hat (|u . d_hat| reached 0.67 in one run). Only its tangent part says where to turn: here it has
+    # none, and the measurement agrees with d_hat, so d_hat must not move. Stepping along the raw vector
+    # makes cos d + sin u a non-unit vector whose acos gives a wrong theta.
+    d0 = forward_axis(0.3, 0.5)
+    obs = HighGainObserver(ObserverGains(orientation_law="geodesic"), initial_direction=d0)
+    obs.initialised = True
+    obs.update(0.0)  # the clock starts
+    obs._ed, obs._fresh[1] = list(0.8 * d0), False  # a stale error, entirely along d_hat
+    s = obs.update(0.05, d_m=d0)
+    assert _angle_deg(s.direction, d0) < 1e-6
+
+
+@pytest.mark.parametrize("channel", ["p_m", "d_m", "v_tilde"])
+def test_a_measurement_back_after_a_dropout_restarts_its_low_pass(channel):
+    # Before the dropout the channel measured one thing, after it another; the first innovation after
+    # the gap is the new measurement's own error, not a blend with the stale filtered one.
+    before = {"p_m": [30.0, 0.0, 0.0], "d_m": forward_axis(0.0, 0.6), "v_tilde": 8.0}[channel]
+    after = {"p_m": [-30.0, 0.0, 0.0], "d_m": forward_axis(2.5, 0.6), "v_tilde": -8.0}[channel]
+    obs = HighGainObserver(initial_direction=(1, 0, 0))
+    obs.initialised = True
+    t = 0.0
+    for _ in range(10):
+        obs.update(t, **{channel: before})
+        t += 0.05
+    for _ in range(5):
+        obs.update(t)
+        t += 0.05
+    p, d, v, kappa = np.array(obs.p), obs_direction(obs), obs.v, obs.kappa
+    s = obs.update(t, **{channel: after})
+    if channel == "p_m":
+        assert np.allclose(s.innovations.e_p, np.array(after) - p)
+    elif channel == "d_m":
+        assert np.allclose(obs._ed, np.array(after) - (np.array(after) @ d) * d)
+    else:
+        assert math.isclose(s.innovations.r_v, after - kappa * v)
+
+
+def obs_direction(obs: HighGainObserver) -> np.ndarray:
+    return forward_axis(obs.phi, obs.theta)
+
+
+def test_the_default_preset_turns_the_azimuth_near_the_trachea_pole():
+    # Every run starts looking down world x, theta = 0, where the gradient law's phi column vanishes:
+    # from a 90 degree azimuth offset at theta = 0.1 it corrects at about alpha sin^2(theta) and parks.
+    d0 = forward_axis(0.0, 0.1)
+    d_m = forward_axis(math.pi / 2, 0.1)
+    obs = HighGainObserver(ObserverGains.preset("paper"), initial_direction=d0)
+    obs.initialised = True
+    for k in range(60):  # 3 s at 20 Hz
+        s = obs.update(k * 0.05, d_m=d_m)
+    assert _angle_deg(s.direction, d_m) < 0.5
