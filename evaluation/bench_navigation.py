@@ -151,13 +151,25 @@ def _cache_key(seed: int, duration_s: float, external: bool, width: int, generat
     h.update(f"{CACHE_VERSION}:{seed}:{duration_s}:{external}:{width}:{BREATHING_MM}:{FPS}".encode())
     if generations != 7:
         h.update(f":g{generations}".encode())
-    # New weights: new perception outputs. Their content, not their file times, so that a fresh clone
-    # of the same weights finds the recordings already made.
-    for name in sorted(os.listdir(models_dir())):
-        p = models_dir() / name
+    # New weights or new perception code: new perception outputs. Their content, not their file times,
+    # so that a fresh clone of the same weights and code finds the recordings already made.
+    root = Path(__file__).resolve().parent.parent
+    files = [models_dir() / name for name in sorted(os.listdir(models_dir()))]
+    files += [root / d / f for d in PERCEPTION_CODE if (root / d).is_dir() for f in _py_files(root / d)]
+    files += [root / f for f in PERCEPTION_CODE if (root / f).is_file()]
+    for p in files:
         if p.is_file():
-            h.update(f"{name}:".encode() + hashlib.sha256(p.read_bytes()).digest())
+            h.update(f"{p.name}:".encode() + hashlib.sha256(p.read_bytes()).digest())
     return h.hexdigest()[:16]
+
+
+# What makes the cached measurements: the simulator, the perception services and how the bench runs
+# them (the localiser and the observer are replayed on every run, so they are not here).
+PERCEPTION_CODE = ("sim", "services/detector", "services/depth", "services/vo", "evaluation/offline.py")
+
+
+def _py_files(folder: Path) -> list[str]:
+    return sorted(str(p.relative_to(folder)) for p in folder.rglob("*.py"))
 
 
 def record(
