@@ -412,8 +412,13 @@ def _truth_branches_in_map(rec: Recorded, airway) -> np.ndarray:
     return np.array([ids[b] for b in rec.branch])
 
 
-def evaluate(rec: Recorded, config=None) -> dict:
-    """Every row's scores on one recorded procedure."""
+def evaluate(rec: Recorded, config=None, filter_seeds: int = 1) -> dict:
+    """Every row's scores on one recorded procedure.
+
+    The map rows are a particle filter, whose figures on one procedure depend on its random draws
+    (seen: one seed of procedure 307 at 3.1 or 9.8 mm ATE); with ``filter_seeds`` > 1 each map row
+    runs that many times (filter seeds ``rec.seed + 1000 k``) and reports the mean of every figure,
+    the worst relocalisation, and each run's ATE in ``ate_mm_runs``."""
     from services.observer.map_localiser import Registration
 
     airway = airway_of(rec)
@@ -446,11 +451,18 @@ def evaluate(rec: Recorded, config=None) -> dict:
     config = config or MapLocaliserConfig()
     unknown_roll = dataclasses.replace(config, start_view="unknown")
     for row, cfg in (("map", config), ("map_unknown_roll", unknown_roll)):
-        T_map, tops, map_s = run_map(rec, airway, messages, config=cfg)
-        rows[row] = _scores(T_map, rec, tops, truth_branch)
-        rows[row]["fps"] = float(1.0 / max(map_s.mean(), 1e-9))
-        T_map_b, tops_b, _ = run_map(rec, airway, messages, blackout, config=cfg)
-        rows[row]["relocalise_s"] = relocalisation_s(T_map_b, tops_b, rec, truth_branch, blackout)
+        runs, relocs = [], []
+        for k in range(max(1, filter_seeds)):
+            seed = rec.seed + 1000 * k
+            T_map, tops, map_s = run_map(rec, airway, messages, config=cfg, seed=seed)
+            runs.append(
+                _scores(T_map, rec, tops, truth_branch) | {"fps": float(1.0 / max(map_s.mean(), 1e-9))}
+            )
+            T_map_b, tops_b, _ = run_map(rec, airway, messages, blackout, config=cfg, seed=seed)
+            relocs.append(relocalisation_s(T_map_b, tops_b, rec, truth_branch, blackout))
+        rows[row] = {key: float(np.mean([r[key] for r in runs])) for key in runs[0]}
+        rows[row]["relocalise_s"] = None if None in relocs else float(max(relocs))
+        rows[row]["ate_mm_runs"] = [r["ate_mm"] for r in runs]
     lobes = sorted({airway[int(b)].lobe for b in truth_branch} - {"trachea", "RMB", "LMB", "BI"})
     return {
         "seed": rec.seed,
@@ -539,6 +551,7 @@ def main(
     external: bool = True,
     width: int = 256,
     generations: int = 7,
+    filter_seeds: int = 1,
 ) -> int:
     """Run the benchmark; print the per-procedure table (markdown) and write the JSON (``mean`` per row)."""
     seeds = list(DEFAULT_SEEDS) if seeds is None else list(seeds)
@@ -555,7 +568,7 @@ def main(
     for seed, duration, ext in jobs:
         rec = record(seed, duration, external=ext, width=width, generations=generations)
         t0 = time.monotonic()
-        result = evaluate(rec)
+        result = evaluate(rec, filter_seeds=filter_seeds)
         result["seconds_to_score"] = time.monotonic() - t0
         result["seconds_to_record"] = rec.seconds_to_record
         per_sequence.append(result)
@@ -575,11 +588,18 @@ def main(
         "each estimator's own update only (the map localiser's `update`; the observer core's `update` "
         "calls; the VO core's `update_frame`), perception not counted. relocalise: seconds after a "
         f"{BLACKOUT_S:g} s blackout (no measurements) until within 10 mm on the right branch; the mean "
-        "row gives the worst.\n\n" + table(per_sequence, mean)
+        f"row gives the worst. Map rows: the mean of {filter_seeds} filter seed(s) per procedure "
+        "(`--filter-seeds`).\n\n" + table(per_sequence, mean)
     )
     print("\n" + text)
     print(f"\n{len(jobs)} procedures in {time.monotonic() - started:.0f} s")
-    result = {"rows": list(ROWS), "per_sequence": per_sequence, "mean": mean, "blackout_s": BLACKOUT_S}
+    result = {
+        "rows": list(ROWS),
+        "per_sequence": per_sequence,
+        "mean": mean,
+        "blackout_s": BLACKOUT_S,
+        "filter_seeds": filter_seeds,
+    }
     if json_path:
         Path(json_path).write_text(json.dumps(result, indent=1))
         print(f"figures: {json_path}")
@@ -604,10 +624,26 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--generations", type=int, default=7, help="airway tree generations (fewer: a quick smoke run)"
     )
+    parser.add_argument(
+        "--filter-seeds",
+        type=int,
+        default=1,
+        metavar="N",
+        help="run the map rows with N filter seeds per procedure and report their mean (a particle "
+        "filter's figures on one procedure vary with its random draws)",
+    )
 
 
 def run(args: argparse.Namespace) -> int:
-    return main(args.seeds, args.durations, args.json, not args.no_external, args.width, args.generations)
+    return main(
+        args.seeds,
+        args.durations,
+        args.json,
+        not args.no_external,
+        args.width,
+        args.generations,
+        args.filter_seeds,
+    )
 
 
 if __name__ == "__main__":

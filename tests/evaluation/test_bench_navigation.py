@@ -18,7 +18,7 @@ def test_every_row_is_scored_in_the_map_frame(tmp_path, monkeypatch):
     # A 3-generation tree (7 branches) meshes in a second; 2 s at 96 px keeps the perception short.
     done = run_cli(
         "bench", "navigation", "--seeds", "300", "--durations", "2", "--width", "96", "--generations", "3",
-        "--json", str(out),
+        "--filter-seeds", "2", "--json", str(out),
     )  # fmt: skip
     assert done.returncode == 0, done.stderr
     result = json.loads(out.read_text())
@@ -34,6 +34,13 @@ def test_every_row_is_scored_in_the_map_frame(tmp_path, monkeypatch):
     # On a 2 s straight run in the trachea the map-aided estimate stays close.
     assert result["mean"]["map"]["ate_mm"] < 5.0
     assert "| **mean** | **map** |" in done.stdout
+    # Each map row ran with two filter seeds and reports their mean.
+    for procedure in result["per_sequence"]:
+        for row in ("map", "map_unknown_roll"):
+            runs = procedure["rows"][row]["ate_mm_runs"]
+            assert len(runs) == 2
+            assert procedure["rows"][row]["ate_mm"] == pytest.approx(sum(runs) / 2)
+    assert result["filter_seeds"] == 2
 
 
 def test_seed_ranges_parse_as_the_cli_gives_them():
