@@ -416,9 +416,10 @@ def evaluate(rec: Recorded, config=None, filter_seeds: int = 1) -> dict:
     """Every row's scores on one recorded procedure.
 
     The map rows are a particle filter, whose figures on one procedure depend on its random draws
-    (seen: one seed of procedure 307 at 3.1 or 9.8 mm ATE); with ``filter_seeds`` > 1 each map row
-    runs that many times (filter seeds ``rec.seed + 1000 k``) and reports the mean of every figure,
-    the worst relocalisation, and each run's ATE in ``ate_mm_runs``."""
+    (seen: procedure 307 at 3.1, 12.9 or 13.6 mm ATE by the filter seed alone); with
+    ``filter_seeds`` > 1 each map row runs that many times (filter seeds ``rec.seed + 1000 k``) and
+    reports the mean of every figure, the worst relocalisation, and each run's ATE in
+    ``ate_mm_runs``."""
     from services.observer.map_localiser import Registration
 
     airway = airway_of(rec)
@@ -573,10 +574,13 @@ def main(
         result["seconds_to_record"] = rec.seconds_to_record
         per_sequence.append(result)
         r = result["rows"]["map"]
+        back = (
+            "never relocalised" if r["relocalise_s"] is None else f"relocalised in {r['relocalise_s']:.1f} s"
+        )
         print(
             f"{'external ' if ext else ''}seed {seed} ({duration:g} s, {','.join(result['lobes'])}): map ATE "
             f"{r['ate_mm']:.1f} mm, {r['within_5mm']:.0%} within 5 mm, top-1 {r['branch_top1']:.0%}, "
-            f"relocalised in {_fmt_reloc(r['relocalise_s'])} s; observer ATE "
+            f"{back}; observer ATE "
             f"{result['rows']['observer']['ate_mm']:.1f} mm, vo {result['rows']['vo']['ate_mm']:.1f} mm",
             flush=True,
         )
@@ -606,6 +610,13 @@ def main(
     return 0
 
 
+def _positive_int(text: str) -> int:
+    n = int(text)
+    if n < 1:
+        raise argparse.ArgumentTypeError(f"{text}: need 1 or more")
+    return n
+
+
 def _parse_durations(text: str) -> list[float]:
     return [float(x) for x in text.split(",") if x.strip()]
 
@@ -626,7 +637,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument(
         "--filter-seeds",
-        type=int,
+        type=_positive_int,
         default=1,
         metavar="N",
         help="run the map rows with N filter seeds per procedure and report their mean (a particle "
