@@ -18,15 +18,14 @@ Hypotheses (PANS-style, Tian et al. 2024). Each particle is a tip
   drift (and the roll about the trachea that nobody knows at the start) is what
   the particles' spread of ``R_map_world`` covers.
 
-Motion. By the looming speed (the VO's translation has no metric scale; each particle's speed
-follows it at most at an operator's acceleration, so the cue's one-frame spikes do not carry the
-cloud), divided by each particle's own scale ``kappa`` of the cue (the depth network's scale is
-off by 0.6x to 1.7x on the sim; the map's carinas observe it), along the particle's camera axis
-in the map (the tip moves along its axis, the paper's ``p' = v d``; the VO's translation
-direction, rotated by ``R_map_world``, is the ``motion_direction="vo"`` option and was noisier).
-The part across the airway moves ``o``. When the looming cue is missing the VO's step is scaled
-by ``mm/VO unit``, learnt online from frames that have both. Past a branch's end a particle goes
-into one of its children, drawn with a probability that favours the
+Motion. By the looming speed (the VO's translation has no metric scale), divided by each
+particle's own scale ``kappa`` of the cue (the depth network's scale is off by 0.6x to 1.7x
+on the sim; the map's carinas observe it), along the particle's camera axis in the map (the
+tip moves along its axis, the paper's ``p' = v d``; the VO's translation direction, rotated by
+``R_map_world``, is the ``motion_direction="vo"`` option and was noisier). The part across the
+airway moves ``o``. When the looming cue is missing the VO's step is scaled by ``mm/VO unit``,
+learnt online from frames that have both. Past a branch's end a
+particle goes into one of its children, drawn with a probability that favours the
 child whose direction the measured heading points along, so the cloud splits over
 the children and the measurements decide; backing out of a branch's start it goes
 back to the parent.
@@ -104,13 +103,6 @@ class MapLocaliserConfig:
     # carinas observe it, as the paper's kappa is observed by its position channel.
     kappa_sigma_log: float = 0.35  # initial spread of log kappa (a cue off by up to ~2x either way)
     kappa_walk_log: float = 0.05  # per sqrt(s): the cue's scale drifts (seen 0.9x to 1.7x within one minute)
-    # Each particle's speed follows the looming cue at most this fast (mm/s per s: 4 mm/s a frame at
-    # 10 fps). The cue spikes: on bench navigation's procedures 3 to 8 % of frames read more than
-    # 5 mm/s off the true speed, up to 83 mm/s while the scope never passed 6 (passing a carina,
-    # features leaving the view), and each such frame carried the cloud mm ahead or behind. Chosen
-    # on those procedures with 6 filter seeds each (mean ATE 4.90 mm against 5.28 with no limit,
-    # top-3 98.0 % against 96.4 %; 25 mm/s2 lagged the operator's starts, 60 let more through).
-    speed_slew_mm_s2: float = 40.0
     speed_walk_mm_s2: float = 1.5  # how fast a particle's own speed wanders with no looming cue
     blind_speed_mm_s: float = 3.0  # the spread of speeds a blind particle may take (operator: 2-6)
     offset_walk_mm: float = 0.6  # per sqrt(s): lateral drift the VO does not see
@@ -665,9 +657,7 @@ class MapLocaliser:
                     lr = math.log(ratio)
                     self.vo_scale = lr if math.isnan(self.vo_scale) else 0.95 * self.vo_scale + 0.05 * lr
             sd = c.speed_sigma_frac * abs(speed) + c.speed_sigma_mm_s
-            target = (speed + rng.normal(0.0, sd, n)) * np.exp(-self.log_kappa)
-            step = c.speed_slew_mm_s2 * dt
-            self.v = self.v + np.clip(target - self.v, -step, step)
+            self.v = (speed + rng.normal(0.0, sd, n)) * np.exp(-self.log_kappa)
         elif cam_step is not None and not math.isnan(self.vo_scale):
             v_vo = (
                 cam_step * math.exp(self.vo_scale) / dt

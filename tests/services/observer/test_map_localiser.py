@@ -366,23 +366,3 @@ def test_the_config_has_a_particle_count_the_filter_runs_with(airway):
     e = loc.update(0.0, None, None, np.zeros((0, 3)), np.zeros(0, np.int64), np.zeros(0), None)
     assert len(loc.s) == 100
     assert e.n_eff == pytest.approx(100.0)
-
-
-def test_a_looming_cue_that_spikes_does_not_carry_the_estimate_ahead(airway):
-    """On the sim the looming cue reads 25 to 80 mm/s on a few frames in a hundred while the scope
-    goes at 4 to 6 (passing a carina, features leaving the view); each particle's speed follows the
-    cue at most at the operator's acceleration, so a one-frame spike moves it a fraction of a mm
-    instead of a few mm."""
-    truth, _b, inputs = synthetic_run(airway, 10.0, seed=17)
-    spiked = [(*x[:6], 30.0 if i % 10 == 5 else x[6]) for i, x in enumerate(inputs)]
-
-    def mean_error(config: MapLocaliserConfig) -> float:
-        est = _run(MapLocaliser(airway, config, registration=_known_roll(airway), seed=18), spiked)
-        return float(
-            np.mean(np.linalg.norm(np.array([e.position_mm for e in est]) - truth[:, :3, 3], axis=1))
-        )
-
-    limited = mean_error(MapLocaliserConfig())
-    unlimited = mean_error(MapLocaliserConfig(speed_slew_mm_s2=math.inf))
-    assert limited < 3.0, limited
-    assert unlimited > limited + 2.0, (unlimited, limited)
