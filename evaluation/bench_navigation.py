@@ -153,10 +153,7 @@ def _cache_key(seed: int, duration_s: float, external: bool, width: int, generat
         h.update(f":g{generations}".encode())
     # New weights or new perception code: new perception outputs. Their content, not their file times,
     # so that a fresh clone of the same weights and code finds the recordings already made.
-    root = Path(__file__).resolve().parent.parent
-    files = [models_dir() / name for name in sorted(os.listdir(models_dir()))]
-    files += [root / d / f for d in PERCEPTION_CODE if (root / d).is_dir() for f in _py_files(root / d)]
-    files += [root / f for f in PERCEPTION_CODE if (root / f).is_file()]
+    files = [models_dir() / name for name in sorted(os.listdir(models_dir()))] + _perception_files()
     for p in files:
         if p.is_file():
             h.update(f"{p.name}:".encode() + hashlib.sha256(p.read_bytes()).digest())
@@ -168,8 +165,14 @@ def _cache_key(seed: int, duration_s: float, external: bool, width: int, generat
 PERCEPTION_CODE = ("sim", "services/detector", "services/depth", "services/vo", "evaluation/offline.py")
 
 
-def _py_files(folder: Path) -> list[str]:
-    return sorted(str(p.relative_to(folder)) for p in folder.rglob("*.py"))
+def _perception_files() -> list[Path]:
+    """PERCEPTION_CODE's files: a folder's Python files in a fixed order, a file as it is."""
+    root = Path(__file__).resolve().parent.parent
+    out: list[Path] = []
+    for entry in PERCEPTION_CODE:
+        path = root / entry
+        out += sorted(path.rglob("*.py")) if path.is_dir() else [path]
+    return out
 
 
 def record(
