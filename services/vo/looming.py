@@ -16,6 +16,9 @@ better-normalised cues are kept beside it:
   ``v_z * Z0 / Z1``); None without one. (A least-squares fit of the full motion field with
   known depth was tried as well and tracked speed far worse, r 0.25 against
   0.89 on seed 0: the median shrugs off the features whose depth is wrong.)
+  ``speed_model="translation"`` fits the camera's whole translation instead, robustly (see
+  :meth:`LoomingEstimator._translation_speed`): close to a wall the sideways motion makes radial
+  flow of its own, which the radial median reads as insertion.
 
 All three come out better when the camera's rotation between the frames is
 removed first: rotation adds flow with a radial part that has nothing to do
@@ -34,6 +37,7 @@ from typing import Literal
 
 import cv2
 import numpy as np
+from scipy.optimize import least_squares
 
 from services.vo.features import sample_depth, track_klt
 from shared.fov import on_valid_pixels
@@ -49,6 +53,7 @@ class LoomingCue:
 
 
 RotationSource = Literal["depth", "vo", "none"]
+SpeedModel = Literal["radial", "translation"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -65,6 +70,15 @@ class LoomingConfig:
     # PnP inliers (1 px) for the rotation from depth; few pass with a network's depth, yet the
     # rotation they give is sharp (demanding min_features of them: r 0.52 instead of 0.69 on seed 0)
     min_rotation_inliers: int = 8
+    # How the metric speed is read from the derotated flow and the depth: "radial", the median of
+    # rho_dot Z0 / rho1 (pure insertion assumed), or "translation", a robust fit of the camera's
+    # translation (tx, ty, tz) to every feature's flow, whose tz is the speed. With the simulator's
+    # true depth on bench navigation's procedure 307 (close to the wall as it backs out of a leaf),
+    # the radial median tracked the true speed at r 0.36 (mean error 1.31 mm/s, retractions 8.3);
+    # the fit at r 0.93 (0.47 mm/s, retractions 1.4). With the depth network's depth the two were
+    # alike (r 0.86 and 0.87): the network's depth, not the model, limits the cue there.
+    speed_model: SpeedModel = "translation"
+    translation_f_scale_px: float = 1.0  # the fit's robust loss: residuals beyond this (px) count less
 
 
 class LoomingEstimator:
@@ -110,6 +124,10 @@ class LoomingEstimator:
             from_depth = self._rotation_from_depth(p0[has_z], z[has_z], p1[has_z])
             R = from_depth if from_depth is not None else R
         p0_derotated = p0 if R is None else self._derotate(p0, R)
+        if c.speed_model == "translation" and has_z is not None and has_z.sum() >= c.min_features:
+            translation = self._translation_speed(p0[has_z], z[has_z], p1[has_z], R, dt)
+        else:
+            translation = None
         seen = np.isfinite(p0_derotated).all(axis=1)  # a rotation can send a point to infinity
         if not seen.any():
             return LoomingCue(0.0, 0.0, None, len(p0), False)
@@ -120,8 +138,8 @@ class LoomingEstimator:
         # rho0 > 0 too: with a principal point at or left of the image's edge the threshold is <= 0
         away = seen & (rho0 >= c.min_radius_frac * 2 * centre[0]) & (rho0 > 0)
         rate = rho_dot[away] / rho0[away]
-        speed = None
-        if has_z is not None and (has_z & away).sum() >= c.min_features:
+        speed = translation
+        if c.speed_model == "radial" and has_z is not None and (has_z & away).sum() >= c.min_features:
             # Z0 along the optical axis, of the feature in the earlier frame. rho = f X / Z, so
             # (rho1 - rho0) / rho1 = 1 - Z1 / Z0 = v_z dt / Z0, and rho_dot Z0 / rho1 = v_z exactly;
             # dividing by rho0 instead reads v_z Z0 / Z1 (+3 % at 6 mm/s and 10 fps 20 mm away).
@@ -134,6 +152,41 @@ class LoomingEstimator:
             len(p0),
             True,
         )
+
+    def _translation_speed(
+        self, p0: np.ndarray, z0: np.ndarray, p1: np.ndarray, R_cur_prev: np.ndarray | None, dt: float
+    ) -> float | None:
+        """v_z (mm/s) from a robust fit of the camera's translation t to the features' flow.
+
+        A point X of the earlier camera, turned by the rotation alone, is X' = R X at depth Z' in
+        normalised coordinates (x0, y0); the camera then moves by t, so (x1 - x0) Z' = x1 t_z - t_x
+        and (y1 - y0) Z' = y1 t_z - t_y: exact, and linear in t. Each equation is divided by Z' so
+        that its residual is in image units (the robust loss's scale, in px, then means the same
+        everywhere), and a wrong depth or a mistracked feature is a residual the loss discounts.
+        """
+        K_inv = np.linalg.inv(self.K)
+        rays = np.c_[p0, np.ones(len(p0))] @ K_inv.T
+        if R_cur_prev is not None:
+            rays = rays @ np.asarray(R_cur_prev, dtype=np.float64).T
+        ahead = rays[:, 2] > 1e-6
+        if ahead.sum() < self.config.min_features:
+            return None
+        rays, z0, p1 = rays[ahead], z0[ahead], p1[ahead]
+        z_rot = z0 * rays[:, 2]  # Z' = Z0 (R x0_h)_z: the depth after the rotation alone
+        x0 = rays[:, :2] / rays[:, 2:3]
+        x1 = (np.c_[p1, np.ones(len(p1))] @ K_inv.T)[:, :2]
+        inv_z = 1.0 / z_rot
+
+        def residuals(t: np.ndarray) -> np.ndarray:
+            rx = (x1[:, 0] - x0[:, 0]) - (x1[:, 0] * t[2] - t[0]) * inv_z
+            ry = (x1[:, 1] - x0[:, 1]) - (x1[:, 1] * t[2] - t[1]) * inv_z
+            return np.r_[rx, ry]
+
+        f_scale = self.config.translation_f_scale_px / self.K[0, 0]
+        fit = least_squares(residuals, np.zeros(3), loss="soft_l1", f_scale=f_scale, method="trf")
+        if not fit.success or not np.all(np.isfinite(fit.x)):
+            return None
+        return float(fit.x[2] / dt)
 
     def _derotate(self, pts: np.ndarray, R_cur_prev: np.ndarray) -> np.ndarray:
         """Where each point would be after the rotation alone (the infinite homography K R K^-1):

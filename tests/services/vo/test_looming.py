@@ -84,3 +84,49 @@ def test_the_depth_aware_cue_is_unbiased_on_a_plane_coming_straight_at_the_camer
     cue = est.update(second, dt, np.full((256, 256), z0, np.float32))
     assert cue.valid and cue.speed_mm_s is not None
     assert abs(cue.speed_mm_s - v) < 0.02 * v
+
+
+def _wall_scene(tx: float, tz: float):
+    """Features on a wall 2-6 mm to one side of a camera that moves sideways and along its axis."""
+    rng = np.random.default_rng(0)
+    K = np.array([[200.0, 0.0, 128.0], [0.0, 200.0, 128.0], [0.0, 0.0, 1.0]])
+    # A wall x = -3 mm + 0.1 z seen on the left, and the airway's far end, 40 mm ahead, on the right.
+    z_wall = rng.uniform(2.0, 6.0, 150)
+    wall = np.c_[-3.0 + 0.1 * z_wall, rng.uniform(-2.0, 2.0, 150), z_wall]
+    far = np.c_[rng.uniform(0.0, 30.0, 60), rng.uniform(-20.0, 20.0, 60), np.full(60, 40.0)]
+    X = np.r_[wall, far]
+    project = lambda P: (P[:, :2] / P[:, 2:3]) * 200.0 + 128.0  # noqa: E731
+    p0, p1 = project(X), project(X - np.array([tx, 0.0, tz]))
+    inside = (p0 >= 0).all(1) & (p0 < 256).all(1) & (p1 >= 0).all(1) & (p1 < 256).all(1)
+    return K, p0[inside], X[inside, 2], p1[inside]
+
+
+def test_the_translation_fit_reads_insertion_where_sideways_motion_near_a_wall_fools_the_radial_median():
+    """Backing out of a leaf at 3 mm/s while drifting 1 mm/s away from the wall (10 fps): the wall's
+    features stream sideways, and their radial part is no insertion. The fit of the whole
+    translation is exact; the radial median is not."""
+    dt, tx, tz = 0.1, 0.1, -0.3
+    K, p0, z0, p1 = _wall_scene(tx, tz)
+    est = LoomingEstimator(K, LoomingConfig(speed_model="translation"))
+    assert abs(est._translation_speed(p0, z0, p1, None, dt) - tz / dt) < 0.01
+    centre = K[:2, 2]
+    rho0, rho1 = np.linalg.norm(p0 - centre, axis=1), np.linalg.norm(p1 - centre, axis=1)
+    radial = float(np.median((rho1 - rho0) / dt / rho1 * z0))
+    assert abs(radial - tz / dt) > 1.0
+
+
+def test_the_translation_fit_shrugs_off_features_with_a_wrong_depth():
+    dt, tx, tz = 0.1, 0.05, 0.4
+    K, p0, z0, p1 = _wall_scene(tx, tz)
+    z_bad = z0.copy()
+    z_bad[::5] *= 3.0  # a fifth of the features read three times too deep
+    est = LoomingEstimator(K, LoomingConfig(speed_model="translation"))
+    assert abs(est._translation_speed(p0, z_bad, p1, None, dt) - tz / dt) < 0.1 * abs(tz / dt)
+
+
+def test_both_speed_models_track_the_true_speed_on_the_simulator(sim_run):
+    order = np.arange(len(sim_run.frames))
+    v = _true_vz(sim_run, order)
+    for model in ("radial", "translation"):
+        speed = np.array([c.speed_mm_s for c in _cues(sim_run, order, LoomingConfig(speed_model=model))])
+        assert pearsonr(v, speed)[0] > 0.5, model
