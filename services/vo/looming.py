@@ -177,13 +177,13 @@ class LoomingEstimator:
         x1 = (np.c_[p1, np.ones(len(p1))] @ K_inv.T)[:, :2]
         inv_z = 1.0 / z_rot
 
-        def residuals(t: np.ndarray) -> np.ndarray:
-            rx = (x1[:, 0] - x0[:, 0]) - (x1[:, 0] * t[2] - t[0]) * inv_z
-            ry = (x1[:, 1] - x0[:, 1]) - (x1[:, 1] * t[2] - t[1]) * inv_z
-            return np.r_[rx, ry]
-
+        # residuals = flow - J t, linear: J is constant, and given, so the solver need not difference.
+        flow = np.r_[x1[:, 0] - x0[:, 0], x1[:, 1] - x0[:, 1]]
+        zero = np.zeros_like(inv_z)
+        J = np.r_[np.c_[-inv_z, zero, x1[:, 0] * inv_z], np.c_[zero, -inv_z, x1[:, 1] * inv_z]]
         f_scale = self.config.translation_f_scale_px / self.K[0, 0]
-        fit = least_squares(residuals, np.zeros(3), loss="soft_l1", f_scale=f_scale, method="trf")
+        start = np.linalg.lstsq(J, flow, rcond=None)[0]  # from the plain fit: 3 steps instead of 15
+        fit = least_squares(lambda t: flow - J @ t, start, jac=lambda t: -J, loss="soft_l1", f_scale=f_scale)
         if not fit.success or not np.all(np.isfinite(fit.x)):
             return None
         return float(fit.x[2] / dt)
