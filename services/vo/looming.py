@@ -10,15 +10,17 @@ better-normalised cues are kept beside it:
 
 - ``rho_rate_median``: median of ``rho_dot / rho`` = ``v_z / Z`` (1/s), free of
   the feature layout but still scaled by the unknown depth;
-- ``speed_mm_s``: median of ``rho_dot * Z0 / rho1`` = ``v_z`` (mm/s), the
-  depth-aware cue, with Z0 read from the depth service's map of the earlier
-  frame and rho1 the radius in the later one (``rho_dot * Z0 / rho0`` would read
-  ``v_z * Z0 / Z1``); None without one. (A least-squares fit of the full motion field with
-  known depth was tried as well and tracked speed far worse, r 0.25 against
-  0.89 on seed 0: the median shrugs off the features whose depth is wrong.)
-  ``speed_model="translation"`` fits the camera's whole translation instead, robustly (see
-  :meth:`LoomingEstimator._translation_speed`): close to a wall the sideways motion makes radial
-  flow of its own, which the radial median reads as insertion.
+- ``speed_mm_s``: ``v_z`` (mm/s), the depth-aware cue, with the depth Z0 of each
+  feature read from the depth service's map of the earlier frame; None without one.
+  By default (``speed_model="translation"``) it is the ``t_z`` of a robust fit of the
+  camera's whole translation to every feature's derotated flow (see
+  :meth:`LoomingEstimator._translation_speed`): close to a wall the sideways motion
+  makes radial flow of its own, which a model of pure insertion reads as speed.
+  ``speed_model="radial"`` is that model: the median of ``rho_dot * Z0 / rho1``, exact
+  for pure insertion (``rho_dot * Z0 / rho0`` would read ``v_z * Z0 / Z1``). (A plain
+  least-squares fit of the motion field was tried first and tracked speed far worse,
+  r 0.25 against 0.89 on seed 0: features whose depth is wrong pull it; the robust
+  loss, like the median, discounts them.)
 
 All three come out better when the camera's rotation between the frames is
 removed first: rotation adds flow with a radial part that has nothing to do
