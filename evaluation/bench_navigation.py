@@ -144,6 +144,9 @@ def write_external(seed: int, out: Path, generations: int = 7) -> Path:
     return out
 
 
+WEIGHT_SUFFIXES = (".pt", ".onnx")  # the files in models/ that a perception service loads
+
+
 def _cache_key(seed: int, duration_s: float, external: bool, width: int, generations: int) -> str:
     from shared.paths import models_dir
 
@@ -152,8 +155,10 @@ def _cache_key(seed: int, duration_s: float, external: bool, width: int, generat
     if generations != 7:
         h.update(f":g{generations}".encode())
     # New weights or new perception code: new perception outputs. Their content, not their file times,
-    # so that a fresh clone of the same weights and code finds the recordings already made.
-    files = [models_dir() / name for name in sorted(os.listdir(models_dir()))] + _perception_files()
+    # so that a fresh clone of the same weights and code finds the recordings already made. The weights
+    # only: a model card's text changes no output.
+    weights = [models_dir() / n for n in sorted(os.listdir(models_dir())) if n.endswith(WEIGHT_SUFFIXES)]
+    files = weights + _perception_files()
     for p in files:
         if p.is_file():
             h.update(f"{p.name}:".encode() + hashlib.sha256(p.read_bytes()).digest())

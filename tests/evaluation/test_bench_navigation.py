@@ -47,3 +47,15 @@ def test_seed_ranges_parse_as_the_cli_gives_them():
     assert bench_navigation.parse_seeds("3-5") == [3, 4, 5]
     assert bench_navigation.parse_seeds("7,9") == [7, 9]
     assert bench_navigation.parse_seeds("300") == [300]
+
+
+def test_the_recording_cache_key_follows_the_weights_not_the_model_cards(tmp_path, monkeypatch):
+    monkeypatch.setenv("BRONCHOVO_MODELS", str(tmp_path))
+    (tmp_path / "depth_unet.pt").write_bytes(b"weights")
+    (tmp_path / "README.md").write_text("a model card")
+    key = bench_navigation._cache_key(300, 60.0, False, 256, 7)
+    (tmp_path / "README.md").write_text("a model card, reworded")
+    (tmp_path / "depth_unet.json").write_text("{}")
+    assert bench_navigation._cache_key(300, 60.0, False, 256, 7) == key
+    (tmp_path / "depth_unet.pt").write_bytes(b"other weights")
+    assert bench_navigation._cache_key(300, 60.0, False, 256, 7) != key
