@@ -4,7 +4,7 @@
 #
 #   scripts/retrain_depth_near_walls.sh [WORK_DIR]      # default data/near-walls
 #
-# Why: the looming cue's speed is rho_dot Z0 / rho1, metric through the network's depth. The first
+# Why: the looming cue's speed is metric through the network's depth of each feature. The first
 # weights were trained on 36 s fly-throughs, which seldom reach a branch's end; a procedure that
 # does, and backs out, is close to the wall just then, where the network read 2-3x too deep
 # (bench navigation's procedures: retractions read at -10.9 mm/s for a true -3.5). So new training

@@ -74,6 +74,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from shared.airway_map import AirwayMap
+from shared.geometry import orthonormal_frame
 
 log = logging.getLogger(__name__)
 
@@ -189,14 +190,6 @@ class MapLocaliserConfig:
 # --- the registration ------------------------------------------------------------------------------
 
 
-def _orthonormal(axis: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    axis = axis / np.linalg.norm(axis)
-    helper = np.array([0.0, 0.0, 1.0]) if abs(axis[2]) < 0.9 else np.array([0.0, 1.0, 0.0])
-    e1 = np.cross(helper, axis)
-    e1 /= np.linalg.norm(e1)
-    return e1, np.cross(axis, e1)
-
-
 # The views a clinician starts in, as the roll about the trachea of the image's axes against the
 # patient's: "head" (the operator at the patient's head: the image's up is anterior, the patient's
 # right on the image's right, as the simulator's operator starts) and "face" (facing the patient:
@@ -258,7 +251,7 @@ class Registration:
         if right is None:
             if roll is not None:
                 log.warning("airway map %s gives no patient directions: the start roll is left open", airway)
-            e1, e2 = _orthonormal(tangent)
+            e1, e2 = orthonormal_frame(tangent)
             T[:3, :3] = np.column_stack([tangent, e1, e2])
             return cls(T, roll_known=False, source="default (roll unknown)")
         # Image right = the patient's right, image down = posterior (= tangent x right, the trachea

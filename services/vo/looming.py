@@ -126,10 +126,6 @@ class LoomingEstimator:
             from_depth = self._rotation_from_depth(p0[has_z], z[has_z], p1[has_z])
             R = from_depth if from_depth is not None else R
         p0_derotated = p0 if R is None else self._derotate(p0, R)
-        if c.speed_model == "translation" and has_z is not None and has_z.sum() >= c.min_features:
-            translation = self._translation_speed(p0[has_z], z[has_z], p1[has_z], R, dt)
-        else:
-            translation = None
         seen = np.isfinite(p0_derotated).all(axis=1)  # a rotation can send a point to infinity
         if not seen.any():
             return LoomingCue(0.0, 0.0, None, len(p0), False)
@@ -140,8 +136,10 @@ class LoomingEstimator:
         # rho0 > 0 too: with a principal point at or left of the image's edge the threshold is <= 0
         away = seen & (rho0 >= c.min_radius_frac * 2 * centre[0]) & (rho0 > 0)
         rate = rho_dot[away] / rho0[away]
-        speed = translation
-        if c.speed_model == "radial" and has_z is not None and (has_z & away).sum() >= c.min_features:
+        speed = None
+        if c.speed_model == "translation" and has_z is not None and has_z.sum() >= c.min_features:
+            speed = self._translation_speed(p0[has_z], z[has_z], p1[has_z], R, dt)
+        elif c.speed_model == "radial" and has_z is not None and (has_z & away).sum() >= c.min_features:
             # Z0 along the optical axis, of the feature in the earlier frame. rho = f X / Z, so
             # (rho1 - rho0) / rho1 = 1 - Z1 / Z0 = v_z dt / Z0, and rho_dot Z0 / rho1 = v_z exactly;
             # dividing by rho0 instead reads v_z Z0 / Z1 (+3 % at 6 mm/s and 10 fps 20 mm away).

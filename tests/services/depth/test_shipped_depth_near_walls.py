@@ -8,15 +8,14 @@ weights were fine-tuned on frames that do (models/README.md); this holds them to
 import numpy as np
 
 from services.depth.network import load_depth_net, predict_depth_mm
+from shared.geometry import orthonormal_frame, unit
 from shared.paths import models_dir
 
 
 def _looking_down(direction: np.ndarray, position: np.ndarray) -> np.ndarray:
-    z = direction / np.linalg.norm(direction)
-    x = np.cross(z, [0.0, 0.0, 1.0])
-    x /= np.linalg.norm(x)
+    x, y = orthonormal_frame(direction)
     T = np.eye(4)
-    T[:3, :3] = np.c_[x, np.cross(z, x), z]
+    T[:3, :3] = np.c_[x, y, unit(direction)]
     T[:3, 3] = position
     return T
 
