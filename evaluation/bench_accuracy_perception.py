@@ -10,6 +10,13 @@ SORT, depth U-Net), with photometric depth instead, and an oracle that feeds
 the paper's heading the simulator's own lumen boxes and depth, which isolates
 the error of the method from that of perception. The optical axis itself,
 taken as the heading, is the baseline every pipeline must beat.
+
+Each error is also reported by situation (:func:`heading_situation`: straight, approaching a
+carina, at the carina, just into the child, near the wall) and against a second truth, the
+*path* direction: within one radius of a branch's end the tip's branch is still the parent,
+but the scope is already turning into the child it enters next, which is the direction a
+heading there should give (the issue: "the motion goes into one child"). Both truths are
+printed; the overall figures keep the branch axis, as before.
 """
 
 from __future__ import annotations
@@ -73,20 +80,62 @@ def _angle_deg(a: np.ndarray, b: np.ndarray) -> float:
     return float(np.degrees(np.arccos(np.clip(np.dot(a, b) / np.linalg.norm(a) / np.linalg.norm(b), -1, 1))))
 
 
+SITUATIONS = ("straight", "approach", "carina", "entered", "near_wall")
+NEAR_WALL_FRACTION = 0.35  # of the radius: the tip's distance to the wall below this is "near the wall"
+APPROACH_RADII = 5.0  # within this many end radii of a branch's end (with children): approaching
+ENTERED_RADII = 1.5  # within this many start radii into a child: just entered it
+
+
+def heading_situation(tree, branch_id: int, p_airway: np.ndarray) -> str:
+    """Where the tip is, for the heading's error by situation (truth only: a benchmark's label).
+
+    In order of precedence: ``near_wall``; ``carina`` (within one end radius of a branch's end that
+    has children); ``entered`` (within ENTERED_RADII start radii of a child's start);
+    ``approach`` (within APPROACH_RADII end radii of a branch's end with children); ``straight``.
+    """
+    b = tree[branch_id]
+    rel = np.asarray(p_airway, dtype=np.float64) - b.start
+    s = float(rel @ b.direction)
+    radius = float(b.radius_at(s / max(b.length_mm, 1e-9)))
+    to_wall = radius - float(np.linalg.norm(rel - s * b.direction))
+    to_end = b.length_mm - s
+    if to_wall < NEAR_WALL_FRACTION * radius:
+        return "near_wall"
+    if b.children and to_end < b.radius_end_mm:
+        return "carina"
+    if b.parent is not None and s < ENTERED_RADII * b.radius_start_mm:
+        return "entered"
+    if b.children and to_end < APPROACH_RADII * b.radius_end_mm:
+        return "approach"
+    return "straight"
+
+
+def path_branches(tree, branches: list[int], situations: list[str]) -> list[int]:
+    """Per frame, the branch whose axis is the path's direction: at a carina, the child the tip
+    enters next (if it goes on into one), else the tip's own branch."""
+    out = list(branches)
+    following = None  # the next frame's branch that differs from the current run's
+    for i in range(len(branches) - 1, -1, -1):
+        if i + 1 < len(branches) and branches[i + 1] != branches[i]:
+            following = branches[i + 1]
+        if situations[i] == "carina" and following is not None and tree[following].parent == branches[i]:
+            out[i] = following
+    return out
+
+
 def bench_heading(seeds: list[int], duration_s: float, json_path: str | None) -> int:
     detector = LumenDetector(MODELS / "lumen_yolov8n.onnx", params=DetectorParams(threads=2))
     net = load_depth_net(MODELS / "depth_unet.pt", threads=2)
-    # "optical_axis" is no estimate at all (d = [0, 0, 1]): the bar any heading must clear.
-    errors: dict[str, list[float]] = {"ours": [], "photometric_depth": [], "oracle": [], "optical_axis": []}
+    names = ("ours", "photometric_depth", "oracle", "optical_axis")
+    # Per pipeline: (situation, error to the branch axis, error to the path direction) per valid heading.
+    errors: dict[str, list[tuple[str, float, float]]] = {name: [] for name in names}
     frames_total = 0
     for seed in seeds:
         sim = Simulation(SimConfig(seed=seed, duration_s=duration_s))
         tracker = SortTracker()
         K = sim.intrinsics.K
+        frames: list[tuple[np.ndarray, int, str, dict[str, np.ndarray]]] = []
         for frame in sim.frames():
-            frames_total += 1
-            R_world_cam = frame.T_airway_cam[:3, :3]
-            d_true = R_world_cam.T @ sim.tree[frame.branch].direction
             det = detector.detect(frame.image_bgr)
             boxes = np.array([t.box_xyxy for t in tracker.update(det.boxes_xyxy, det.scores)]).reshape(-1, 4)
             variants = {
@@ -94,14 +143,35 @@ def bench_heading(seeds: list[int], duration_s: float, json_path: str | None) ->
                 "photometric_depth": (photometric_depth_mm(frame.image_bgr), boxes),
                 "oracle": (frame.depth_mm, np.array([b.box_xyxy for b in frame.lumens]).reshape(-1, 4)),
             }
-            errors["optical_axis"].append(_angle_deg(np.array([0.0, 0.0, 1.0]), d_true))
+            # "optical_axis" is no estimate at all (d = [0, 0, 1]): the bar any heading must clear.
+            headings = {"optical_axis": np.array([0.0, 0.0, 1.0])}
             for name, (depth, b) in variants.items():
                 heading = vanishing_heading(depth, b, K)
                 if heading.valid:
-                    errors[name].append(_angle_deg(heading.d_cam, d_true))
-    result = {
-        name: _summary(e) | {"valid_fraction": len(e) / max(frames_total, 1)} for name, e in errors.items()
-    }
+                    headings[name] = heading.d_cam
+            situation = heading_situation(sim.tree, frame.branch, frame.T_airway_cam[:3, 3])
+            frames.append((frame.T_airway_cam[:3, :3], frame.branch, situation, headings))
+        frames_total += len(frames)
+        path = path_branches(sim.tree, [f[1] for f in frames], [f[2] for f in frames])
+        for (R_world_cam, branch, situation, headings), along in zip(frames, path, strict=True):
+            d_axis = R_world_cam.T @ sim.tree[branch].direction
+            d_path = R_world_cam.T @ sim.tree[along].direction
+            for name, d in headings.items():
+                errors[name].append((situation, _angle_deg(d, d_axis), _angle_deg(d, d_path)))
+    result = {}
+    for name, rows in errors.items():
+        axis = [e for _, e, _ in rows]
+        result[name] = _summary(axis) | {
+            "valid_fraction": len(axis) / max(frames_total, 1),
+            "path": _summary([e for _, _, e in rows]),
+            "by_situation": {
+                sit: {
+                    "axis": _summary([e for s, e, _ in rows if s == sit]),
+                    "path": _summary([e for s, _, e in rows if s == sit]),
+                }
+                for sit in SITUATIONS
+            },
+        }
     print(
         f"bench heading: seeds {seeds}, {duration_s:g} s each, {frames_total} frames; "
         f"error to the true airway direction, degrees"
@@ -112,6 +182,17 @@ def bench_heading(seeds: list[int], duration_s: float, json_path: str | None) ->
             print(
                 f"{name:<20}{s['median']:>8.1f}{s['p90']:>8.1f}{s['mean']:>8.1f}{s['valid_fraction']:>8.2f}"
             )
+    for truth, words in (("axis", "the branch axis"), ("path", "the path direction")):
+        print(f"by situation, median / p90, against {words}:")
+        print(f"{'pipeline':<20}" + "".join(f"{sit:>14}" for sit in SITUATIONS))
+        for name, s in result.items():
+            cells = [s["by_situation"][sit][truth] for sit in SITUATIONS]
+            print(
+                f"{name:<20}"
+                + "".join(f"{c['median']:>7.1f}{c['p90']:>7.1f}" if c["n"] else f"{'-':>14}" for c in cells)
+            )
+    n = {sit: result["optical_axis"]["by_situation"][sit]["axis"]["n"] for sit in SITUATIONS}
+    print("frames by situation: " + ", ".join(f"{sit} {k}" for sit, k in n.items()))
     if json_path:
         Path(json_path).write_text(json.dumps(result, indent=2))
     return 0

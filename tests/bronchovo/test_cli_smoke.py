@@ -303,6 +303,15 @@ def test_bench_heading_prints_each_pipelines_angle_to_the_airway(tmp_path):
             assert re.search(rf"^{name} +{NUMBER} +{NUMBER} +{NUMBER} +{NUMBER}$", out, re.MULTILINE)
             assert finite(s["median"], s["p90"], s["mean"])
     assert result["optical_axis"]["n"] == 3
+    assert re.search(
+        r"^frames by situation: straight \d+, approach \d+, carina \d+, entered \d+, near_wall \d+$",
+        out,
+        re.M,
+    )
+    assert out.count("by situation, median / p90") == 2
+    axis_rows = result["optical_axis"]["by_situation"]
+    assert sum(axis_rows[sit]["axis"]["n"] for sit in axis_rows) == 3
+    assert result["optical_axis"]["path"]["n"] == 3
 
 
 def test_bench_vo_prints_each_backends_fps_and_ate_and_the_cues_correlation(tmp_path):

@@ -1,0 +1,51 @@
+"""The heading benchmark's situations and path truth, on a hand-made tree (pure logic, no rendering)."""
+
+import numpy as np
+import pytest
+
+from evaluation.bench_accuracy_perception import heading_situation, path_branches
+from sim.tree import AirwayTree, Branch
+
+
+@pytest.fixture
+def tree():
+    # A trachea 100 mm long along +x (radius 8), splitting into two children (radius 5) at x = 100.
+    trachea = Branch(0, None, 0, np.zeros(3), np.array([100.0, 0, 0]), 8.0, 8.0, "trachea", (1, 2))
+    right = Branch(1, 0, 1, np.array([100.0, 0, 0]), np.array([140.0, 30, 0]), 5.0, 5.0, "RMB")
+    left = Branch(2, 0, 1, np.array([100.0, 0, 0]), np.array([140.0, -30, 0]), 5.0, 5.0, "LMB")
+    return AirwayTree((trachea, right, left))
+
+
+@pytest.mark.parametrize(
+    ("branch", "point", "expected"),
+    [
+        (0, [30.0, 0, 0], "straight"),
+        (0, [30.0, 6.0, 0], "near_wall"),  # 2 mm from a wall of radius 8: under 0.35 of it
+        (0, [70.0, 0, 0], "approach"),  # 30 mm before the end: within 5 end radii
+        (0, [95.0, 0, 0], "carina"),  # 5 mm before the end: within one end radius
+        (1, [104.0, 3.0, 0], "entered"),  # 5 mm into the child: within 1.5 start radii
+        (1, [124.0, 18.0, 0], "straight"),  # a leaf has no carina to approach
+    ],
+)
+def test_situation_follows_the_tips_place_in_its_branch(tree, branch, point, expected):
+    assert heading_situation(tree, branch, np.array(point)) == expected
+
+
+def test_the_path_at_a_carina_is_the_child_entered_next(tree):
+    branches = [0, 0, 0, 0, 2, 2]
+    situations = ["straight", "approach", "carina", "carina", "entered", "straight"]
+    assert path_branches(tree, branches, situations) == [0, 0, 2, 2, 2, 2]
+
+
+def test_a_scope_that_backs_out_of_a_carina_keeps_its_own_branch(tree):
+    # At the carina, then back up the trachea: no child is entered, so the path is the trachea's.
+    branches = [0, 0, 0, 0]
+    situations = ["approach", "carina", "carina", "approach"]
+    assert path_branches(tree, branches, situations) == branches
+
+
+def test_a_carina_takes_the_child_entered_next_not_one_visited_before(tree):
+    # Into the right child, back out to the carina, then into the left one.
+    branches = [0, 1, 1, 0, 0, 2]
+    situations = ["carina", "entered", "entered", "carina", "carina", "entered"]
+    assert path_branches(tree, branches, situations) == [1, 1, 1, 2, 2, 2]
