@@ -81,6 +81,11 @@ class LoomingConfig:
     # alike (r 0.86 and 0.87): the network's depth, not the model, limits the cue there.
     speed_model: SpeedModel = "translation"
     translation_f_scale_px: float = 1.0  # the fit's robust loss: residuals beyond this (px) count less
+    # No speed when the fit's residuals spread wider than this (px, 1.4826 x their median absolute
+    # value): the flow is then no camera translation's (see _translation_speed). With the network's
+    # depth on procedure 304's first 30 s, 2.5 px drops 7.5 % of its cues (mean error 3.4 mm/s,
+    # against 1.1 for the rest); on 320 none; the spread's median is 0.3-0.8 px.
+    max_fit_spread_px: float = 2.5
 
 
 class LoomingEstimator:
@@ -185,6 +190,13 @@ class LoomingEstimator:
         start = np.linalg.lstsq(J, flow, rcond=None)[0]  # from the plain fit: 3 steps instead of 15
         fit = least_squares(lambda t: flow - J @ t, start, jac=lambda t: -J, loss="soft_l1", f_scale=f_scale)
         if not fit.success or not np.all(np.isfinite(fit.x)):
+            return None
+        # A flow that no single translation explains (features lost on an overexposed wall close to
+        # the tip, mistracks) gives a t_z with no meaning: seen on procedure 304, with the true depth,
+        # a cue of 0 +- 1 mm/s for 2 s while the tip went on at 5 mm/s, the residuals' robust spread
+        # 3-6 px against about 1 elsewhere. No cue then, rather than a wrong one.
+        spread_px = 1.4826 * float(np.median(np.abs(flow - J @ fit.x))) * self.K[0, 0]
+        if spread_px > self.config.max_fit_spread_px:
             return None
         return float(fit.x[2] / dt)
 

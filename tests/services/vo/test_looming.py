@@ -124,6 +124,21 @@ def test_the_translation_fit_shrugs_off_features_with_a_wrong_depth():
     assert abs(est._translation_speed(p0, z_bad, p1, None, dt) - tz / dt) < 0.1 * abs(tz / dt)
 
 
+def test_a_flow_that_no_translation_explains_gives_no_speed_rather_than_a_wrong_one():
+    """Every feature mistracked by a few px (as on an overexposed wall close to the tip): the fit's
+    residuals spread wider than max_fit_spread_px, so there is no speed; the same scene tracked
+    well gives its speed."""
+    dt, tx, tz = 0.1, 0.05, 0.4
+    K, p0, z0, p1 = _wall_scene(tx, tz)
+    est = LoomingEstimator(K, LoomingConfig(speed_model="translation"))
+    assert abs(est._translation_speed(p0, z0, p1, None, dt) - tz / dt) < 0.01
+    rng = np.random.default_rng(1)
+    mistracked = p1 + rng.normal(0.0, 4.0, p1.shape)
+    assert est._translation_speed(p0, z0, mistracked, None, dt) is None
+    lenient = LoomingEstimator(K, LoomingConfig(speed_model="translation", max_fit_spread_px=1e9))
+    assert lenient._translation_speed(p0, z0, mistracked, None, dt) is not None
+
+
 def test_both_speed_models_track_the_true_speed_on_the_simulator(sim_run):
     order = np.arange(len(sim_run.frames))
     v = _true_vz(sim_run, order)
