@@ -195,7 +195,7 @@ class LoomingEstimator:
         # the tip, mistracks) gives a t_z with no meaning: seen on procedure 304, with the true depth,
         # a cue of 0 +- 1 mm/s for 2 s while the tip went on at 5 mm/s, the residuals' robust spread
         # 3-6 px against about 1 elsewhere. No cue then, rather than a wrong one.
-        spread_px = 1.4826 * float(np.median(np.abs(flow - J @ fit.x))) * self.K[0, 0]
+        spread_px = 1.4826 * float(np.median(np.abs(fit.fun))) * self.K[0, 0]  # fun: flow - J t
         if spread_px > self.config.max_fit_spread_px:
             return None
         return float(fit.x[2] / dt)
