@@ -174,7 +174,13 @@ class MapLocaliserConfig:
     min_group_share: float = 0.05  # a branch holding more keeps at least this share of the particles
     group_by_roll: bool = True  # groups are branch x roll half (else branch alone)
     blind_after_s: float = 1.0  # this long without any measurement is a blackout
-    reinject_after_blind: float = 0.3  # share of particles re-drawn when measurements come back
+    # Share of particles re-drawn when measurements come back. A 3 s blackout mostly leaves the cloud
+    # where it was; re-drawing 0.3 of it, spread over the neighbourhood at the mean weight, let a
+    # momentary fit of the re-drawn pull the estimate away from a cloud that had held (seen on
+    # procedure 300: 3 mm off at the blackout's end, 39 mm off after it, back only 10.4 s later).
+    # 0.15 brought every 3 s blackout of the 17 bench procedures (3 filter seeds) back within 0.8 s,
+    # and did no worse after 8 s blackouts (12 of 17 back, against 10 at 0.3 and 9 at 0.1).
+    reinject_after_blind: float = 0.15
     reinject_max: float = 0.15  # most particles re-drawn on one step when the fit collapses
     reinject_roll_share: float = 0.5  # of the re-drawn, the share given a random roll about their branch
     # The fit has collapsed when the short-term mean likelihood falls below this times the long-term.
