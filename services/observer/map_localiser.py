@@ -179,7 +179,8 @@ class MapLocaliserConfig:
     # momentary fit of the re-drawn pull the estimate away from a cloud that had held (seen on
     # procedure 300: 3 mm off at the blackout's end, 39 mm off after it, back only 10.4 s later).
     # 0.15 brought every 3 s blackout of the 17 bench procedures (3 filter seeds) back within 0.8 s,
-    # and did no worse after 8 s blackouts (12 of 17 back, against 10 at 0.3 and 9 at 0.1).
+    # and did no worse after 8 s blackouts (one filter seed: 11 of 17 back, 9 within 3 s; 10 and 7 at
+    # 0.3; 9 and 7 at 0.1).
     reinject_after_blind: float = 0.15
     reinject_max: float = 0.15  # most particles re-drawn on one step when the fit collapses
     reinject_roll_share: float = 0.5  # of the re-drawn, the share given a random roll about their branch
