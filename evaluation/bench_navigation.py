@@ -33,7 +33,7 @@ measurement reaches it for ``BLACKOUT_S`` in the middle of the run; the time
 from the blackout's end until the estimate is within 10 mm of the truth and on
 the right branch (for the ``vo`` row the VO's cached pose carries on unseeing,
 so it has no figure). fps: one core, the estimator's own update alone
-(perception is not counted): the localiser's ``update``, the observer core's
+(perception is not counted): the map navigator's ``step`` (the localiser's update), the observer core's
 ``update`` calls, the VO core's ``update_frame``.
 
 The truth (``T_airway_cam``, ``T_world_cam``, branch) is read only to score.
@@ -296,29 +296,22 @@ def blackout_mask(n: int, fps: float = FPS, blackout_s: float = BLACKOUT_S) -> n
 def run_map(
     rec: Recorded, airway, messages, blackout: np.ndarray | None = None, config=None, seed: int | None = None
 ):
-    """The map-aided localiser over the recorded measurements: (T_map_cam (N,4,4), top-3, s per update)."""
-    from services.observer.map_localiser import MapLocaliser, MapLocaliserConfig
-    from shared.messages import TrackingState
+    """The map-aided localiser over the recorded measurements, fed as the observer service feeds it
+    (:class:`~services.observer.map_mode.MapNavigator`): (T_map_cam (N,4,4), top-3, s per step)."""
+    from services.observer.map_mode import MapNavigator
 
-    loc = MapLocaliser(airway, config or MapLocaliserConfig(), seed=rec.seed if seed is None else seed)
+    nav = MapNavigator(airway, config=config, seed=rec.seed if seed is None else seed)
     poses, tops, seconds = [], [], []
     for i, (vo, heading, looming) in enumerate(messages):
         t = vo.stamp_ns / 1e9
-        if blackout is not None and blackout[i]:
-            args = (t, None, None, np.zeros((0, 3)), np.zeros(0, np.int64), np.zeros(0), None)
-        else:
-            args = (
-                t,
-                vo.T_world_cam if vo.state is TrackingState.TRACKING else None,
-                heading.d_cam if heading.valid else None,
-                heading.rays_cam,
-                heading.track_ids,
-                heading.weights,
-                looming.speed_mm_s if looming is not None and looming.valid else None,
-            )
+        blind = blackout is not None and blackout[i]
         t0 = time.perf_counter()
-        est = loc.update(*args)
+        if blind:
+            nav.step(t, None, None, None)
+        else:
+            nav.step(t, vo, heading, looming)
         seconds.append(time.perf_counter() - t0)
+        est = nav.localiser.latest
         poses.append(est.T_map_cam)
         tops.append([b for b, _p in est.top3])
     return np.array(poses), tops, np.array(seconds)
@@ -597,7 +590,7 @@ def main(
         "# bench navigation: the tip in the airway map, no alignment\n\n"
         "Scored in the map frame against the truth with the breathing displacement taken out "
         "(`T_airway_cam`); world ATE is against `T_world_cam` (breathing included). fps: one core, "
-        "each estimator's own update only (the map localiser's `update`; the observer core's `update` "
+        "each estimator's own update only (the map navigator's `step`; the observer core's `update` "
         "calls; the VO core's `update_frame`), perception not counted. relocalise: seconds after a "
         f"{BLACKOUT_S:g} s blackout (no measurements) until within 10 mm on the right branch; the mean "
         f"row gives the worst. Map rows: the mean of {filter_seeds} filter seed(s) per procedure "

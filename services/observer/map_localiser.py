@@ -2,7 +2,7 @@
 
 A pure core (numpy and scipy only) in the pattern of :mod:`services.observer.estimator`:
 ``MapLocaliser.update(t_s, T_world_cam_vo, d_cam, rays_cam, track_ids, ray_weights,
-speed_mm_s) -> MapEstimate`` once per frame. It never sees the truth: its inputs are
+speed_mm_s, vo_inliers) -> MapEstimate`` once per frame. It never sees the truth: its inputs are
 the VO's pose (drifting, unknown scale), the vanishing-point heading and the lumens'
 rays of the same frame, and the looming cue's metric insertion speed.
 
@@ -34,9 +34,11 @@ Weights, each a robust likelihood (a floor, so one wrong detection never wipes o
 the truth):
 
 (a) the heading: the measured vanishing direction, rotated into the map with the
-    particle's orientation, against the direction the particle would see: the
-    weighted mean of its predicted lumens (its branch's far end, or its children's
-    openings near a bifurcation). This anchors the orientation the VO lets drift;
+    particle's orientation, against the direction the particle would see: its
+    branch's far end, or, near a bifurcation, the weighted mean of the children's
+    openings that the measured rays are read as (the heading is the same mean of the
+    rays, so a missed opening must not pull the prediction). This anchors the
+    orientation the VO lets drift;
 (b) the lumens: each measured ray against the nearest predicted opening, and their
     number against the number predicted (two children near a carina, one far lumen
     in mid-branch); a track id that the filter has tied to one child (while both
@@ -81,6 +83,10 @@ log = logging.getLogger(__name__)
 Status = str  # "ok", "ambiguous" or "lost"
 
 
+HEADING_MODELS = ("matched", "mix")  # MapLocaliserConfig.heading_model
+MOTION_DIRECTIONS = ("camera", "vo")  # MapLocaliserConfig.motion_direction
+
+
 @dataclasses.dataclass(frozen=True)
 class MapLocaliserConfig:
     """Every tunable of the map-aided estimator. Defaults chosen with ``bench navigation``."""
@@ -114,6 +120,13 @@ class MapLocaliserConfig:
     # 1.0 at 4-8, p90 4); so each step's noise is a walk plus a share of the VO's own turn.
     rot_walk_rad: float = 0.016  # per sqrt(s): the VO's rotation noise per particle
     rot_turn_frac: float = 0.3  # and this share of the VO's turn on the step
+    # The VO's rotation error per frame falls with its RANSAC inliers (median 1.3 degrees below 30,
+    # 0.25 at 200) and comes in runs just before it loses track (seen on procedure 304: 15 degrees
+    # of false turn in 0.8 s at 15 to 60 inliers, at the first carina). A step on fewer inliers than
+    # this turns as many particles toward the heading as the step after a gap (bench navigation, 3
+    # filter seeds: 304 was lost in two of three, and no procedure of the 17 got worse; 50 scored
+    # the same).
+    vo_weak_inliers: int = 30
     rot_walk_blind_rad: float = 0.06  # per sqrt(s) while the VO is not tracking
     # A VO that turns more than this on one step is not believed (seen: re-initialisations that jump
     # by 25 degrees); nor is its step across frames it did not track (seen: off by as much as the true
@@ -125,7 +138,15 @@ class MapLocaliserConfig:
     heading_reset_after_gap_max_rad: float = 0.45  # by at most this much
     # Measurement model.
     ray_sigma_rad: float = 0.12  # a lumen ray's spread around the predicted opening (~7 deg)
-    heading_sigma_rad: float = 0.15  # the heading against the predicted one (it mixes the lumens)
+    heading_sigma_rad: float = 0.15  # the heading against the predicted one
+    # The measured heading is the weighted mean of the measured rays (services/depth/heading.py), so
+    # "matched" predicts it as the same weighted mean of the openings those rays are read as; "mix"
+    # predicts the mean of every opening the particle has, which is wrong whenever the detector
+    # misses one: a camera turned by half the angle between two openings then fits a single lumen
+    # best (seen on 304: the cloud 25 to 35 degrees off at the first carina, in the wrong main
+    # bronchus after it). Bench navigation, 3 filter seeds: mean ATE 4.0 -> 3.6 mm on the nine
+    # bench procedures and 3.8 -> 3.4 mm on the held-out 320-327.
+    heading_model: str = "matched"
     ray_power: float = 1.0  # weight of the per-lumen ray term
     heading_power: float = 1.0  # weight of the heading term
     # The tip moves along its own axis (the paper's kinematics, p' = v d; seen on the sim: the true
@@ -142,8 +163,12 @@ class MapLocaliserConfig:
     lumen_depth_power: float = 1.0
     # (MAD 0.15 on the fit.) Chosen on bench navigation's 9 procedures and seeds 320-323: 0.25 either
     # way lost more carinas; 0.5 either way lost one of 320-323 by reading a deep view as far away.
+    # A box reading deeper than its model once cost less (sigma 0.7) than one reading shallower, for
+    # boxes that look through the opening into the airway beyond. With the heading's orientation
+    # bias gone ("matched"), that asymmetry was what made the estimate run ahead of the truth along
+    # the airway (+2.1 mm on the right branch on the bench procedures, +0.9 held-out; symmetric:
+    # +1.5 and +0.5), and mean ATE fell 3.6 -> 3.5 and 3.4 -> 3.2 mm without it.
     lumen_depth_sigma_log: float = 0.35
-    lumen_depth_sigma_deeper_log: float = 0.7  # the same for a box that reads deeper than its model
     lumen_depth_floor_mm: float = 14.0  # the median depth of a box right at its opening
     lumen_depth_outlier: float = 0.1
     # A child opening's centre is seen this many child radii into it near the carina (within
@@ -192,6 +217,11 @@ class MapLocaliserConfig:
     ambiguous_below: float = 0.6  # branch confidence below this is "ambiguous"
     lost_after_s: float = 2.0  # no measurement for this long is "lost"
     max_gap_s: float = 1.0  # a step longer than this is integrated as this long (clock jump, stall)
+
+    def __post_init__(self) -> None:
+        for name, allowed in (("heading_model", HEADING_MODELS), ("motion_direction", MOTION_DIRECTIONS)):
+            if getattr(self, name) not in allowed:
+                raise ValueError(f"{name} {getattr(self, name)!r}: expected one of {', '.join(allowed)}")
 
 
 # --- the registration ------------------------------------------------------------------------------
@@ -551,8 +581,13 @@ class MapLocaliser:
         track_ids: np.ndarray,
         ray_weights: np.ndarray,
         speed_mm_s: float | None,
+        vo_inliers: int | None = None,
     ) -> MapEstimate:
-        """One frame: propagate by the VO and the looming speed, weight by the heading, lumens and wall."""
+        """One frame: propagate by the VO and the looming speed, weight by the heading, lumens and wall.
+
+        ``vo_inliers``: the VO's RANSAC inliers on this step (``VoPose.n_inliers``), None when unknown;
+        a step on few of them counts as a gap for the orientation (see ``vo_weak_inliers``).
+        """
         c = self.config
         t_s = float(t_s)
         if not math.isfinite(t_s):
@@ -581,7 +616,10 @@ class MapLocaliser:
             self.blind = False
             self.last_measured_s = t_s
             if d is not None:
-                if self.vo_held:  # the orientation is least certain just after the VO's gap or jump
+                # The orientation is least certain just after the VO's gap or jump, or a step it made
+                # on few inliers.
+                weak = vo_inliers is not None and T_vo is not None and vo_inliers < c.vo_weak_inliers
+                if self.vo_held or weak:
                     self._turn_toward_heading(d, c.heading_reset_after_gap, c.heading_reset_after_gap_max_rad)
                 else:
                     self._turn_toward_heading(d, c.heading_reset_per_s * dt, c.heading_reset_max_rad)
@@ -849,11 +887,17 @@ class MapLocaliser:
             loglik_kids += np.log(count_kids[np.maximum(n_kids, 1)])
         if d is not None:
             d_map = R_mc @ d
-            # Predicted heading: the far lumen, or the children's openings weighted as the heading weights
-            # lumens (1/depth): nearer openings count more.
-            dist = np.linalg.norm(self.geo.child_target[self.b] - _p[:, None, :], axis=2)
-            wk = np.where(kid_mask[:, 1:], 1.0 / np.maximum(dist, 1.0), 0.0)
-            h_kids = np.einsum("nk,nki->ni", wk, pred[:, 1:])
+            # Predicted heading (see heading_model): the far lumen, or the children's openings. "matched":
+            # the openings the measured rays are read as, weighted by the rays' own weights; "mix", or
+            # with no rays: every opening, weighted as the heading weights lumens (1/depth).
+            if c.heading_model == "matched" and m:
+                w_rays = np.where(np.isfinite(ray_weights), ray_weights, 1.0)
+                matched = np.take_along_axis(pred, kid_slot[..., None], 1)  # (N, M, 3)
+                h_kids = np.einsum("m,nmi->ni", w_rays, matched)
+            else:
+                dist = np.linalg.norm(self.geo.child_target[self.b] - _p[:, None, :], axis=2)
+                wk = np.where(kid_mask[:, 1:], 1.0 / np.maximum(dist, 1.0), 0.0)
+                h_kids = np.einsum("nk,nki->ni", wk, pred[:, 1:])
             h_norm = np.linalg.norm(h_kids, axis=1)
             h_kids = np.where(h_norm[:, None] > 1e-9, h_kids / np.maximum(h_norm, 1e-9)[:, None], pred[:, 0])
             lf = kap_h * (np.einsum("ni,ni->n", d_map, pred[:, 0]) - 1)
@@ -891,11 +935,9 @@ class MapLocaliser:
             return np.zeros(predicted_mm.shape[0])
         c = self.config
         model = np.sqrt(predicted_mm**2 + c.lumen_depth_floor_mm**2)
-        # A box that looks through the opening into the airway beyond reads deeper than its opening
-        # (seen: 60-70 mm at a carina whose openings were 15 mm away), never much shallower, so a
-        # deeper reading costs less than a shallower one.
+        # Symmetric in log (see lumen_depth_sigma_log for why not cheaper when deeper).
         r = np.log(seen_mm)[None, :] - np.log(model)
-        z = r / np.where(r > 0, c.lumen_depth_sigma_deeper_log, c.lumen_depth_sigma_log)
+        z = r / c.lumen_depth_sigma_log
         lik = (1 - c.lumen_depth_outlier) * np.exp(-0.5 * z * z) + c.lumen_depth_outlier
         return np.where(np.isnan(z), 0.0, np.log(lik)).sum(1)
 

@@ -90,14 +90,16 @@ class MapNavigator:
         speed_cue: str = "speed_mm_s",
     ) -> MapPose:
         """The joined inputs of one frame; each may be None (missing), and unusable ones count as missing."""
-        T_vo = vo.T_world_cam if vo is not None and vo.state is TrackingState.TRACKING else None
+        tracked = vo is not None and vo.state is TrackingState.TRACKING
+        T_vo = vo.T_world_cam if tracked else None
         usable = heading is not None and heading.valid
         rays = heading.rays_cam if heading is not None else np.zeros((0, 3))
         ids = heading.track_ids if heading is not None else np.zeros(0, dtype=np.int64)
         weights = heading.weights if heading is not None else np.zeros(0)
         speed = getattr(looming, speed_cue) if looming is not None and looming.valid else None
+        inliers = vo.n_inliers if tracked else None
         estimate = self.localiser.update(
-            t_s, T_vo, heading.d_cam if usable else None, rays, ids, weights, speed
+            t_s, T_vo, heading.d_cam if usable else None, rays, ids, weights, speed, inliers
         )
         return self.map_pose(estimate)
 

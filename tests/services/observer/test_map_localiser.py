@@ -173,17 +173,49 @@ def test_with_the_speed_cue_at_half_the_true_speed_the_lumen_depths_keep_the_pla
     assert without > 2 * with_depths, (without, with_depths)
 
 
-def test_a_lumen_read_deeper_than_its_opening_costs_less_than_one_read_shallower(airway):
-    """A box can look through its opening into the airway beyond (deeper), never much in front of it."""
+def test_a_lumen_depth_off_its_model_costs_the_same_either_way_in_log(airway):
+    """Symmetric in log: a cheaper deeper reading made the estimate run ahead along the airway."""
     loc = MapLocaliser(airway, seed=0)
     predicted = np.array([[30.0], [30.0], [30.0]])
     model = math.hypot(30.0, loc.config.lumen_depth_floor_mm)
     ll = loc._depth_loglik(np.array([model]), predicted)[0]
     deeper = loc._depth_loglik(np.array([2.0 * model]), predicted)[0]
     shallower = loc._depth_loglik(np.array([0.5 * model]), predicted)[0]
-    assert ll > deeper > shallower
+    assert ll > deeper
+    assert deeper == pytest.approx(shallower)
     # No depth (a heading without weights) says nothing.
     assert loc._depth_loglik(np.array([np.nan]), predicted).tolist() == [0.0, 0.0, 0.0]
+
+
+def test_when_the_detector_sees_one_of_two_openings_the_estimate_holds(airway):
+    """The heading is the weighted mean of the rays that were measured, so it is predicted from the
+    openings those rays are read as ("matched"). Predicted as the mean of every opening ("mix"), a
+    missed opening pulls the particles' cameras half the angle between the two toward it (seen on
+    bench navigation's procedure 304: 25 to 35 degrees at the first carina); with only one of two
+    openings ever detected, that loses the trachea's end."""
+    trachea = airway[airway.root]
+    duration = (trachea.length_mm - 5.0) / SPEED_MM_S + 2.0
+    truth, _b, inputs = synthetic_run(airway, duration, seed=21)
+    one = []
+    for t, T_vo, d, rays, ids, weights, speed in inputs:
+        if len(rays) >= 2:  # the detector misses the second opening; the heading is the first alone
+            rays, ids, weights, d = rays[:1], ids[:1], weights[:1], rays[0]
+        one.append((t, T_vo, d, rays, ids, weights, speed))
+
+    def error_mm(heading_model: str) -> float:
+        config = MapLocaliserConfig(heading_model=heading_model)
+        est = _run(MapLocaliser(airway, config, registration=_known_roll(airway), seed=22), one)
+        pos = np.array([e.position_mm for e in est[-60:]])
+        return float(np.mean(np.linalg.norm(pos - truth[-60:, :3, 3], axis=1)))
+
+    matched = error_mm("matched")
+    assert matched < 3.0, matched
+    assert error_mm("mix") > 3 * matched
+
+
+def test_an_unknown_heading_model_is_refused():
+    with pytest.raises(ValueError, match="heading_model"):
+        MapLocaliserConfig(heading_model="mean")
 
 
 def test_a_vo_that_jumps_on_a_reinitialisation_does_not_turn_the_estimate(airway):
@@ -225,6 +257,31 @@ def test_a_vo_whose_rotation_drifts_is_brought_back_by_the_heading(airway):
     with_resets = final_error_deg(MapLocaliserConfig())
     assert with_resets < 5.0
     assert final_error_deg(MapLocaliserConfig(heading_reset_per_s=0.0)) > 2 * with_resets
+
+
+def test_a_vo_step_on_few_inliers_turns_particles_toward_the_heading_as_a_gap_does(airway):
+    """Before the VO loses track it can turn where the scope does not, on few RANSAC inliers (seen on
+    bench navigation's procedure 304: 15 degrees of false turn in 0.8 s at 15 to 60 inliers, at the
+    first carina, which sent the cloud into the wrong main bronchus). A step with fewer than
+    ``vo_weak_inliers`` inliers turns as many particles toward the measured heading as the step after
+    a gap; a well-supported step turns only the few of the steady rate."""
+    _truth, _b, inputs = synthetic_run(airway, 3.0, seed=17)
+
+    def turned_share(inliers: int) -> float:
+        loc = MapLocaliser(airway, registration=_known_roll(airway), seed=18)
+        for x in inputs[:20]:
+            loc.update(*x, 200)
+        # The next frame's heading, 8 degrees off what the particles expect, about the image's x axis.
+        t, T_vo, d, rays, ids, weights, speed = inputs[20]
+        d_off = Rotation.from_rotvec([math.radians(8.0), 0.0, 0.0]).apply(d)
+        seen = []
+        loc._turn_toward_heading = lambda d_, share, max_rad: seen.append(share)  # noqa: SLF001
+        loc.update(t, T_vo, d_off, rays, ids, weights, speed, inliers)
+        return seen[0]
+
+    config = MapLocaliserConfig()
+    assert turned_share(config.vo_weak_inliers - 1) == config.heading_reset_after_gap
+    assert turned_share(200) == pytest.approx(config.heading_reset_per_s / FPS)
 
 
 def test_with_an_unknown_start_view_the_roll_is_open_and_the_estimate_stays_on_the_trachea(airway):
