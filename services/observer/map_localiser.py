@@ -200,13 +200,14 @@ class MapLocaliserConfig:
     group_by_roll: bool = True  # groups are branch x roll half (else branch alone)
     blind_after_s: float = 1.0  # this long without any measurement is a blackout
     # Share of particles re-drawn when measurements come back. A 3 s blackout mostly leaves the cloud
-    # where it was; re-drawing 0.3 of it, spread over the neighbourhood at the mean weight, let a
-    # momentary fit of the re-drawn pull the estimate away from a cloud that had held (seen on
-    # procedure 300: 3 mm off at the blackout's end, 39 mm off after it, back only 10.4 s later).
-    # 0.15 brought every 3 s blackout of the 17 bench procedures (3 filter seeds) back within 0.8 s,
-    # and did no worse after 8 s blackouts (one filter seed: 11 of 17 back, 9 within 3 s; 10 and 7 at
-    # 0.3; 9 and 7 at 0.1).
-    reinject_after_blind: float = 0.15
+    # where it was, and the re-drawn, spread over the neighbourhood at the mean weight and turned to
+    # look down their branches, are what a momentary fit pulls the estimate to (seen: procedure 300,
+    # 3 mm off at the blackout's end and 39 mm off after it, with 0.3; 320, lost for good with 0.15,
+    # into a branch 80 degrees off the camera's axis). With none, every 3 s blackout of the 17 bench
+    # procedures (3 filter seeds) is back within 1.9 s (with 0.15: one never, one after 8.8 s), and
+    # 8 s blackouts are no worse (one filter seed: 10 of 17 back, 9 within 3 s, as with 0.15). A
+    # collapse of the fit still re-draws (reinject_max).
+    reinject_after_blind: float = 0.0
     reinject_max: float = 0.15  # most particles re-drawn on one step when the fit collapses
     reinject_roll_share: float = 0.5  # of the re-drawn, the share given a random roll about their branch
     # The fit has collapsed when the short-term mean likelihood falls below this times the long-term.
