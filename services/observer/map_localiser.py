@@ -113,7 +113,11 @@ class MapLocaliserConfig:
     speed_walk_mm_s2: float = 1.5  # how fast a particle's own speed wanders with no looming cue
     blind_speed_mm_s: float = 3.0  # the spread of speeds a blind particle may take (operator: 2-6)
     offset_walk_mm: float = 0.6  # per sqrt(s): lateral drift the VO does not see
-    jump_per_s: float = 0.2  # share of the particles a second that jump along the airway
+    # Share of the particles a second that jump along the airway. 0.2 was chosen when the heading model
+    # lost carinas; with the matched heading, 0.1 scored 3.3 mm mean ATE on the bench procedures and
+    # 3.2 on 320-327 (0.2: 3.5 and 3.2), top-1 93 and 92 % (92 and 92), every 3 s blackout back
+    # within 0.7 s (3 filter seeds).
+    jump_per_s: float = 0.1
     jump_sigma_mm: float = 8.0  # by this much (normal)
     # The VO's rotation error, measured on bench navigation's recordings against the truth: per frame
     # (10 fps) a median of 0.3 degrees when it barely turns, growing with the turn (0.5 at 1-2 degrees,
