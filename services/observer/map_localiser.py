@@ -128,8 +128,8 @@ class MapLocaliserConfig:
     # 0.25 at 200) and comes in runs just before it loses track (seen on procedure 304: 15 degrees
     # of false turn in 0.8 s at 15 to 60 inliers, at the first carina). A step on fewer inliers than
     # this turns as many particles toward the heading as the step after a gap (bench navigation, 3
-    # filter seeds: 304 was lost in two of three, and no procedure of the 17 got worse; 50 scored
-    # the same).
+    # filter seeds: 304, lost in two of them before, held in all three; mean ATE 6.8 -> 4.0 mm on the
+    # bench procedures and 4.3 -> 3.8 on 320-327; 50 scored the same).
     vo_weak_inliers: int = 30
     rot_walk_blind_rad: float = 0.06  # per sqrt(s) while the VO is not tracking
     # A VO that turns more than this on one step is not believed (seen: re-initialisations that jump
