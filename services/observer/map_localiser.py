@@ -209,8 +209,9 @@ class MapLocaliserConfig:
     # 3 mm off at the blackout's end and 39 mm off after it, with 0.3; 320, lost for good with 0.15,
     # into a branch 80 degrees off the camera's axis). With none, every 3 s blackout of the 17 bench
     # procedures (3 filter seeds) is back within 1.9 s (with 0.15: one never, one after 8.8 s), and
-    # 8 s blackouts are no worse (one filter seed: 10 of 17 back, 9 within 3 s, as with 0.15). A
-    # collapse of the fit still re-draws (reinject_max).
+    # 8 s blackouts are no worse (one filter seed: 10 of 17 back, 9 within 3 s, as with 0.15); both
+    # measured at jump_per_s 0.2. At the current 0.1: every 3 s blackout back within 0.7 s, 11 of 17
+    # back after 8 s (9 within 3 s). A collapse of the fit still re-draws (reinject_max).
     reinject_after_blind: float = 0.0
     reinject_max: float = 0.15  # most particles re-drawn on one step when the fit collapses
     reinject_roll_share: float = 0.5  # of the re-drawn, the share given a random roll about their branch
