@@ -173,6 +173,17 @@ class MapLocaliserConfig:
     # the airway (+2.1 mm on the right branch on the bench procedures, +0.9 held-out; symmetric:
     # +1.5 and +0.5), and mean ATE fell 3.6 -> 3.5 and 3.4 -> 3.2 mm without it.
     lumen_depth_sigma_log: float = 0.35
+    # The lumens' depths and the looming speed are read off the same depth network in the same
+    # frames, so they share its scale error: over the 17 bench procedures, each one's median log
+    # ratio of lumen depth to its model (at the truth) against that of the speed cue to the true
+    # speed correlates at r 0.71, with slope 0.46. So a particle's kappa (the cue's speed over the
+    # true) scales the depths it expects too: seen ~ kappa**lumen_depth_kappa * model. With none
+    # (0), a procedure whose network reads shallow ran ahead along the airway by up to 4 mm.
+    # Bench navigation, 3 filter seeds: 0 scored 3.3 mm mean ATE (81 % within 5 mm) on the bench
+    # procedures and 3.2 (87 %) on 320-327; 0.5, 2.8 (90 %) and 3.1 (90 %); 1, 2.7 (91 %) and
+    # 3.3 (89 %): a kappa made to explain the depths too moves the estimate too fast (seen on 324,
+    # lost on a fast retraction out of a leaf).
+    lumen_depth_kappa: float = 0.5
     lumen_depth_floor_mm: float = 14.0  # the median depth of a box right at its opening
     lumen_depth_outlier: float = 0.1
     # A child opening's centre is seen this many child radii into it near the carina (within
@@ -942,7 +953,8 @@ class MapLocaliser:
         c = self.config
         model = np.sqrt(predicted_mm**2 + c.lumen_depth_floor_mm**2)
         # Symmetric in log (see lumen_depth_sigma_log for why not cheaper when deeper).
-        r = np.log(seen_mm)[None, :] - np.log(model)
+        # The particle's own scale of the depth network (see lumen_depth_kappa).
+        r = np.log(seen_mm)[None, :] - np.log(model) - c.lumen_depth_kappa * self.log_kappa[:, None]
         z = r / c.lumen_depth_sigma_log
         lik = (1 - c.lumen_depth_outlier) * np.exp(-0.5 * z * z) + c.lumen_depth_outlier
         return np.where(np.isnan(z), 0.0, np.log(lik)).sum(1)

@@ -68,10 +68,15 @@ def _openings(airway: AirwayMap, branch: int, p: np.ndarray) -> list[np.ndarray]
 
 
 def synthetic_run(
-    airway: AirwayMap, duration_s: float, seed: int = 0, child_index: int = 0, speed_gain: float = 1.0
+    airway: AirwayMap,
+    duration_s: float,
+    seed: int = 0,
+    child_index: int = 0,
+    speed_gain: float = 1.0,
+    depth_gain: float = 1.0,
 ):
     """(truth T_map_cam per frame, true branch per frame, measurement tuples per frame); the looming
-    speed reads ``speed_gain`` times the true speed."""
+    speed reads ``speed_gain`` times the true speed, the lumens' depths ``depth_gain`` times theirs."""
     rng = np.random.default_rng(seed)
     reg = Registration.default(airway)
     trachea = airway[airway.root]
@@ -117,7 +122,8 @@ def synthetic_run(
         # The heading's weight is 1 / the box's median depth, which levels off near an opening (the
         # law the localiser's config states, as fitted to the real perception on the sim).
         floor = MapLocaliserConfig().lumen_depth_floor_mm
-        weights = np.array([1.0 / math.hypot(np.linalg.norm(q - p), floor) for q in targets])[: len(rays)]
+        depths = [depth_gain * math.hypot(np.linalg.norm(q - p), floor) for q in targets]
+        weights = 1.0 / np.array(depths)[: len(rays)]
         d = (weights[:, None] * rays).sum(0) if len(rays) else None
         d = d / np.linalg.norm(d) if d is not None else None
         ids = np.arange(len(rays), dtype=np.int64) + (10 if b != trachea.id else 0)
@@ -160,8 +166,9 @@ def test_at_the_carina_the_particles_go_into_the_child_whose_lumen_the_heading_f
 
 def test_with_the_speed_cue_at_half_the_true_speed_the_lumen_depths_keep_the_place_along_the_trachea(airway):
     """The looming cue is off by 0.5x for whole sequences on the sim; the distance to the carina that
-    each lumen's depth gives is what holds the estimate, and without it the estimate falls behind."""
-    truth, _b, inputs = synthetic_run(airway, 12.0, seed=11, speed_gain=0.5)
+    each lumen's depth gives is what holds the estimate, and without it the estimate falls behind.
+    The depths come from the same network, and share its error at about half the speed's in log."""
+    truth, _b, inputs = synthetic_run(airway, 12.0, seed=11, speed_gain=0.5, depth_gain=math.sqrt(0.5))
 
     def final_error(config: MapLocaliserConfig) -> float:
         est = _run(MapLocaliser(airway, config, registration=_known_roll(airway), seed=12), inputs)
@@ -175,7 +182,8 @@ def test_with_the_speed_cue_at_half_the_true_speed_the_lumen_depths_keep_the_pla
 
 def test_a_lumen_depth_off_its_model_costs_the_same_either_way_in_log(airway):
     """Symmetric in log: a cheaper deeper reading made the estimate run ahead along the airway."""
-    loc = MapLocaliser(airway, seed=0)
+    loc = MapLocaliser(airway, MapLocaliserConfig(n_particles=3), seed=0)
+    loc.log_kappa = np.zeros(3)  # a depth network at its true scale
     predicted = np.array([[30.0], [30.0], [30.0]])
     model = math.hypot(30.0, loc.config.lumen_depth_floor_mm)
     ll = loc._depth_loglik(np.array([model]), predicted)[0]
@@ -185,6 +193,43 @@ def test_a_lumen_depth_off_its_model_costs_the_same_either_way_in_log(airway):
     assert deeper == pytest.approx(shallower)
     # No depth (a heading without weights) says nothing.
     assert loc._depth_loglik(np.array([np.nan]), predicted).tolist() == [0.0, 0.0, 0.0]
+
+
+def test_a_particle_expects_the_lumen_depths_at_its_own_scale_of_the_depth_network(airway):
+    """Seen ~ kappa**lumen_depth_kappa * model: a particle whose kappa says the network reads 0.6x
+    fits a depth read at 0.6**0.5 of the model best, and one at the true scale fits the model best."""
+    config = MapLocaliserConfig(n_particles=2, lumen_depth_kappa=0.5)
+    loc = MapLocaliser(airway, config, seed=0)
+    loc.log_kappa = np.array([0.0, math.log(0.6)])
+    model = math.hypot(30.0, config.lumen_depth_floor_mm)
+    predicted = np.full((2, 1), 30.0)
+    at_truth = loc._depth_loglik(np.array([model]), predicted)
+    shallow = loc._depth_loglik(np.array([math.sqrt(0.6) * model]), predicted)
+    assert at_truth[0] > at_truth[1]
+    assert shallow[1] > shallow[0]
+    assert shallow[1] == pytest.approx(at_truth[0])
+
+
+def test_when_the_depth_network_reads_shallow_for_the_speed_and_the_depths_the_estimate_keeps_pace(airway):
+    """The looming speed and the lumens' depths come from the same network, so they share its scale
+    error (on the sim: the depths' log error about half the speed's). With both reading low, depths
+    taken at face value pull the estimate ahead along the trachea; the particle's kappa, scaling the
+    depths it expects as well as its speed, holds the place."""
+    gain = 0.6
+    truth, branches, inputs = synthetic_run(
+        airway, 14.0, seed=13, speed_gain=gain, depth_gain=math.sqrt(gain)
+    )
+    assert (branches == airway.root).all()  # so s_mm is along the trachea, for the estimate and the truth
+
+    def along_error(config: MapLocaliserConfig) -> float:
+        est = _run(MapLocaliser(airway, config, registration=_known_roll(airway), seed=14), inputs)
+        ahead = [e.s_mm - airway.nearest(t[:3, 3][None])[1][0] for e, t in zip(est, truth, strict=True)]
+        return float(np.mean(ahead[-60:]))
+
+    coupled = along_error(MapLocaliserConfig())
+    face_value = along_error(MapLocaliserConfig(lumen_depth_kappa=0.0))
+    assert abs(coupled) < 2.5, coupled
+    assert face_value > abs(coupled) + 1.0, (face_value, coupled)
 
 
 def test_when_the_detector_sees_one_of_two_openings_the_estimate_holds(airway):
