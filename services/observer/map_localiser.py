@@ -112,6 +112,15 @@ class MapLocaliserConfig:
     kappa_walk_log: float = 0.05  # per sqrt(s): the cue's scale drifts (seen 0.9x to 1.7x within one minute)
     speed_walk_mm_s2: float = 1.5  # how fast a particle's own speed wanders with no looming cue
     blind_speed_mm_s: float = 3.0  # the spread of speeds a blind particle may take (operator: 2-6)
+    # A step without a looming cue (missing for 30 to 40 % of the frames of some procedures, in runs
+    # of seconds where the flow fit fails, often as the scope goes on through a carina) relaxes each
+    # particle's speed toward the cue's recent mean (this time constant, s), at its own kappa. Before,
+    # each kept its last speed (seen: procedure 322, the cloud stopped 2 mm short of a carina while
+    # the scope went on at 4.5 mm/s, lost after it), or took the VO's step scaled by the mm per VO
+    # unit learnt from the cue (seen: -12 mm/s against a true 5 on 324's retraction). Bench
+    # navigation, 3 filter seeds: mean ATE 2.8 -> 2.8 mm on the bench procedures and 3.1 -> 2.6 on
+    # 320-327 (1 s: 2.8 and 3.0 with the VO's step kept; 2 s with it: 2.8 and 2.9).
+    speed_memory_s: float = 2.0
     offset_walk_mm: float = 0.6  # per sqrt(s): lateral drift the VO does not see
     # Share of the particles a second that jump along the airway. 0.2 was chosen when the heading model
     # lost carinas; with the matched heading, 0.1 scored 3.3 mm mean ATE on the bench procedures and
@@ -546,6 +555,7 @@ class MapLocaliser:
         self.vo_continuous = False  # whether the last step had the VO's pose (so this step's is a step)
         self.vo_held = False  # whether this step's VO rotation was not believed (a gap or a jump)
         self.vo_scale = math.nan  # mm per VO unit, learnt from frames with both cues
+        self.recent_speed = math.nan  # the looming cue's recent mean (see speed_memory_s)
         self.w_slow = math.nan
         self.w_fast = math.nan
         self.blind = False  # whether the last steps were a blackout
@@ -703,26 +713,27 @@ class MapLocaliser:
         sig = math.hypot(walk, turn_sigma)
         self.R = self.R @ Rotation.from_rotvec(rng.normal(0.0, sig, (n, 3))).as_matrix()
         forward_map = self.R @ R_vo[:, 2]  # each particle's camera axis in the map (N, 3)
-        # Speed: the looming cue (metric, signed along the optical axis), or the VO scaled by mm/VO unit.
+        # Speed: the looming cue (metric, signed along the optical axis).
         cam_step = None if step_world is None else float(step_world @ R_vo[:, 2])
+        memory = min(1.0, dt / c.speed_memory_s) if c.speed_memory_s > 0 else 0.0
         if speed is not None:
+            # The mm per VO unit (for the refined registration's origin), learnt from steps with both.
             if cam_step is not None and abs(cam_step) > 1e-6 and abs(speed) * dt > 0.3:
                 ratio = abs(speed * dt / cam_step)
                 if 0.01 < ratio < 100:
                     lr = math.log(ratio)
                     self.vo_scale = lr if math.isnan(self.vo_scale) else 0.95 * self.vo_scale + 0.05 * lr
+            recent = self.recent_speed
+            self.recent_speed = speed if math.isnan(recent) else recent + memory * (speed - recent)
             sd = c.speed_sigma_frac * abs(speed) + c.speed_sigma_mm_s
             self.v = (speed + rng.normal(0.0, sd, n)) * np.exp(-self.log_kappa)
-        elif cam_step is not None and not math.isnan(self.vo_scale):
-            v_vo = (
-                cam_step * math.exp(self.vo_scale) / dt
-            )  # in the cue's units (the scale was learnt from it)
-            sd = 2 * c.speed_sigma_frac * abs(v_vo) + c.speed_sigma_mm_s
-            self.v = (v_vo + rng.normal(0.0, sd, n)) * np.exp(-self.log_kappa)
-        else:  # no speed: each particle keeps its own, wandering (a blackout spreads the cloud)
+        else:  # no cue: toward the cue's recent mean (see speed_memory_s), wandering
+            v = self.v
+            if not math.isnan(self.recent_speed):
+                v = v + memory * (self.recent_speed * np.exp(-self.log_kappa) - v)
             walk = c.speed_walk_mm_s2 * math.sqrt(dt)
             self.v = np.clip(
-                self.v + rng.normal(0.0, walk, n), -1.5 * c.blind_speed_mm_s, 2.5 * c.blind_speed_mm_s
+                v + rng.normal(0.0, walk, n), -1.5 * c.blind_speed_mm_s, 2.5 * c.blind_speed_mm_s
             )
         # Direction: the VO's translation direction, turned into the map by each particle (its part
         # across the airway moves the offset); without one, the camera's axis.
@@ -1211,6 +1222,7 @@ class MapLocaliser:
             "p_world_vo": opt(self.p_world_vo),
             "vo_continuous": self.vo_continuous,
             "vo_scale": None if math.isnan(self.vo_scale) else self.vo_scale,
+            "recent_speed": None if math.isnan(self.recent_speed) else self.recent_speed,
             "w_slow": None if math.isnan(self.w_slow) else self.w_slow,
             "w_fast": None if math.isnan(self.w_fast) else self.w_fast,
             "blind": self.blind,
@@ -1258,6 +1270,8 @@ class MapLocaliser:
         out.p_world_vo = None if d["p_world_vo"] is None else np.array(d["p_world_vo"], float)
         out.vo_continuous = bool(d.get("vo_continuous", out.p_world_vo is not None))
         out.vo_scale = math.nan if d["vo_scale"] is None else float(d["vo_scale"])
+        recent = d.get("recent_speed")  # absent from checkpoints written before speed_memory_s
+        out.recent_speed = math.nan if recent is None else float(recent)
         out.w_slow = math.nan if d["w_slow"] is None else float(d["w_slow"])
         out.w_fast = math.nan if d["w_fast"] is None else float(d["w_fast"])
         out.blind = bool(d["blind"])

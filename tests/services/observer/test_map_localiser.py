@@ -232,6 +232,28 @@ def test_when_the_depth_network_reads_shallow_for_the_speed_and_the_depths_the_e
     assert face_value > abs(coupled) + 1.0, (face_value, coupled)
 
 
+def test_without_a_looming_cue_for_seconds_the_particles_go_on_at_its_recent_pace(airway):
+    """The cue goes missing for seconds at a time (seen: a third of some procedures' frames), and the
+    last one before a gap can be far off (seen on 322: 0.4 mm/s at 4.5). The cue's recent mean, not
+    that last reading, carries the particles through the gap."""
+    truth, branches, inputs = synthetic_run(airway, 16.0, seed=15)
+    assert (branches == airway.root).all()  # so s_mm is along the trachea, for the estimate and the truth
+    gap = range(80, 120)  # 4 s without a cue, after one that read a tenth of the speed
+    inputs = [
+        (*x[:6], 0.1 * SPEED_MM_S if k == gap[0] - 1 else None if k in gap else x[6])
+        for k, x in enumerate(inputs)
+    ]
+
+    def worst_lag_in_gap(config: MapLocaliserConfig) -> float:
+        est = _run(MapLocaliser(airway, config, registration=_known_roll(airway), seed=16), inputs)
+        return max(float(airway.nearest(truth[k, :3, 3][None])[1][0] - est[k].s_mm) for k in gap)
+
+    remembered = worst_lag_in_gap(MapLocaliserConfig())
+    last_reading = worst_lag_in_gap(MapLocaliserConfig(speed_memory_s=0.0))
+    assert last_reading > 5.0, last_reading  # the particles kept the last reading's pace
+    assert remembered < 0.7 * last_reading, (remembered, last_reading)
+
+
 def test_when_the_detector_sees_one_of_two_openings_the_estimate_holds(airway):
     """The heading is the weighted mean of the rays that were measured, so it is predicted from the
     openings those rays are read as ("matched"). Predicted as the mean of every opening ("mix"), a
