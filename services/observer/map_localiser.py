@@ -191,7 +191,9 @@ class MapLocaliserConfig:
     # Bench navigation, 3 filter seeds: 0 scored 3.3 mm mean ATE (81 % within 5 mm) on the bench
     # procedures and 3.2 (87 %) on 320-327; 0.5, 2.8 (90 %) and 3.1 (90 %); 1, 2.7 (91 %) and
     # 3.3 (89 %): a kappa made to explain the depths too moves the estimate too fast (seen on 324,
-    # lost on a fast retraction out of a leaf).
+    # lost on a fast retraction out of a leaf). With speed_memory_s: 0.5, 2.8 (89 %) and 2.6 (92 %);
+    # 0.3, 3.1 (85 %) and 2.9 (90 %). The unknown start view's main bronchus is a coin toss either
+    # way (0.5: 3.3 and 8.2 mm, 324 lost in all 3 filter seeds; 0.3: 7.7 and 4.6 mm).
     lumen_depth_kappa: float = 0.5
     lumen_depth_floor_mm: float = 14.0  # the median depth of a box right at its opening
     lumen_depth_outlier: float = 0.1
