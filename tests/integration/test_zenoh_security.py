@@ -341,12 +341,19 @@ def test_the_observer_process_runs_on_its_rendered_config(secrets, tmp_path):
             buses = [ZenohBus(s, keys, n) for s, n in ((depth, "depth"), (vo, "vo"), (recorder, "recorder"))]
             depth_bus, vo_bus, recorder_bus = buses
             states = recorder_bus.subscribe(Stream.STATE)
-            wait_alive(recorder_bus, ("observer",))
+            vo_bus.prepare((Stream.VO, Stream.LOOMING))
+            depth_bus.prepare((Stream.HEADING,))
+            # The observer announces itself once it subscribes, so each publisher that sees its token
+            # has its subscriptions too; one waiting for the others can lose the first inputs (seen
+            # once in a full suite on a busy machine: not all 5 states in 10 s).
+            for bus in buses:
+                wait_alive(bus, ("observer",))
             for seq in range(5):
                 vo_bus.publish(Stream.VO, observer_inputs._vo(seq))
                 depth_bus.publish(Stream.HEADING, observer_inputs._heading(seq))
                 vo_bus.publish(Stream.LOOMING, observer_inputs._looming(seq))
-            assert wait_until(lambda: len(states) == 5, 10)
+            # A generous wait: on a busy two-core machine the child process may be starved for seconds.
+            wait_until(lambda: len(states) == 5, 30)
             assert _seqs(recorder_bus, Stream.STATE, states) == list(range(5))
             for bus in buses:
                 bus.close()
