@@ -136,6 +136,11 @@ def _run(loc: MapLocaliser, inputs) -> list[MapEstimate]:
     return [loc.update(*x) for x in inputs]
 
 
+def _s_along(airway: AirwayMap, truth: np.ndarray) -> np.ndarray:
+    """Each true pose's distance along its branch (mm), as the estimate's ``s_mm`` gives it."""
+    return airway.nearest(truth[:, :3, 3])[1]
+
+
 def _known_roll(airway: AirwayMap) -> Registration:
     reg = Registration.default(airway)
     return Registration(reg.T_map_world, roll_known=True, source="test")
@@ -223,7 +228,7 @@ def test_when_the_depth_network_reads_shallow_for_the_speed_and_the_depths_the_e
 
     def along_error(config: MapLocaliserConfig) -> float:
         est = _run(MapLocaliser(airway, config, registration=_known_roll(airway), seed=14), inputs)
-        ahead = [e.s_mm - airway.nearest(t[:3, 3][None])[1][0] for e, t in zip(est, truth, strict=True)]
+        ahead = np.array([e.s_mm for e in est]) - _s_along(airway, truth)
         return float(np.mean(ahead[-60:]))
 
     coupled = along_error(MapLocaliserConfig())
@@ -246,7 +251,8 @@ def test_without_a_looming_cue_for_seconds_the_particles_go_on_at_its_recent_pac
 
     def worst_lag_in_gap(config: MapLocaliserConfig) -> float:
         est = _run(MapLocaliser(airway, config, registration=_known_roll(airway), seed=16), inputs)
-        return max(float(airway.nearest(truth[k, :3, 3][None])[1][0] - est[k].s_mm) for k in gap)
+        lag = _s_along(airway, truth) - np.array([e.s_mm for e in est])
+        return float(lag[gap.start : gap.stop].max())
 
     remembered = worst_lag_in_gap(MapLocaliserConfig())
     last_reading = worst_lag_in_gap(MapLocaliserConfig(speed_memory_s=0.0))
