@@ -185,6 +185,46 @@ def test_with_the_speed_cue_at_half_the_true_speed_the_lumen_depths_keep_the_pla
     assert without > 2 * with_depths, (without, with_depths)
 
 
+def test_a_particle_goes_into_a_child_where_the_children_start_and_its_place_does_not_jump(airway):
+    """A bifurcation's children start before the parent's end (in the sim's tree half a parent
+    radius, as in a CT's centreline, where the lumen widens into the carina). A particle crosses
+    there, onto the child's start, so a small step moves its centreline point by that step, not
+    sideways by the overlap."""
+    loc = MapLocaliser(airway, MapLocaliserConfig(n_particles=1), seed=0)
+    geo = loc.geo
+    trachea = geo.index[airway.root]
+    children = set(geo.children[trachea][geo.children[trachea] >= 0].tolist())
+    split = geo.split_s[trachea]
+    assert split < geo.length[trachea] - 2.0  # the main bronchi start well before the trachea ends
+    loc.b, loc.s = np.array([trachea]), np.array([split - 0.2])
+    before = geo.at(loc.b, loc.s)[0][0]
+    loc.s = np.array([split + 0.2])
+    loc._cross_branches(None, geo.tan[geo.offset[trachea]][None])
+    assert int(loc.b[0]) in children
+    after = geo.at(loc.b, loc.s)[0][0]
+    assert np.linalg.norm(after - before) < 0.5, np.linalg.norm(after - before)
+
+
+def test_a_cloud_in_a_child_short_of_its_parents_end_is_reported_in_the_parent(airway):
+    """Between where a child starts and where its parent ends the airway has not yet divided, so the
+    estimate names the parent there, with its distance along the parent, and the child past it."""
+    n = 50
+    loc = MapLocaliser(airway, MapLocaliserConfig(n_particles=n), seed=0)
+    geo = loc.geo
+    trachea = geo.index[airway.root]
+    child = int(geo.children[trachea][0])
+    loc.b = np.full(n, child)
+    loc.logw = np.full(n, -math.log(n))
+    loc.s = np.full(n, 0.5 * geo.entry_s[child])
+    short = loc._estimate(0.0, recent=True)
+    assert short.branch_id == airway.root
+    assert geo.split_s[trachea] < short.s_mm < geo.length[trachea]
+    loc.s = np.full(n, geo.entry_s[child] + 1.0)
+    past = loc._estimate(0.0, recent=True)
+    assert past.branch_id == int(geo.ids[child])
+    assert past.s_mm == pytest.approx(geo.entry_s[child] + 1.0)
+
+
 def test_a_lumen_depth_off_its_model_costs_the_same_either_way_in_log(airway):
     """Symmetric in log: a cheaper deeper reading made the estimate run ahead along the airway."""
     loc = MapLocaliser(airway, MapLocaliserConfig(n_particles=3), seed=0)
