@@ -195,6 +195,11 @@ class MapLocaliserConfig:
     # lost on a fast retraction out of a leaf). With speed_memory_s: 0.5, 2.8 (89 %) and 2.6 (92 %);
     # 0.3, 3.1 (85 %) and 2.9 (90 %). The unknown start view's main bronchus is a coin toss either
     # way (0.5: 3.3 and 8.2 mm, 324 lost in all 3 filter seeds; 0.3: 7.7 and 4.6 mm).
+    # Per procedure the depths' log error scatters about 0.08 around half the speed's, and where it
+    # reads shallower the estimate leads (318, 313, ext 305: +2 mm along the airway). A depth scale
+    # of each particle's own on top (a prior of 0.1 in log) took those leads down (2.8 -> 2.3,
+    # 3.1 -> 2.5, 2.7 -> 2.4 mm) but lost 309 at a carina in all 3 filter seeds: 2.5 -> 2.8 mm mean
+    # ATE on the bench procedures, 2.7 -> 2.6 held-out. Not kept.
     lumen_depth_kappa: float = 0.5
     lumen_depth_floor_mm: float = 14.0  # the median depth of a box right at its opening
     lumen_depth_outlier: float = 0.1
