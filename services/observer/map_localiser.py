@@ -430,17 +430,18 @@ class _Geometry:
         # 2 to 4 mm further on, in the child (by 0.8 in log-likelihood, mean over 13 procedures),
         # and the estimate ran ahead there (+2.9 mm along the airway within 3 mm of a branch end).
         # The particle lands on the child at that same point, so its place is continuous; crossing
-        # at the branch's end instead put it up to 3.5 mm sideways (at the main carina).
-        self.split_s = self.length.copy()
+        # at the branch's end instead put it up to 3.5 mm sideways (at the main carina). Each child
+        # is entered from its own start (exit_s): a map's children need not all start at one point.
+        self.split_s = self.length.copy()  # where the first of a branch's children starts
         for i in range(n):
             kids = self.children[i][self.children[i] >= 0]
             if len(kids):
                 self.split_s[i] = min(self.exit_s[c] for c in kids)
-        self.split_entry_s = np.zeros(n)
+        self.split_entry_s = np.zeros(n)  # the child's arc length at its start's point on the parent
         for i in range(n):
             p = self.parent[i]
             if p >= 0:
-                split_point = self.at(np.array([p]), np.array([self.split_s[p]]))[0][0]
+                split_point = self.at(np.array([p]), np.array([self.exit_s[i]]))[0][0]
                 self.split_entry_s[i] = float(np.clip(self._project(i, split_point), 0.0, self.length[i]))
         # What a particle sees: each child's opening (a point some radii into the child) and,
         # without children in view, its own branch's far lumen.
@@ -816,7 +817,9 @@ class MapLocaliser:
                 look = forward_map[go] if d is None else np.einsum("nij,j->ni", self._R_map_cam()[go], d)
                 dirs = geo.child_dir[b]  # (n, K, 3)
                 score = c.child_choice_kappa * np.einsum("nkj,nj->nk", dirs, look)
-                valid = geo.children[b] >= 0
+                kids_b = geo.children[b]
+                # Only children that start at or before the particle (the first always does).
+                valid = (kids_b >= 0) & (geo.exit_s[np.maximum(kids_b, 0)] <= self.s[go][:, None])
                 score = np.where(valid, score, -np.inf)
                 p = np.exp(score - score.max(1, keepdims=True))
                 p /= p.sum(1, keepdims=True)
@@ -824,9 +827,10 @@ class MapLocaliser:
                 p = np.where(valid, (1 - c.child_choice_floor * nk) * p + c.child_choice_floor, 0.0)
                 p /= p.sum(1, keepdims=True)
                 pick = (rng.random(len(go))[:, None] > np.cumsum(p, 1)).sum(1)
-                pick = np.minimum(pick, nk[:, 0] - 1)
-                child = geo.children[b, pick]
-                overshoot = self.s[go] - geo.split_s[b]
+                last_valid = valid.shape[1] - 1 - np.argmax(valid[:, ::-1], axis=1)
+                pick = np.minimum(pick, last_valid)  # rounding can run past the last valid child
+                child = kids_b[np.arange(len(go)), pick]
+                overshoot = self.s[go] - geo.exit_s[child]
                 self.b[go] = child
                 self.s[go] = geo.split_entry_s[child] + overshoot
             if len(back):

@@ -205,6 +205,26 @@ def test_a_particle_goes_into_a_child_where_the_children_start_and_its_place_doe
     assert np.linalg.norm(after - before) < 0.5, np.linalg.norm(after - before)
 
 
+def test_a_child_that_starts_further_on_is_not_entered_before_its_start():
+    """A map's children need not start at one point (a centreline exported per path, a trifurcation):
+    each is entered from its own start, so a particle between the two starts can only go into the
+    first, even when the heading points at the other."""
+    rows = [
+        {"id": 0, "parent": None, "points": [[0, 0, 0], [100, 0, 0]], "radius": 8.0},
+        {"id": 1, "parent": 0, "points": [[90, 0, 0], [130, 20, 0]], "radius": 5.0},
+        {"id": 2, "parent": 0, "points": [[96, 0, 0], [130, -20, 0]], "radius": 5.0},
+    ]
+    n = 200
+    loc = MapLocaliser(AirwayMap.from_rows(rows), MapLocaliserConfig(n_particles=n), seed=0)
+    toward_2 = np.tile(np.array([1.0, -0.5, 0.0]) / math.sqrt(1.25), (n, 1))
+    for s, allowed in ((93.0, {1}), (97.0, {1, 2})):
+        loc.b, loc.s = np.zeros(n, np.int64), np.full(n, s)
+        loc._cross_branches(None, toward_2)
+        entered = set(loc.geo.ids[loc.b].tolist())
+        assert entered <= allowed, (s, entered)
+    assert entered == {1, 2}  # past both starts the heading's child takes most, the floor some
+
+
 def test_a_cloud_in_a_child_short_of_its_parents_end_is_reported_in_the_parent(airway):
     """Between where a child starts and where its parent ends the airway has not yet divided, so the
     estimate names the parent there, with its distance along the parent, and the child past it."""
