@@ -358,8 +358,28 @@ def _branch_of(airway, positions: np.ndarray, tree_to_map: dict[int, int]) -> np
     return b
 
 
+def top1_misses(airway, tops: list[list[int]], truth_branch: np.ndarray) -> dict[str, float]:
+    """Where the top-1 branch is wrong, as shares of all frames: ``branch_early``, already in a branch
+    below the true one (past a carina the scope has not reached); ``branch_late``, still in one above
+    it; ``branch_off_path``, neither (a sibling, another lobe). Early and late are timing at a
+    carina; off the path is a wrong turn."""
+    early = late = off = 0
+    for t, b in zip(tops, truth_branch, strict=True):
+        e = t[0] if t else None
+        if e == b:
+            continue
+        if e is not None and int(b) in airway.ancestors(int(e)):
+            early += 1
+        elif e is not None and int(e) in airway.ancestors(int(b)):
+            late += 1
+        else:
+            off += 1
+    n = max(1, len(tops))
+    return {"branch_early": early / n, "branch_late": late / n, "branch_off_path": off / n}
+
+
 def _scores(
-    T_est_map: np.ndarray, rec: Recorded, tops: list[list[int]], truth_branch: np.ndarray
+    T_est_map: np.ndarray, rec: Recorded, tops: list[list[int]], truth_branch: np.ndarray, airway
 ) -> dict[str, float]:
     err = np.linalg.norm(T_est_map[:, :3, 3] - rec.T_airway_cam[:, :3, 3], axis=1)
     err_world = np.linalg.norm(T_est_map[:, :3, 3] - rec.T_world_cam[:, :3, 3], axis=1)
@@ -374,7 +394,7 @@ def _scores(
         "branch_top3": float(top3.mean()),
         "ate_world_mm": float(err_world.mean()),
         "ate_world_rmse_mm": float(np.sqrt(np.mean(err_world**2))),
-    }
+    } | top1_misses(airway, tops, truth_branch)
 
 
 def relocalisation_s(
@@ -432,14 +452,14 @@ def evaluate(rec: Recorded, config=None, filter_seeds: int = 1) -> dict:
     # VO alone: its world put into the map by the default registration.
     T_vo = reg.apply(np.array([vo.T_world_cam for vo, _h, _l in messages]))
     b_vo = _branch_of(airway, T_vo[:, :3, 3], {})
-    rows["vo"] = _scores(T_vo, rec, [[int(b)] for b in b_vo], truth_branch)
+    rows["vo"] = _scores(T_vo, rec, [[int(b)] for b in b_vo], truth_branch, airway)
     rows["vo"]["fps"] = float(1.0 / max(rec.vo_s.mean(), 1e-9))
     rows["vo"]["relocalise_s"] = None
     # The paper's observer, the same way.
     obs, obs_s = run_observer(messages)
     T_obs = reg.apply(_fill(obs))
     b_obs = _branch_of(airway, T_obs[:, :3, 3], {})
-    rows["observer"] = _scores(T_obs, rec, [[int(b)] for b in b_obs], truth_branch)
+    rows["observer"] = _scores(T_obs, rec, [[int(b)] for b in b_obs], truth_branch, airway)
     rows["observer"]["fps"] = float(1.0 / max(obs_s.mean(), 1e-9))
     obs_b, _ = run_observer(messages, blackout)
     T_obs_b = reg.apply(_fill(obs_b))
@@ -457,9 +477,8 @@ def evaluate(rec: Recorded, config=None, filter_seeds: int = 1) -> dict:
         for k in range(max(1, filter_seeds)):
             seed = rec.seed + 1000 * k
             T_map, tops, map_s = run_map(rec, airway, messages, config=cfg, seed=seed)
-            runs.append(
-                _scores(T_map, rec, tops, truth_branch) | {"fps": float(1.0 / max(map_s.mean(), 1e-9))}
-            )
+            fps = float(1.0 / max(map_s.mean(), 1e-9))
+            runs.append(_scores(T_map, rec, tops, truth_branch, airway) | {"fps": fps})
             T_map_b, tops_b, _ = run_map(rec, airway, messages, blackout, config=cfg, seed=seed)
             relocs.append(relocalisation_s(T_map_b, tops_b, rec, truth_branch, blackout))
         rows[row] = {key: float(np.mean([r[key] for r in runs])) for key in runs[0]}
@@ -485,6 +504,9 @@ MEAN_KEYS = (
     "within_10mm",
     "branch_top1",
     "branch_top3",
+    "branch_early",
+    "branch_late",
+    "branch_off_path",
     "ate_world_mm",
     "fps",
 )
@@ -580,7 +602,9 @@ def main(
         )
         print(
             f"{'external ' if ext else ''}seed {seed} ({duration:g} s, {','.join(result['lobes'])}): map ATE "
-            f"{r['ate_mm']:.1f} mm, {r['within_5mm']:.0%} within 5 mm, top-1 {r['branch_top1']:.0%}, "
+            f"{r['ate_mm']:.1f} mm, {r['within_5mm']:.0%} within 5 mm, top-1 {r['branch_top1']:.0%} "
+            f"(wrong: {r['branch_early']:.1%} early, {r['branch_late']:.1%} late, "
+            f"{r['branch_off_path']:.1%} off the path), "
             f"{back}; observer ATE "
             f"{result['rows']['observer']['ate_mm']:.1f} mm, vo {result['rows']['vo']['ate_mm']:.1f} mm",
             flush=True,
@@ -594,7 +618,9 @@ def main(
         "calls; the VO core's `update_frame`), perception not counted. relocalise: seconds after a "
         f"{BLACKOUT_S:g} s blackout (no measurements) until within 10 mm on the right branch; the mean "
         f"row gives the worst. Map rows: the mean of {filter_seeds} filter seed(s) per procedure "
-        "(`--filter-seeds`).\n\n" + table(per_sequence, mean)
+        "(`--filter-seeds`). A wrong top-1 branch is early (already below the true branch), late "
+        "(still above it) or off the path (JSON: `branch_early`, `branch_late`, `branch_off_path`)."
+        "\n\n" + table(per_sequence, mean)
     )
     print("\n" + text)
     print(f"\n{len(jobs)} procedures in {time.monotonic() - started:.0f} s")

@@ -5,9 +5,12 @@ from __future__ import annotations
 
 import json
 
+import numpy as np
 import pytest
 
 from evaluation import bench_navigation
+from shared.airway_map import AirwayMap
+from sim.tree import generate_tree
 from tests.helpers import run_cli
 
 
@@ -28,6 +31,8 @@ def test_every_row_is_scored_in_the_map_frame(tmp_path, monkeypatch):
             assert key in row
         for key in ("within_5mm", "within_10mm", "branch_top1"):
             assert 0.0 <= row[key] <= 1.0
+        misses = row["branch_early"] + row["branch_late"] + row["branch_off_path"]
+        assert misses == pytest.approx(1.0 - row["branch_top1"])
         assert row["ate_mm"] >= 0.0 and row["fps"] > 0.0
     assert [s["external"] for s in result["per_sequence"]] == [False, True]
     assert all(s["frames"] == 20 for s in result["per_sequence"])
@@ -41,6 +46,18 @@ def test_every_row_is_scored_in_the_map_frame(tmp_path, monkeypatch):
             assert len(runs) == 2
             assert procedure["rows"][row]["ate_mm"] == pytest.approx(sum(runs) / 2)
     assert result["filter_seeds"] == 2
+
+
+def test_a_wrong_branch_is_told_early_late_or_off_the_path():
+    """Top-1 misses split by kind: past a carina too soon, still before it, or another way."""
+    airway = AirwayMap.from_tree(generate_tree(7))
+    trachea = airway[airway.root]
+    right, left = trachea.children
+    below_right = airway[right].children[0]
+    truth = np.array([right, right, right, right, right, airway.root, right, right])
+    tops = [[right], [below_right], [below_right], [airway.root], [left], [airway.root], [], [right]]
+    misses = bench_navigation.top1_misses(airway, tops, truth)
+    assert misses == pytest.approx({"branch_early": 2 / 8, "branch_late": 1 / 8, "branch_off_path": 2 / 8})
 
 
 def test_seed_ranges_parse_as_the_cli_gives_them():
