@@ -5,7 +5,7 @@ test seeds, AbsRel, RMSE and delta < 1.25, metric and median-scaled.
 
 ``bronchovo bench heading``: the vanishing-point heading's angle to the true
 airway direction (the axis of the branch the tip is in, in the camera frame),
-over fly-throughs on evaluation seeds, for three pipelines: ours (detector,
+over fly-throughs on evaluation seeds, for these pipelines: ours (detector,
 SORT, depth U-Net), with photometric depth instead, and an oracle that feeds
 the paper's heading the simulator's own lumen boxes and depth, which isolates
 the error of the method from that of perception. The optical axis itself,
@@ -15,8 +15,14 @@ Each error is also reported by situation (:func:`heading_situation`: straight, a
 carina, at the carina, just into the child, near the wall) and against a second truth, the
 *path* direction: within one radius of a branch's end the tip's branch is still the parent,
 but the scope is already turning into the child it enters next, which is the direction a
-heading there should give (the issue: "the motion goes into one child"). Both truths are
-printed; the overall figures keep the branch axis, as before.
+heading there should give (the issue: "the motion goes into one child"); a frame near the wall
+there counts as at the carina for this truth too, because the view is already the child's. Both
+truths are printed; the overall figures keep the branch axis, as before.
+
+Three more rows study the lead lumen (:func:`services.depth.heading.lead_lumen`): ours with the
+lead's weight tripled, and the same with the lead the truth would pick (the ray nearest the path's
+direction), a ceiling for any rule; and the share of frames with two or more lumens where the
+lead is that ray, by situation.
 """
 
 from __future__ import annotations
@@ -26,7 +32,7 @@ from pathlib import Path
 
 import numpy as np
 
-from services.depth.heading import vanishing_heading
+from services.depth.heading import HeadingEstimate, vanishing_heading
 from services.depth.network import depth_metrics, load_depth_net, predict_depth_mm
 from services.depth.photometric import photometric_depth_mm
 from services.detector.model import DetectorParams, LumenDetector
@@ -86,76 +92,113 @@ APPROACH_RADII = 5.0  # within this many end radii of a branch's end (with child
 ENTERED_RADII = 1.5  # within this many start radii into a child: just entered it
 
 
-def heading_situation(tree, branch_id: int, p_airway: np.ndarray) -> str:
-    """Where the tip is, for the heading's error by situation (truth only: a benchmark's label).
-
-    In order of precedence: ``near_wall``; ``carina`` (within one end radius of a branch's end that
-    has children); ``entered`` (within ENTERED_RADII start radii of a child's start);
-    ``approach`` (within APPROACH_RADII end radii of a branch's end with children); ``straight``.
-    """
+def _place(tree, branch_id: int, p_airway: np.ndarray) -> tuple[float, float, float]:
+    """The tip's distance along its branch, to the wall and the branch's radius there, mm."""
     b = tree[branch_id]
     rel = np.asarray(p_airway, dtype=np.float64) - b.start
     s = float(rel @ b.direction)
     radius = float(b.radius_at(s / max(b.length_mm, 1e-9)))
-    to_wall = radius - float(np.linalg.norm(rel - s * b.direction))
-    to_end = b.length_mm - s
+    return s, radius - float(np.linalg.norm(rel - s * b.direction)), radius
+
+
+def at_carina(tree, branch_id: int, p_airway: np.ndarray) -> bool:
+    """Within one end radius of the end of a branch that has children (truth only)."""
+    b = tree[branch_id]
+    return bool(b.children) and b.length_mm - _place(tree, branch_id, p_airway)[0] < b.radius_end_mm
+
+
+def heading_situation(tree, branch_id: int, p_airway: np.ndarray) -> str:
+    """Where the tip is, for the heading's error by situation (truth only: a benchmark's label).
+
+    In order of precedence: ``near_wall``; ``carina`` (:func:`at_carina`); ``entered`` (within
+    ENTERED_RADII start radii of a child's start); ``approach`` (within APPROACH_RADII end radii of a
+    branch's end with children); ``straight``.
+    """
+    b = tree[branch_id]
+    s, to_wall, radius = _place(tree, branch_id, p_airway)
     if to_wall < NEAR_WALL_FRACTION * radius:
         return "near_wall"
-    if b.children and to_end < b.radius_end_mm:
+    if at_carina(tree, branch_id, p_airway):
         return "carina"
     if b.parent is not None and s < ENTERED_RADII * b.radius_start_mm:
         return "entered"
-    if b.children and to_end < APPROACH_RADII * b.radius_end_mm:
+    if b.children and b.length_mm - s < APPROACH_RADII * b.radius_end_mm:
         return "approach"
     return "straight"
 
 
-def path_branches(tree, branches: list[int], situations: list[str]) -> list[int]:
-    """Per frame, the branch whose axis is the path's direction: at a carina, the child the tip
-    enters next (if it goes on into one), else the tip's own branch."""
+def path_branches(tree, branches: list[int], carina: list[bool]) -> list[int]:
+    """Per frame, the branch whose axis is the path's direction: at a carina (``carina``, from
+    :func:`at_carina`, near the wall too), the child the tip enters next (if it goes on into one),
+    else the tip's own branch."""
     out = list(branches)
     following = None  # the next frame's branch that differs from the current run's
     for i in range(len(branches) - 1, -1, -1):
         if i + 1 < len(branches) and branches[i + 1] != branches[i]:
             following = branches[i + 1]
-        if situations[i] == "carina" and following is not None and tree[following].parent == branches[i]:
+        if carina[i] and following is not None and tree[following].parent == branches[i]:
             out[i] = following
     return out
+
+
+LEAD_BOOST = 3.0  # the lead-weighted variant: the lead lumen's weight tripled
+
+
+def _weighted_heading(rays, lead_id: int | None, boost: float) -> np.ndarray:
+    total = sum(r.weight * (boost if r.track_id == lead_id else 1.0) * r.ray_cam for r in rays)
+    return total / np.linalg.norm(total)
 
 
 def bench_heading(seeds: list[int], duration_s: float, json_path: str | None) -> int:
     detector = LumenDetector(MODELS / "lumen_yolov8n.onnx", params=DetectorParams(threads=2))
     net = load_depth_net(MODELS / "depth_unet.pt", threads=2)
-    names = ("ours", "photometric_depth", "oracle", "optical_axis")
+    names = ("ours", "ours_lead_x3", "lead_by_truth_x3", "photometric_depth", "oracle", "optical_axis")
     # Per pipeline: (situation, error to the branch axis, error to the path direction) per valid heading.
     errors: dict[str, list[tuple[str, float, float]]] = {name: [] for name in names}
+    # Per situation, frames with two or more lumens: [lead right, frames]. Right: the lead is the lumen
+    # whose ray is nearest the path's direction (at a carina, the child the scope goes into).
+    lead_hits: dict[str, list[int]] = {sit: [0, 0] for sit in SITUATIONS}
     frames_total = 0
     for seed in seeds:
         sim = Simulation(SimConfig(seed=seed, duration_s=duration_s))
         tracker = SortTracker()
         K = sim.intrinsics.K
-        frames: list[tuple[np.ndarray, int, str, dict[str, np.ndarray]]] = []
+        frames: list[tuple[np.ndarray, int, str, dict[str, np.ndarray], HeadingEstimate]] = []
+        carina: list[bool] = []
         for frame in sim.frames():
             det = detector.detect(frame.image_bgr)
-            boxes = np.array([t.box_xyxy for t in tracker.update(det.boxes_xyxy, det.scores)]).reshape(-1, 4)
+            tracks = tracker.update(det.boxes_xyxy, det.scores)
+            boxes = np.array([t.box_xyxy for t in tracks]).reshape(-1, 4)
+            ids = np.array([t.track_id for t in tracks], dtype=np.int64)
+            ours_depth = predict_depth_mm(net, frame.image_bgr)
             variants = {
-                "ours": (predict_depth_mm(net, frame.image_bgr), boxes),
-                "photometric_depth": (photometric_depth_mm(frame.image_bgr), boxes),
-                "oracle": (frame.depth_mm, np.array([b.box_xyxy for b in frame.lumens]).reshape(-1, 4)),
+                "ours": (ours_depth, boxes, 1.0),
+                "ours_lead_x3": (ours_depth, boxes, LEAD_BOOST),
+                "photometric_depth": (photometric_depth_mm(frame.image_bgr), boxes, 1.0),
+                "oracle": (frame.depth_mm, np.array([b.box_xyxy for b in frame.lumens]).reshape(-1, 4), 1.0),
             }
             # "optical_axis" is no estimate at all (d = [0, 0, 1]): the bar any heading must clear.
             headings = {"optical_axis": np.array([0.0, 0.0, 1.0])}
-            for name, (depth, b) in variants.items():
-                heading = vanishing_heading(depth, b, K)
+            ours = vanishing_heading(ours_depth, boxes, K, ids)
+            for name, (depth, b, boost) in variants.items():
+                heading = ours if name == "ours" else vanishing_heading(depth, b, K, lead_boost=boost)
                 if heading.valid:
                     headings[name] = heading.d_cam
             situation = heading_situation(sim.tree, frame.branch, frame.T_airway_cam[:3, 3])
-            frames.append((frame.T_airway_cam[:3, :3], frame.branch, situation, headings))
+            frames.append((frame.T_airway_cam[:3, :3], frame.branch, situation, headings, ours))
+            carina.append(at_carina(sim.tree, frame.branch, frame.T_airway_cam[:3, 3]))
         frames_total += len(frames)
-        path = path_branches(sim.tree, [f[1] for f in frames], [f[2] for f in frames])
-        for (R_world_cam, branch, situation, headings), along in zip(frames, path, strict=True):
+        path = path_branches(sim.tree, [f[1] for f in frames], carina)
+        for (R_world_cam, branch, situation, headings, ours), along in zip(frames, path, strict=True):
             d_axis = R_world_cam.T @ sim.tree[branch].direction
             d_path = R_world_cam.T @ sim.tree[along].direction
+            if ours.valid:
+                # A ceiling for any lead rule, in the benchmark only: the lead the truth would pick.
+                right = max(ours.rays, key=lambda r: float(r.ray_cam @ d_path))
+                headings["lead_by_truth_x3"] = _weighted_heading(ours.rays, right.track_id, LEAD_BOOST)
+                if len(ours.rays) >= 2:
+                    lead_hits[situation][0] += int(ours.lead_track_id == right.track_id)
+                    lead_hits[situation][1] += 1
             for name, d in headings.items():
                 errors[name].append((situation, _angle_deg(d, d_axis), _angle_deg(d, d_path)))
     result = {}
@@ -176,11 +219,12 @@ def bench_heading(seeds: list[int], duration_s: float, json_path: str | None) ->
         f"bench heading: seeds {seeds}, {duration_s:g} s each, {frames_total} frames; "
         f"error to the true airway direction, degrees"
     )
-    print(f"{'pipeline':<20}{'median':>8}{'p90':>8}{'mean':>8}{'valid':>8}")
+    print(f"{'pipeline':<20}{'median':>8}{'p90':>8}{'mean':>8}{'valid':>8}   path: median, p90")
     for name, s in result.items():
         if s["n"]:
             print(
                 f"{name:<20}{s['median']:>8.1f}{s['p90']:>8.1f}{s['mean']:>8.1f}{s['valid_fraction']:>8.2f}"
+                f"{s['path']['median']:>15.1f}{s['path']['p90']:>6.1f}"
             )
     for truth, words in (("axis", "the branch axis"), ("path", "the path direction")):
         print(f"by situation, median / p90, against {words}:")
@@ -193,6 +237,13 @@ def bench_heading(seeds: list[int], duration_s: float, json_path: str | None) ->
             )
     n = {sit: result["optical_axis"]["by_situation"][sit]["axis"]["n"] for sit in SITUATIONS}
     print("frames by situation: " + ", ".join(f"{sit} {k}" for sit, k in n.items()))
+    lead = {sit: {"right": h[0], "frames": h[1]} for sit, h in lead_hits.items()}
+    print(
+        "lead lumen right (nearest the path's direction), frames with two or more lumens: "
+        + ", ".join(
+            f"{sit} {h['right'] / h['frames']:.0%} of {h['frames']}" for sit, h in lead.items() if h["frames"]
+        )
+    )
     if json_path:
-        Path(json_path).write_text(json.dumps(result, indent=2))
+        Path(json_path).write_text(json.dumps(result | {"lead_lumen": lead}, indent=2))
     return 0

@@ -443,11 +443,19 @@ class Heading(Message):
     rays_cam: np.ndarray = spec(Array(("float64",), (None, 3)), "Nx3 unit rays, one per lumen")
     weights: np.ndarray = spec(Array(("float64",), (None,)), "N ray weights, 1/(eps+median depth)")
     track_ids: np.ndarray = spec(Array(("int64",), (None,)), "N lumen track ids, matching rays")
+    lead_track_id: int | None = spec(
+        Optional(Int(0, 2**31 - 1)),
+        "the track id of the lumen the scope is going into (nearest the optical axis), one of "
+        "track_ids; absent when no lumen gave a ray",
+        default=None,
+    )
 
     def __post_init__(self) -> None:
         n = len(self.rays_cam)
         check(len(self.weights) == n, "weights", f"{len(self.weights)} weights for {n} rays")
         check(len(self.track_ids) == n, "track_ids", f"{len(self.track_ids)} ids for {n} rays")
+        if self.lead_track_id is not None:
+            check(self.lead_track_id in self.track_ids, "lead_track_id", "must be one of track_ids")
         if self.valid:
             check(abs(np.linalg.norm(self.d_cam) - 1) < 1e-6, "d_cam", "must be a unit vector")
 

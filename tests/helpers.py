@@ -102,6 +102,7 @@ def every_message(seed: int = 0) -> list:
             rays,
             rng.uniform(0.1, 1, n),
             np.arange(n, dtype=np.int64),
+            n - 1,
         ),
         Heading(
             5,

@@ -136,4 +136,5 @@ class DepthCore:
             np.array([r.ray_cam for r in h.rays]).reshape(-1, 3),
             np.array([r.weight for r in h.rays]),
             np.array([r.track_id for r in h.rays], dtype=np.int64),
+            h.lead_track_id,
         )

@@ -11,6 +11,19 @@ For each lumen box B_i on the depth map D of the same frame:
 then d = sum w_i r_i / |sum w_i r_i|, theta = atan2(d_x, d_z) and
 phi = atan2(d_y, d_z), all in the camera frame (OpenCV: z forward).
 
+The lead lumen (:func:`lead_lumen`) is the lumen the scope is going into: at a bifurcation the
+motion goes into one child, not between two. It is the lumen nearest the optical axis, because
+the scope is steered into the airway it enters. Other cues were measured and not kept. On sim
+seeds 10-13 (2,400 frames; where two or more lumens are seen, the right one is the lumen whose ray
+is nearest the path's direction), the nearest-to-axis lumen is right on 72 % of the frames at a
+carina, 93 % near the wall and 68 % on the approach; adding the box's growth (looming) gave 57 %,
+78 % and 61 %; the track's age 72 % or less at the carina; a hysteresis between leads 55 %; the
+angle's trend extrapolated 0.3-2 s ahead 58-72 %. The heading itself stays the paper's weighted
+mean by default (``lead_boost`` 1): with the lead's weight tripled its p90 against the path rose
+from 14.3 to 18.4 degrees (worse on the approach, where the path runs between two openings),
+while a lead picked by the truth would have lowered it to 10.4. A better lead rule is worth
+that much; this one is right too rarely (``bench heading`` reports both rows).
+
 Two notes on reading the paper. Its heading angles are these camera-frame
 tangent angles, not the body-frame (phi, theta) of its kinematic model and
 observer (theta = arccos d_x there, with x forward); the two agree only to
@@ -44,6 +57,7 @@ class HeadingEstimate:
     theta: float
     phi: float
     rays: tuple[LumenRay, ...]
+    lead_track_id: int | None = None  # the lumen the scope is going into (lead_lumen), if any
 
 
 def lumen_ray(
@@ -78,10 +92,22 @@ def lumen_ray(
     )
 
 
+def lead_lumen(rays: tuple[LumenRay, ...]) -> LumenRay | None:
+    """The lumen the scope is going into: the one whose ray is nearest the optical axis."""
+    return max(rays, key=lambda r: r.ray_cam[2]) if rays else None
+
+
 def vanishing_heading(
-    depth_mm: np.ndarray, boxes_xyxy: np.ndarray, K: np.ndarray, track_ids: np.ndarray | None = None
+    depth_mm: np.ndarray,
+    boxes_xyxy: np.ndarray,
+    K: np.ndarray,
+    track_ids: np.ndarray | None = None,
+    lead_boost: float = 1.0,
 ) -> HeadingEstimate:
-    """The weighted mean of the lumens' rays; invalid (not made up) when no lumen gives a ray."""
+    """The weighted mean of the lumens' rays, the lead's weight times ``lead_boost`` (1: the paper's
+    mean); invalid (not made up) when no lumen gives a ray."""
+    if not (np.isfinite(lead_boost) and lead_boost > 0):
+        raise ValueError(f"lead_boost must be finite and positive, got {lead_boost}")
     boxes = np.asarray(boxes_xyxy, dtype=np.float64).reshape(-1, 4)
     ids = np.arange(len(boxes)) if track_ids is None else np.asarray(track_ids)
     rays = tuple(
@@ -91,6 +117,8 @@ def vanishing_heading(
     )
     if not rays:
         return HeadingEstimate(False, np.zeros(3), 0.0, 0.0, ())
-    total = sum(r.weight * r.ray_cam for r in rays)
+    lead = lead_lumen(rays)
+    total = sum(r.weight * (lead_boost if r is lead else 1.0) * r.ray_cam for r in rays)
     d = total / np.linalg.norm(total)
-    return HeadingEstimate(True, d, float(np.arctan2(d[0], d[2])), float(np.arctan2(d[1], d[2])), rays)
+    theta, phi = float(np.arctan2(d[0], d[2])), float(np.arctan2(d[1], d[2]))
+    return HeadingEstimate(True, d, theta, phi, rays, lead.track_id)

@@ -297,10 +297,17 @@ def test_bench_heading_prints_each_pipelines_angle_to_the_airway(tmp_path):
     )
     assert "3 frames" in out
     result = json.loads((tmp_path / "h.json").read_text())
-    assert set(result) == {"ours", "photometric_depth", "oracle", "optical_axis"}
+    lead = result.pop("lead_lumen")
+    assert set(result) == {
+        "ours", "ours_lead_x3", "lead_by_truth_x3", "photometric_depth", "oracle", "optical_axis"
+    }  # fmt: skip
+    assert set(lead) == {"straight", "approach", "carina", "entered", "near_wall"}
+    assert all(0 <= h["right"] <= h["frames"] <= 3 for h in lead.values())
+    assert "lead lumen right (nearest the path's direction)" in out
     for name, s in result.items():
         if s["n"]:  # a pipeline without a valid heading on these frames prints no row
-            assert re.search(rf"^{name} +{NUMBER} +{NUMBER} +{NUMBER} +{NUMBER}$", out, re.MULTILINE)
+            row = rf"^{name} +{NUMBER} +{NUMBER} +{NUMBER} +{NUMBER} +{NUMBER} +{NUMBER}$"
+            assert re.search(row, out, re.MULTILINE)
             assert finite(s["median"], s["p90"], s["mean"])
     assert result["optical_axis"]["n"] == 3
     assert re.search(

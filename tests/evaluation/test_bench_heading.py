@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from evaluation.bench_accuracy_perception import heading_situation, path_branches
+from evaluation.bench_accuracy_perception import at_carina, heading_situation, path_branches
 from sim.tree import AirwayTree, Branch
 
 
@@ -33,19 +33,25 @@ def test_situation_follows_the_tips_place_in_its_branch(tree, branch, point, exp
 
 def test_the_path_at_a_carina_is_the_child_entered_next(tree):
     branches = [0, 0, 0, 0, 2, 2]
-    situations = ["straight", "approach", "carina", "carina", "entered", "straight"]
-    assert path_branches(tree, branches, situations) == [0, 0, 2, 2, 2, 2]
+    carina = [False, False, True, True, False, False]
+    assert path_branches(tree, branches, carina) == [0, 0, 2, 2, 2, 2]
+
+
+def test_at_the_carina_near_the_wall_is_still_at_the_carina_for_the_path(tree):
+    near_the_wall_at_the_end = np.array([95.0, 6.5, 0])  # 5 mm from the end, 1.5 mm from the wall
+    assert heading_situation(tree, 0, near_the_wall_at_the_end) == "near_wall"
+    assert at_carina(tree, 0, near_the_wall_at_the_end)
+    assert not at_carina(tree, 0, np.array([70.0, 6.5, 0]))  # on the approach
+    assert not at_carina(tree, 1, np.array([139.0, 29, 0]))  # a leaf's end
 
 
 def test_a_scope_that_backs_out_of_a_carina_keeps_its_own_branch(tree):
     # At the carina, then back up the trachea: no child is entered, so the path is the trachea's.
     branches = [0, 0, 0, 0]
-    situations = ["approach", "carina", "carina", "approach"]
-    assert path_branches(tree, branches, situations) == branches
+    assert path_branches(tree, branches, [False, True, True, False]) == branches
 
 
 def test_a_carina_takes_the_child_entered_next_not_one_visited_before(tree):
     # Into the right child, back out to the carina, then into the left one.
     branches = [0, 1, 1, 0, 0, 2]
-    situations = ["carina", "entered", "entered", "carina", "carina", "entered"]
-    assert path_branches(tree, branches, situations) == [1, 1, 1, 2, 2, 2]
+    assert path_branches(tree, branches, [True, False, False, True, True, False]) == [1, 1, 1, 2, 2, 2]

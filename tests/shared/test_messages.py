@@ -225,6 +225,16 @@ def test_intrinsics_no_camera_has_are_refused(entry, value):
     assert _error(Frame, raw).field == "K"
 
 
+def test_a_heading_from_before_the_lead_field_still_reads_and_a_lead_must_be_one_of_its_tracks():
+    heading = every_message()[5]
+    assert heading.lead_track_id is not None
+    raw = msgpack.unpackb(heading.to_msgpack())
+    del raw["lead_track_id"]  # a recording made before Heading named its lead
+    assert Heading.from_msgpack(msgpack.packb(raw)).lead_track_id is None
+    raw["lead_track_id"] = int(heading.track_ids.max()) + 1
+    assert _error(Heading, raw).field == "lead_track_id"
+
+
 def test_a_fused_state_from_before_the_map_field_still_reads_and_has_no_map():
     with_map, plain = (m for m in every_message() if isinstance(m, FusedState))
     raw = msgpack.unpackb(plain.to_msgpack())

@@ -35,11 +35,20 @@ def test_heading_joins_lumens_and_depth_of_the_same_seq_in_either_order():
     assert core.counters.joined == 2
 
 
+def test_the_heading_names_its_lead_lumen_the_one_nearest_the_optical_axis():
+    core = DepthCore(_depth)
+    core.update_frame(_frame(3))
+    heading = core.update_lumens(_tracks(3, 3))  # tracks 0-2, box centres at x 20, 30, 40
+    assert heading.lead_track_id == 1  # nearest the principal point, x 31.5
+    assert heading.lead_track_id in heading.track_ids
+
+
 def test_no_lumens_gives_an_invalid_heading():
     core = DepthCore(_depth)
     core.update_frame(_frame(5))
     heading = core.update_lumens(_tracks(5, 0))
     assert not heading.valid and heading.rays_cam.shape == (0, 3)
+    assert heading.lead_track_id is None
 
 
 def test_unjoinable_entries_are_counted_not_kept_forever():

@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from services.depth.heading import lumen_ray, vanishing_heading
+from services.depth.heading import lead_lumen, lumen_ray, vanishing_heading
 from shared.camera import Intrinsics
 from shared.geometry import T_world_cam_from_state
 from sim.lumens import lumen_boxes
@@ -40,9 +40,29 @@ def test_closer_lumens_weigh_more_and_the_mean_is_weighted():
     assert heading.phi == pytest.approx(np.arctan2(heading.d_cam[1], heading.d_cam[2]))
 
 
+def test_the_lead_is_the_lumen_nearest_the_optical_axis_and_boosting_it_pulls_the_heading():
+    depth = np.full((128, 128), 30.0, np.float32)
+    # A far-off lumen on the left, one near the image centre on the right, a third at the bottom.
+    boxes = np.array([[0, 50, 20, 70], [66, 54, 86, 74], [54, 100, 74, 120]])
+    paper = vanishing_heading(depth, boxes, INTR.K, np.array([7, 8, 9]))
+    assert paper.lead_track_id == 8 and lead_lumen(paper.rays).track_id == 8
+    lead_ray = paper.rays[1].ray_cam
+    tripled = vanishing_heading(depth, boxes, INTR.K, np.array([7, 8, 9]), lead_boost=3.0)
+    w = [r.weight * (3.0 if r.track_id == 8 else 1.0) for r in tripled.rays]
+    expected = sum(wi * r.ray_cam for wi, r in zip(w, tripled.rays, strict=True))
+    assert np.allclose(tripled.d_cam, expected / np.linalg.norm(expected))
+    assert tripled.d_cam @ lead_ray > paper.d_cam @ lead_ray  # pulled toward the lead
+    assert tripled.lead_track_id == 8
+    assert lead_lumen(()) is None
+    for bad in (0.0, -1.0, float("nan"), float("inf")):
+        with pytest.raises(ValueError, match="lead_boost"):
+            vanishing_heading(depth, boxes, INTR.K, lead_boost=bad)
+
+
 def test_no_lumen_gives_an_invalid_heading_not_a_made_up_one():
     depth = _blob_depth()
     assert not vanishing_heading(depth, np.zeros((0, 4)), INTR.K).valid
+    assert vanishing_heading(depth, np.zeros((0, 4)), INTR.K).lead_track_id is None
     outside = vanishing_heading(depth, np.array([[200, 200, 260, 260]]), INTR.K)
     assert not outside.valid and outside.rays == ()
     clipped = vanishing_heading(depth, np.array([[-40, 20, 100, 60]]), INTR.K)
