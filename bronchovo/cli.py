@@ -14,6 +14,9 @@ from shared.camera import parse_size
 from shared.errors import EXIT_CONFIG, BronchovoError, ConfigError
 from shared.service import install_stop_handlers, setup_logging
 
+# The simulator's appearance presets (sim.render.LOOKS; not imported here, to keep the CLI light).
+LOOK_HELP = "default, or phantom (a smooth silicone phantom with wet specular highlights)"
+
 log = logging.getLogger("bronchovo")
 
 
@@ -269,6 +272,7 @@ def _add_bench(sub) -> None:
     vo.add_argument("--seeds", default="0-2", help="evaluation seeds")
     vo.add_argument("--duration", type=float, default=30.0)
     vo.add_argument("--fps", type=float, default=10.0)
+    vo.add_argument("--look", default=None, help=f"one look for all seeds, not randomised ones: {LOOK_HELP}")
     vo.add_argument("--json", default=None, metavar="FILE")
     acc = verbs.add_parser(
         "accuracy",
@@ -367,7 +371,7 @@ def _cmd_bench(args) -> int:
     if args.bench_verb == "vo":
         from evaluation.bench_vo import main as bench
 
-        return bench(_seed_list(args.seeds), args.duration, args.fps, args.json)
+        return bench(_seed_list(args.seeds), args.duration, args.fps, args.json, args.look)
     if args.bench_verb == "accuracy":
         from evaluation.bench_accuracy import main as bench
 
@@ -424,6 +428,7 @@ def _add_sim_options(p, duration: float = 30.0) -> None:
     p.add_argument("--mesh", default=None, help="an external airway surface (STL/OBJ/PLY/OFF/VTK)")
     p.add_argument("--centreline", default=None, help="its centreline JSON (needed for a fly-through)")
     p.add_argument("--randomize", action="store_true", help="domain-randomised appearance from the seed")
+    p.add_argument("--look", default="default", help=f"appearance, without --randomize: {LOOK_HELP}")
     p.add_argument(
         "--artefacts",
         action="store_true",
@@ -450,6 +455,8 @@ def _sim_config(args):
         raise BronchovoError(f"--distortion {args.distortion!r}: expected comma-separated numbers") from None
     if args.duration <= 0 or args.fps <= 0:
         raise BronchovoError("--duration and --fps must be positive")
+    if args.randomize and args.look != "default":
+        raise BronchovoError(f"--look {args.look} and --randomize: choose one appearance")
     return SimConfig(
         seed=args.seed,
         duration_s=args.duration,
@@ -461,6 +468,7 @@ def _sim_config(args):
         mesh_path=args.mesh,
         centreline_path=args.centreline,
         randomize=args.randomize,
+        look=args.look,
         artefacts=args.artefacts,
         breathing_mm=args.breathing_mm,
         breathing_period_s=args.breathing_period,

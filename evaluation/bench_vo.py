@@ -48,11 +48,13 @@ def _collect_cues(samples: dict, label: str, seq: SimSequence, looming: dict, v_
                 pairs.append((v_true[i], value))
 
 
-def main(seeds: list[int], duration_s: float, fps: float, json_path: str | None) -> int:
+def main(
+    seeds: list[int], duration_s: float, fps: float, json_path: str | None, look: str | None = None
+) -> int:
     rows: dict[str, list[dict]] = {b: [] for b in BACKENDS}
     cue_samples: dict[str, list[tuple[float, float]]] = {}
     for seed in seeds:
-        seq = render_sequence(seed, duration_s, fps)
+        seq = render_sequence(seed, duration_s, fps, look=look)
         v_true = forward_speed(seq.t_s, seq.T_world_cam_true)
         truth_xyz = seq.T_world_cam_true[:, :3, 3]
         for backend in BACKENDS:
@@ -84,7 +86,7 @@ def main(seeds: list[int], duration_s: float, fps: float, json_path: str | None)
 
     print(
         f"bench vo: seeds {seeds}, {duration_s:g} s at {fps:g} fps, 256x256 JPEG, "
-        "depth network one frame late"
+        f"{'the ' + look + ' look' if look else 'randomised looks'}, depth network one frame late"
     )
     print(
         f"{'backend':>8} {'seed':>4} {'ATE mm':>7} {'scale':>6} {'tracked':>7} {'losses':>6} "

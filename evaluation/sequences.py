@@ -42,12 +42,20 @@ def forward_speed(t_s: np.ndarray, T_world_cam: np.ndarray) -> np.ndarray:
 
 
 def render_sequence(
-    seed: int, duration_s: float, fps: float = 10.0, randomize: bool = True, with_depth: bool = True
+    seed: int,
+    duration_s: float,
+    fps: float = 10.0,
+    randomize: bool = True,
+    with_depth: bool = True,
+    look: str | None = None,
 ) -> SimSequence:
-    """Render a fly-through and, with ``with_depth``, run the shipped depth network on every frame."""
+    """Render a fly-through and, with ``with_depth``, run the shipped depth network on every frame.
+
+    ``look`` (a preset of ``sim.render.LOOKS``, such as "phantom") replaces the randomised appearance."""
     from sim.simulation import SimConfig, Simulation
 
-    sim = Simulation(SimConfig(seed=seed, duration_s=duration_s, fps=fps, randomize=randomize))
+    config = SimConfig(seed=seed, duration_s=duration_s, fps=fps, randomize=randomize and look is None)
+    sim = Simulation(config if look is None else dataclasses.replace(config, look=look))
     estimate = None
     if with_depth:
         from services.depth.network import load_depth_net, predict_depth_mm

@@ -26,6 +26,7 @@ import cv2
 import numpy as np
 
 from shared.camera import Intrinsics
+from shared.errors import ConfigError
 from sim.appearance import ArtefactParams, Artefacts, image_motion_px, random_artefacts
 from sim.mesh import AirwayMesh
 from sim.raycast import Hits, RayCaster
@@ -93,6 +94,32 @@ def randomized(rng: np.random.Generator, artefacts: bool = False) -> Appearance:
         # Drawn last, so every setting above is what the same seed gave before artefacts existed.
         artefacts=random_artefacts(rng) if artefacts else None,
     )
+
+
+# A silicone airway phantom as a capture device gives it: smooth, texture-poor walls (no vessels,
+# barely any mottle or cartilage rings), wet and sharp specular highlights that ride with the light
+# at the lens, and a paler colour. Real phantom video is where the looming cue fell to r 0.2-0.5
+# (issue 15); with ``SimConfig(look="phantom", fps=4)`` the simulator shows the same conditions.
+PHANTOM = Appearance(
+    mucosa_rgb=(0.80, 0.45, 0.40),
+    colour_jitter=0.02,
+    mottle=0.06,
+    vessel_contrast=0.0,
+    ring_contrast=0.06,
+    ring_bump=0.1,
+    specular=1.5,
+    shininess=150.0,
+    noise_sigma=0.01,
+    blur=1.0,
+)
+LOOKS = {"default": Appearance(), "phantom": PHANTOM}
+
+
+def look_named(name: str) -> Appearance:
+    try:
+        return LOOKS[name]
+    except KeyError:
+        raise ConfigError(f"look {name!r}: one of {', '.join(LOOKS)}") from None
 
 
 @dataclasses.dataclass(frozen=True)

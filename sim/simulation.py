@@ -12,7 +12,7 @@ from shared.camera import DEFAULT_FX_PER_WIDTH, Intrinsics
 from shared.errors import ConfigError
 from sim.lumens import LumenBox, LumenLabelParams, lumen_boxes
 from sim.mesh import AirwayMesh, cached_mesh_from_tree, load_surface
-from sim.render import Appearance, Renderer, randomized
+from sim.render import Renderer, look_named, randomized
 from sim.trajectory import FlyThrough, OperatorParams, fly_through
 from sim.tree import AirwayTree, TreeParams, generate_tree
 
@@ -36,6 +36,7 @@ class SimConfig:
     tree: TreeParams = TreeParams()
     operator: OperatorParams = OperatorParams()
     randomize: bool = False  # domain-randomised appearance, drawn from the seed
+    look: str = "default"  # without randomize: a preset of sim.render.LOOKS ("phantom": silicone, wet)
     # With randomize: the clinical artefacts of sim.appearance too (blur, cast, flecks, bubbles, mucus,
     # fluid). Opt-in: the shipped weights and every benchmark figure so far are of the look without.
     artefacts: bool = False
@@ -96,7 +97,7 @@ class Simulation:
         self.appearance = (
             randomized(np.random.default_rng(config.seed + 7), config.artefacts)
             if config.randomize
-            else Appearance()
+            else look_named(config.look)
         )
         self.flight: FlyThrough = fly_through(
             self.tree, config.seed * 1009 + 1, config.duration_s, config.fps, config.operator

@@ -66,6 +66,21 @@ def track_klt(prev: np.ndarray, gray: np.ndarray, pts: np.ndarray, fb_max_px: fl
     return p1.reshape(-1, 2), ok
 
 
+def local_contrast(gray: np.ndarray, sigma_px: float) -> np.ndarray:
+    """The image less its local mean, over its local spread (Gaussians of ``sigma_px``), as uint8
+    around 128: what stays is the surface's own texture, not the light's smooth shading."""
+    g = gray.astype(np.float32)
+    detail = g - cv2.GaussianBlur(g, (0, 0), sigma_px)
+    spread = np.sqrt(cv2.GaussianBlur(detail * detail, (0, 0), sigma_px)) + CONTRAST_FLOOR
+    return np.clip(128.0 + CONTRAST_GAIN * detail / spread, 0, 255).astype(np.uint8)
+
+
+# The spread's floor (grey levels), so that flat noise is not blown up to full contrast, and the
+# gain that maps one local spread to grey levels.
+CONTRAST_FLOOR = 2.0
+CONTRAST_GAIN = 40.0
+
+
 def sample_depth(depth_mm: np.ndarray, pts: np.ndarray) -> np.ndarray:
     """The depth map at each (u, v) point, nearest pixel, clamped to the image."""
     h, w = depth_mm.shape

@@ -41,7 +41,7 @@ import cv2
 import numpy as np
 from scipy.optimize import least_squares
 
-from services.vo.features import sample_depth, track_klt
+from services.vo.features import local_contrast, sample_depth, track_klt
 from shared.fov import on_valid_pixels
 
 
@@ -86,6 +86,15 @@ class LoomingConfig:
     # depth on procedure 304's first 30 s, 2.5 px drops 7.5 % of its cues (mean error 3.4 mm/s,
     # against 1.1 for the rest); on 320 none; the spread's median is 0.3-0.8 px.
     max_fit_spread_px: float = 2.5
+    # Features are found and tracked on the image's local contrast (features.local_contrast, this
+    # sigma in px; 0: the raw image). The LED's falloff shades a smooth wall in a pattern that moves
+    # with the scope, not with the wall, and on texture-poor walls its gradients are the corners KLT
+    # would hold on to. Tuning seeds 10-12, network depth, r of the cue against the true speed:
+    # phantom-like look at 4 fps 0.25 -> 0.91 (sigma 2: 0.79, 4: 0.88, 12: 0.91, 16: 0.87);
+    # randomised looks at 10 fps 0.74 -> 0.82, at 4 fps 0.83 -> 0.91. Specular highlights, which
+    # ride with the light too, were then masked out as well (no feature within 4 px of a pixel at
+    # 250 or above): 0.908 on the phantom-like look, so they are not.
+    contrast_sigma_px: float = 8.0
 
 
 class LoomingEstimator:
@@ -97,7 +106,7 @@ class LoomingEstimator:
     def __init__(self, K: np.ndarray, config: LoomingConfig | None = None) -> None:
         self.K = np.asarray(K, dtype=np.float64)
         self.config = config or LoomingConfig()
-        self._prev: tuple[np.ndarray, float] | None = None
+        self._prev: tuple[np.ndarray, float] | None = None  # (the image features are found on, t_s)
         self.mask: np.ndarray | None = None  # where features may be found (uint8, 255); None: anywhere
 
     def update(
@@ -107,10 +116,12 @@ class LoomingEstimator:
         depth_mm: np.ndarray | None = None,
         R_cur_prev: np.ndarray | None = None,
     ) -> LoomingCue | None:
-        prev, self._prev = self._prev, (gray, t_s)
+        c = self.config
+        image = local_contrast(gray, c.contrast_sigma_px) if c.contrast_sigma_px > 0 else gray
+        prev, self._prev = self._prev, (image, t_s)
         if prev is None or t_s <= prev[1]:
             return None
-        return self._cue(prev[0], gray, t_s - prev[1], depth_mm, R_cur_prev)
+        return self._cue(prev[0], image, t_s - prev[1], depth_mm, R_cur_prev)
 
     def _cue(self, prev, gray, dt: float, depth_mm, R_cur_prev) -> LoomingCue:
         c = self.config

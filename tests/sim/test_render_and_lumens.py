@@ -1,13 +1,15 @@
 import dataclasses
 
+import cv2
 import numpy as np
 import pytest
 
 from shared.camera import Intrinsics
+from shared.errors import ConfigError
 from shared.geometry import T_world_cam_from_state, rot_x, rot_z
 from sim.lumens import branch_at, lumen_boxes
 from sim.mesh import load_surface, mesh_from_tree
-from sim.render import Appearance, Renderer, camera_rays
+from sim.render import LOOKS, PHANTOM, Appearance, Renderer, camera_rays, look_named
 from tests.sim.conftest import straight_tube, symmetric_bifurcation
 
 INTR = Intrinsics(128, 128, 120.0, 120.0, 63.5, 63.5)
@@ -89,6 +91,23 @@ def test_the_image_looks_like_bronchoscopy(fork):
     near = render.ray_mm < np.percentile(render.ray_mm, 20)
     far = render.ray_mm > np.percentile(render.ray_mm, 95)
     assert image[near].mean() > 2.5 * image[far].mean()  # strong falloff: dark distal lumens
+
+
+def test_the_phantom_look_is_smooth_with_fewer_corners_to_track(fork):
+    _tree, mesh = fork
+    T = T_world_cam_from_state(np.array([30.0, 0, 0]), 0, 0)
+    looks = {}
+    for name, app in (("default", Appearance()), ("phantom", PHANTOM)):
+        image = Renderer(mesh, INTR, dataclasses.replace(app, noise_sigma=0.0)).render(T).image_bgr
+        gray = cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
+        corners = cv2.goodFeaturesToTrack(gray, 200, 0.01, 5)
+        looks[name] = (cv2.Laplacian(gray, cv2.CV_64F).var(), 0 if corners is None else len(corners))
+    # Texture-poor walls: far less fine detail, and fewer corners for a tracker to hold on to.
+    assert looks["phantom"][0] < 0.5 * looks["default"][0]
+    assert looks["phantom"][1] < looks["default"][1]
+    assert look_named("phantom") is PHANTOM and set(LOOKS) == {"default", "phantom"}
+    with pytest.raises(ConfigError, match="look 'glass': one of default, phantom"):
+        look_named("glass")
 
 
 def test_motion_blur_and_noise_change_the_image_and_only_when_asked(tube):

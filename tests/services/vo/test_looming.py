@@ -86,6 +86,59 @@ def test_the_depth_aware_cue_is_unbiased_on_a_plane_coming_straight_at_the_camer
     assert abs(cue.speed_mm_s - v) < 0.02 * v
 
 
+def test_on_a_faint_texture_beside_highlights_the_cue_tracks_the_wall_not_the_light():
+    """A plane of faint texture (3 grey levels) coming at the camera, as on a smooth phantom wall,
+    and two highlights that ride with the light (the same pixels in both frames). On the raw image
+    the highlights' corners are all the features there are; on its local contrast the wall's own
+    texture is tracked and the speed is read."""
+    import cv2
+
+    rng = np.random.default_rng(3)
+    texture = cv2.GaussianBlur(rng.uniform(0, 1, (256, 256)).astype(np.float32), (0, 0), 2.0)
+    texture = 120 + 3 * (texture - texture.mean()) / texture.std()
+    K = np.array([[200.0, 0.0, 128.0], [0.0, 200.0, 128.0], [0.0, 0.0, 1.0]])
+    z0, v, dt = 10.0, 6.0, 0.1
+    zoom = z0 / (z0 - v * dt)
+    M = np.array([[zoom, 0.0, 128.0 * (1 - zoom)], [0.0, zoom, 128.0 * (1 - zoom)]])
+    second = cv2.warpAffine(texture, M, (256, 256), flags=cv2.INTER_CUBIC, borderMode=cv2.BORDER_REFLECT)
+    frames = []
+    for image in (texture, second):
+        image = image.copy()
+        image[30:50, 30:50] = 255
+        image[200:215, 180:200] = 250
+        frames.append(np.clip(image, 0, 255).astype(np.uint8))
+
+    def cue(config):
+        est = LoomingEstimator(K, config)
+        est.update(frames[0], 0.0)
+        return est.update(frames[1], dt, np.full((256, 256), z0, np.float32))
+
+    on_contrast, on_raw = cue(LoomingConfig()), cue(LoomingConfig(contrast_sigma_px=0.0))
+    assert on_contrast.valid and abs(on_contrast.speed_mm_s - v) < 0.03 * v
+    assert on_contrast.n_features > 100
+    assert not on_raw.valid and on_raw.n_features < 20
+
+
+def test_local_contrast_takes_the_lights_smooth_shading_out_and_keeps_the_texture():
+    import cv2
+
+    from services.vo.features import local_contrast
+
+    rng = np.random.default_rng(1)
+    v, u = np.mgrid[0:128, 0:128]
+    shading = 40 + 180 * np.exp(-((u - 64.0) ** 2 + (v - 64.0) ** 2) / (2 * 40.0**2))  # the LED's falloff
+    texture = cv2.GaussianBlur(rng.uniform(-1, 1, (128, 128)).astype(np.float32), (0, 0), 1.5)
+    image = np.clip(shading * (1 + 0.1 * texture / texture.std()), 0, 255).astype(np.uint8)
+    out = local_contrast(image, 8.0).astype(float)
+    inner = (slice(16, 112), slice(16, 112))
+    shading_in = lambda x: abs(np.corrcoef(x[inner].ravel(), shading[inner].ravel())[0, 1])  # noqa: E731
+    assert shading_in(image.astype(float)) > 0.9 and shading_in(out) < 0.25  # the shading is gone
+    assert np.corrcoef(out[inner].ravel(), texture[inner].ravel())[0, 1] > 0.8  # texture kept
+    # The texture's contrast is the same where the light is bright and where it is dim.
+    centre, corner = out[48:80, 48:80].std(), out[16:40, 16:40].std()
+    assert 0.7 < centre / corner < 1.4
+
+
 def _wall_scene(tx: float, tz: float):
     """Features on a wall 2-6 mm to one side of a camera that moves sideways and along its axis."""
     rng = np.random.default_rng(0)
