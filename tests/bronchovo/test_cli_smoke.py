@@ -358,6 +358,18 @@ def test_bench_accuracy_writes_the_table_the_json_and_the_plots(tmp_path):
     assert {p.name for p in tmp_path.glob("seq0_*.png")} == {"seq0_flow.png", "seq0_ours_drift.png"}
 
 
+def test_sim_renders_the_phantom_look_and_refuses_two_appearances_or_an_unknown_one(tmp_path):
+    common = ("--duration", "0.2", "--size", "64x64", "--generations", "3")
+    out = tmp_path / "ph"
+    bronchovo("sim", "sequence", "--out", str(out), "--look", "phantom", *common)
+    assert json.loads((out / "meta.json").read_text())["config"]["look"] == "phantom"
+    both = run_cli("sim", "sequence", "--out", str(out), "--look", "phantom", "--randomize", *common)
+    assert both.returncode == 1 and "--look phantom and --randomize: choose one appearance" in both.stderr
+    unknown = run_cli("sim", "sequence", "--out", str(out), "--look", "glass", *common)
+    assert unknown.returncode != 0 and "look 'glass': one of default, phantom" in unknown.stderr
+    assert "Traceback" not in both.stderr + unknown.stderr
+
+
 def test_bench_accuracy_refuses_a_sequence_too_short_for_the_rpe(tmp_path):
     result = run_cli("bench", "accuracy", "--seeds", "0", "--durations", "1", "--out", str(tmp_path))
     assert result.returncode == 1
