@@ -32,7 +32,7 @@ from pathlib import Path
 
 import numpy as np
 
-from services.depth.heading import HeadingEstimate, vanishing_heading
+from services.depth.heading import HeadingEstimate, lead_lumen, vanishing_heading, weighted_direction
 from services.depth.network import depth_metrics, load_depth_net, predict_depth_mm
 from services.depth.photometric import photometric_depth_mm
 from services.detector.model import DetectorParams, LumenDetector
@@ -101,10 +101,13 @@ def _place(tree, branch_id: int, p_airway: np.ndarray) -> tuple[float, float, fl
     return s, radius - float(np.linalg.norm(rel - s * b.direction)), radius
 
 
+def _within_a_radius_of_a_carina(b, s: float) -> bool:
+    return bool(b.children) and b.length_mm - s < b.radius_end_mm
+
+
 def at_carina(tree, branch_id: int, p_airway: np.ndarray) -> bool:
     """Within one end radius of the end of a branch that has children (truth only)."""
-    b = tree[branch_id]
-    return bool(b.children) and b.length_mm - _place(tree, branch_id, p_airway)[0] < b.radius_end_mm
+    return _within_a_radius_of_a_carina(tree[branch_id], _place(tree, branch_id, p_airway)[0])
 
 
 def heading_situation(tree, branch_id: int, p_airway: np.ndarray) -> str:
@@ -118,7 +121,7 @@ def heading_situation(tree, branch_id: int, p_airway: np.ndarray) -> str:
     s, to_wall, radius = _place(tree, branch_id, p_airway)
     if to_wall < NEAR_WALL_FRACTION * radius:
         return "near_wall"
-    if at_carina(tree, branch_id, p_airway):
+    if _within_a_radius_of_a_carina(b, s):
         return "carina"
     if b.parent is not None and s < ENTERED_RADII * b.radius_start_mm:
         return "entered"
@@ -144,11 +147,6 @@ def path_branches(tree, branches: list[int], carina: list[bool]) -> list[int]:
 LEAD_BOOST = 3.0  # the lead-weighted variant: the lead lumen's weight tripled
 
 
-def _weighted_heading(rays, lead_id: int | None, boost: float) -> np.ndarray:
-    total = sum(r.weight * (boost if r.track_id == lead_id else 1.0) * r.ray_cam for r in rays)
-    return total / np.linalg.norm(total)
-
-
 def bench_heading(seeds: list[int], duration_s: float, json_path: str | None) -> int:
     detector = LumenDetector(MODELS / "lumen_yolov8n.onnx", params=DetectorParams(threads=2))
     net = load_depth_net(MODELS / "depth_unet.pt", threads=2)
@@ -172,16 +170,17 @@ def bench_heading(seeds: list[int], duration_s: float, json_path: str | None) ->
             ids = np.array([t.track_id for t in tracks], dtype=np.int64)
             ours_depth = predict_depth_mm(net, frame.image_bgr)
             variants = {
-                "ours": (ours_depth, boxes, 1.0),
-                "ours_lead_x3": (ours_depth, boxes, LEAD_BOOST),
-                "photometric_depth": (photometric_depth_mm(frame.image_bgr), boxes, 1.0),
-                "oracle": (frame.depth_mm, np.array([b.box_xyxy for b in frame.lumens]).reshape(-1, 4), 1.0),
+                "photometric_depth": (photometric_depth_mm(frame.image_bgr), boxes),
+                "oracle": (frame.depth_mm, np.array([b.box_xyxy for b in frame.lumens]).reshape(-1, 4)),
             }
             # "optical_axis" is no estimate at all (d = [0, 0, 1]): the bar any heading must clear.
             headings = {"optical_axis": np.array([0.0, 0.0, 1.0])}
             ours = vanishing_heading(ours_depth, boxes, K, ids)
-            for name, (depth, b, boost) in variants.items():
-                heading = ours if name == "ours" else vanishing_heading(depth, b, K, lead_boost=boost)
+            if ours.valid:
+                headings["ours"] = ours.d_cam
+                headings["ours_lead_x3"] = weighted_direction(ours.rays, lead_lumen(ours.rays), LEAD_BOOST)
+            for name, (depth, b) in variants.items():
+                heading = vanishing_heading(depth, b, K)
                 if heading.valid:
                     headings[name] = heading.d_cam
             situation = heading_situation(sim.tree, frame.branch, frame.T_airway_cam[:3, 3])
@@ -195,7 +194,7 @@ def bench_heading(seeds: list[int], duration_s: float, json_path: str | None) ->
             if ours.valid:
                 # A ceiling for any lead rule, in the benchmark only: the lead the truth would pick.
                 right = max(ours.rays, key=lambda r: float(r.ray_cam @ d_path))
-                headings["lead_by_truth_x3"] = _weighted_heading(ours.rays, right.track_id, LEAD_BOOST)
+                headings["lead_by_truth_x3"] = weighted_direction(ours.rays, right, LEAD_BOOST)
                 if len(ours.rays) >= 2:
                     lead_hits[situation][0] += int(ours.lead_track_id == right.track_id)
                     lead_hits[situation][1] += 1

@@ -54,8 +54,10 @@ def render_sequence(
     ``look`` (a preset of ``sim.render.LOOKS``, such as "phantom") replaces the randomised appearance."""
     from sim.simulation import SimConfig, Simulation
 
-    config = SimConfig(seed=seed, duration_s=duration_s, fps=fps, randomize=randomize and look is None)
-    sim = Simulation(config if look is None else dataclasses.replace(config, look=look))
+    randomize = randomize and look is None
+    sim = Simulation(
+        SimConfig(seed=seed, duration_s=duration_s, fps=fps, randomize=randomize, look=look or "default")
+    )
     estimate = None
     if with_depth:
         from services.depth.network import load_depth_net, predict_depth_mm

@@ -97,6 +97,12 @@ def lead_lumen(rays: tuple[LumenRay, ...]) -> LumenRay | None:
     return max(rays, key=lambda r: r.ray_cam[2]) if rays else None
 
 
+def weighted_direction(rays: tuple[LumenRay, ...], lead: LumenRay | None, lead_boost: float) -> np.ndarray:
+    """The unit mean of non-empty ``rays`` by their weights, ``lead``'s (one of them) times ``lead_boost``."""
+    total = sum(r.weight * (lead_boost if r is lead else 1.0) * r.ray_cam for r in rays)
+    return total / np.linalg.norm(total)
+
+
 def vanishing_heading(
     depth_mm: np.ndarray,
     boxes_xyxy: np.ndarray,
@@ -118,7 +124,6 @@ def vanishing_heading(
     if not rays:
         return HeadingEstimate(False, np.zeros(3), 0.0, 0.0, ())
     lead = lead_lumen(rays)
-    total = sum(r.weight * (lead_boost if r is lead else 1.0) * r.ray_cam for r in rays)
-    d = total / np.linalg.norm(total)
+    d = weighted_direction(rays, lead, lead_boost)
     theta, phi = float(np.arctan2(d[0], d[2])), float(np.arctan2(d[1], d[2]))
     return HeadingEstimate(True, d, theta, phi, rays, lead.track_id)
