@@ -56,6 +56,9 @@ def _add_up(sub) -> None:
     p.add_argument("--max-frames", type=int, default=None, help="source stops after this many frames")
     p.add_argument("--http-port", type=int, default=8080, help="the observer's REST port (on 127.0.0.1)")
     p.add_argument("--vo-backend", default=None, help="the VO service's feature backend: orb, sift or flow")
+    p.add_argument(
+        "--loops", action="store_true", help="the VO closes loops on revisits (pose-graph corrected poses)"
+    )
     p.add_argument("--log-dir", default=None, help="where each child's log goes (default: a temp folder)")
     p.add_argument(
         "--no-restart", action="store_true", help="leave a crashed service down instead of restarting it"
@@ -157,8 +160,10 @@ def _cmd_up(args) -> int:
     service_args = {"observer": tuple(observer_args)}
     if airway:
         service_args["recorder"] = ("--airway", airway)
-    if args.vo_backend:
-        service_args["vo"] = ("--backend", args.vo_backend)
+    vo_args = ("--backend", args.vo_backend) if args.vo_backend else ()
+    vo_args += ("--loops",) if args.loops else ()
+    if vo_args:
+        service_args["vo"] = vo_args
     commands = launcher.plan(
         args.source,
         only,

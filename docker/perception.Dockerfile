@@ -1,6 +1,7 @@
 # syntax=docker/dockerfile:1
 # The perception image for the GPU box: the detector, depth and vo services, with CUDA-capable
-# torch (`pip install ".[perception]" -c constraints.txt`) and the shipped weights in /app/models.
+# torch and GTSAM (`pip install ".[perception,loops]" -c constraints.txt`) and the shipped weights
+# in /app/models.
 #
 # Base: python:3.11-slim-bookworm, not nvidia/cuda. torch 2.14.1's Linux x86_64 wheel on PyPI is
 # the CUDA 13.0 build and brings the CUDA runtime, cuBLAS, cuDNN, NCCL ... as nvidia-* wheels, so
@@ -27,7 +28,7 @@ COPY shared ./shared
 COPY services ./services
 COPY sim ./sim
 COPY evaluation ./evaluation
-RUN /opt/venv/bin/pip install --no-cache-dir --no-compile ".[perception]" -c constraints.txt \
+RUN /opt/venv/bin/pip install --no-cache-dir --no-compile ".[perception,loops]" -c constraints.txt \
     && site=$(/opt/venv/bin/python -c "import sysconfig; print(sysconfig.get_paths()['purelib'])") \
     && find "$site/numpy" "$site/scipy" -depth -type d -name tests -exec rm -rf {} + \
     && /opt/venv/bin/python -m pip uninstall --yes --quiet pip

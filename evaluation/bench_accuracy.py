@@ -9,6 +9,14 @@ VO backend alone (default parameters; its own reset on a loss, as the paper
 gives its baselines), and ours: the observer on the flow VO with the heading
 and the looming cue, with the paper's gains, the observer study's tuned preset
 and the drift preset (tuned on seeds 100 and 101, which are not used here).
+Two more rows close loops on revisits (the VO's ``--loops``,
+``services/vo/loops.py``): the flow VO alone with its pose-graph correction,
+and ours (drift gains) on top of it. Each accepted closure is checked against
+the truth here, and only here: it is *false* when the two views' true camera
+centres lie more than ``FALSE_CLOSURE_MM`` apart. A place the loop closer
+made is a *revisit* when an older place (at least the closer's ``min_age_s``
+before) truly lies within ``REVISIT_MM`` and looks the same way within
+``REVISIT_DEG``; the share of revisits closed counts those that got a closure.
 Scores: ATE after Sim(3) (mm) and RPE over 10 frames (deg), per sequence and
 on average. The truth is read only to score.
 """
@@ -39,8 +47,13 @@ ROWS: dict[str, tuple[tuple[str, ...], tuple[str, ...] | None]] = {
     "ours (paper gains)": (("--backend", "flow"), ("--gains", "paper")),
     "ours (tuned gains)": (("--backend", "flow"), ("--gains", "tuned")),
     "ours (drift gains)": (("--backend", "flow"), ("--gains", "drift")),
+    "flow + loops": (("--backend", "flow", "--loops"), None),
+    "ours (drift gains, loops)": (("--backend", "flow", "--loops"), ("--gains", "drift")),
 }
 BASELINES = ("orb", "sift", "flow")
+FALSE_CLOSURE_MM = 10.0
+REVISIT_MM = 5.0
+REVISIT_DEG = 30.0
 
 
 @dataclasses.dataclass
@@ -52,6 +65,7 @@ class SequenceRun:
     estimates: dict[str, dict[int, tuple[float, np.ndarray]]]
     truth: dict[int, tuple[float, np.ndarray]]
     seconds: float
+    loops: dict | None = None  # the loop closures, checked against the truth
 
 
 def run_sequence(seed: int, duration_s: float, rows: dict = ROWS) -> SequenceRun:
@@ -88,6 +102,8 @@ def run_sequence(seed: int, duration_s: float, rows: dict = ROWS) -> SequenceRun
     for vo_flags, branch in branches.items():
         collect(vo_flags, branch.finish())
 
+    closers = [b.vo.loops for b in branches.values() if b.vo.loops is not None]
+    loops = check_closures(closers[0], truth) if closers else None
     tree = sim.tree
     lobes = sorted({tree.branches[b].lobe for b in branch_ids if b >= 0} & set(tree.lobes()))
     deeper = sum(
@@ -95,7 +111,39 @@ def run_sequence(seed: int, duration_s: float, rows: dict = ROWS) -> SequenceRun
         for a, b in zip(branch_ids, branch_ids[1:], strict=False)
         if a >= 0 and b >= 0 and tree.branches[b].generation > tree.branches[a].generation
     )
-    return SequenceRun(seed, duration_s, lobes, deeper, estimates, truth, time.monotonic() - start)
+    return SequenceRun(seed, duration_s, lobes, deeper, estimates, truth, time.monotonic() - start, loops)
+
+
+def check_closures(closer, truth: dict[int, tuple[float, np.ndarray]]) -> dict:
+    """The loop closer's places and closures against the truth: false closures, revisits closed."""
+    T = {seq: T_true for seq, (_, T_true) in truth.items()}
+    errors, false = [], 0
+    for c in closer.closures:
+        T_old_new = np.linalg.inv(T[c.old_seq]) @ T[c.seq]
+        false += np.linalg.norm(T[c.seq][:3, 3] - T[c.old_seq][:3, 3]) > FALSE_CLOSURE_MM
+        errors.append(float(np.linalg.norm(T_old_new[:3, 3] - c.T_old_new[:3, 3])))
+    closed = {c.seq for c in closer.closures}
+    places = closer.places
+    revisits = revisits_closed = 0
+    for k, place in enumerate(places):
+        here = T[place.seq]
+        for old in places[:k]:
+            if place.t_s - old.t_s < closer.config.min_age_s:
+                break
+            there = T[old.seq]
+            near = np.linalg.norm(here[:3, 3] - there[:3, 3]) <= REVISIT_MM
+            if near and np.degrees(np.arccos(np.clip(here[:3, 2] @ there[:3, 2], -1, 1))) <= REVISIT_DEG:
+                revisits += 1
+                revisits_closed += place.seq in closed
+                break
+    return {
+        "places": len(places),
+        "closures": len(closer.closures),
+        "false_closures": int(false),
+        "closure_error_mm_median": float(np.median(errors)) if errors else None,
+        "revisits": revisits,
+        "revisits_closed": revisits_closed,
+    }
 
 
 def _table(per_sequence: list[dict], names: list[str]) -> str:
@@ -146,6 +194,7 @@ def main(seeds: list[int], durations: list[float], out_dir: str, json_path: str 
                 "bifurcations": run.bifurcations,
                 "seconds_to_run": run.seconds,
                 "scores": scores,
+                "loops": run.loops,
             }
         )
         ours = associate_by_seq(run.estimates["ours (drift gains)"], run.truth)
@@ -164,6 +213,8 @@ def main(seeds: list[int], durations: list[float], out_dir: str, json_path: str 
             ),
             flush=True,
         )
+        if run.loops is not None:
+            print(f"  loops: {run.loops}", flush=True)
     table = _table(per_sequence, names)
     means = {n: float(np.mean([s["scores"][n]["ate_mm"]["rmse"] for s in per_sequence])) for n in names}
     best_baseline = min(BASELINES, key=lambda n: means[n])
@@ -178,6 +229,15 @@ def main(seeds: list[int], durations: list[float], out_dir: str, json_path: str 
         if n not in BASELINES
     ]
     verdict.append(f"lowest RPE: {lowest_rpe} ({rpe_means[lowest_rpe]:.1f} deg); the paper claims ours")
+    loops = [s["loops"] for s in per_sequence if s["loops"] is not None]
+    if loops:
+        keys = ("closures", "false_closures", "revisits", "revisits_closed")
+        total = {k: sum(lp[k] for lp in loops) for k in keys}
+        verdict.append(
+            f"loop closures: {total['closures']}, of which false (true views > {FALSE_CLOSURE_MM:g} mm "
+            f"apart) {total['false_closures']}; revisits closed {total['revisits_closed']} "
+            f"of {total['revisits']}"
+        )
     text = f"# bench accuracy: the paper's Table I on simulated airways\n\n{table}\n\n" + "\n".join(
         f"- {v}" for v in verdict
     )

@@ -1,12 +1,14 @@
 """Monocular frame-to-frame VO (orb, sift or KLT flow; essential matrix, then PnP against a triangulated
 map) on `vo`, and the looming insertion-speed cue on `looming`. Depth maps, when the depth service
-runs, put the VO in millimetres and give the depth-aware speed cue."""
+runs, put the VO in millimetres and give the depth-aware speed cue. With ``--loops`` it recognises
+places it has been before and publishes poses corrected by a pose graph (services/vo/loops.py)."""
 
 from __future__ import annotations
 
 from services.vo.core import VoCore
 from services.vo.features import BACKENDS
 from services.vo.looming import LoomingConfig
+from services.vo.loops import LoopConfig
 from services.vo.odometry import VoConfig
 from services.vo.service import run
 from shared.service import exit_process, serve, service_parser
@@ -27,13 +29,19 @@ def build_parser():
         default=VoConfig.depth_scale_gain,
         help="how far each keyframe pulls the map's scale to the depth map's (0: triangulation only)",
     )
+    parser.add_argument(
+        "--loops",
+        action="store_true",
+        help="close loops when the scope revisits a place, and publish the pose-graph-corrected poses",
+    )
     return parser
 
 
 def build_core(args) -> VoCore:
     """The service's pure core from its flags (the offline pipeline builds it the same way)."""
     config = VoConfig(backend=args.backend, depth_scale_gain=args.depth_scale_gain)
-    return VoCore(config, LoomingConfig(rotation=args.looming_rotation))
+    loops = LoopConfig() if args.loops else None
+    return VoCore(config, LoomingConfig(rotation=args.looming_rotation), loops)
 
 
 def make_run(args):

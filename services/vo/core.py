@@ -45,6 +45,7 @@ import numpy as np
 
 from services.vo.features import FEATURE_MARGIN_PX
 from services.vo.looming import LoomingConfig, LoomingCue, LoomingEstimator
+from services.vo.loops import LoopCloser, LoopConfig
 from services.vo.odometry import MonocularVO, VoConfig
 from shared.fov import inner_mask
 from shared.messages import DepthMap, Frame, Looming, TrackingState, VoPose
@@ -74,18 +75,26 @@ class VoCounters:
     invalid: int = 0  # VO estimates or looming cues that were not finite (or not rigid), dropped
     vo_s: float = 0.0  # time spent in the VO step, s
     looming_s: float = 0.0  # time spent in the looming cue, s
+    loops_s: float = 0.0  # time spent closing loops (places, recognition, the pose graph), s
 
 
 class VoCore:
     """``update_frame(frame) -> (VoPose, Looming | None)``; ``update_depth(depth)`` keeps it for later."""
 
     def __init__(
-        self, vo_config: VoConfig | None = None, looming_config: LoomingConfig | None = None
+        self,
+        vo_config: VoConfig | None = None,
+        looming_config: LoomingConfig | None = None,
+        loop_config: LoopConfig | None = None,
     ) -> None:
+        """``loop_config``: close loops on revisits and publish the corrected poses (None: the VO's own)."""
         self.vo_config = vo_config or VoConfig()
         self.looming_config = looming_config or LoomingConfig()
+        self.loop_config = loop_config
         self._vo: MonocularVO | None = None
         self._looming: LoomingEstimator | None = None
+        self.loops: LoopCloser | None = None
+        self._prev_raw: np.ndarray | None = None  # the last stepped frame's pose as the VO gave it
         self._K: np.ndarray | None = None
         self._size: tuple[int, int] | None = None
         self._depth: collections.OrderedDict[int, np.ndarray] = collections.OrderedDict()
@@ -93,6 +102,7 @@ class VoCore:
         self._held: tuple[int, int] | None = None  # (seq, stamp) of a frame far from the run
         self._start: np.ndarray | None = None
         self._mask_png: bytes | None = None  # the frames' valid-pixel mask, as last seen
+        self._valid_mask: np.ndarray | None = None
         self._feature_mask: np.ndarray | None = None  # and shrunk to where features may be found
         self.counters = VoCounters()
 
@@ -126,6 +136,8 @@ class VoCore:
             return
         self._depth[depth.seq] = depth_mm
         self._depth.move_to_end(depth.seq)
+        if self.loops is not None:
+            self.loops.add_depth(depth.seq, depth_mm)
         while len(self._depth) > DEPTH_WINDOW:
             self._depth.popitem(last=False)
 
@@ -144,6 +156,7 @@ class VoCore:
         self._K = frame.K.copy()
         self._vo = MonocularVO(self._K, self.vo_config, start)
         self._looming = LoomingEstimator(self._K, self.looming_config)
+        self.loops = None if self.loop_config is None else LoopCloser(self._K, self.loop_config)
         self._apply_feature_mask()
         self._prev = self._held = None
         shape = (frame.height, frame.width)
@@ -175,7 +188,7 @@ class VoCore:
         if frame.valid_mask_png == self._mask_png:
             return
         self._mask_png = frame.valid_mask_png
-        mask = frame.valid_mask()
+        mask = self._valid_mask = frame.valid_mask()
         self._feature_mask = None if mask is None else inner_mask(mask, FEATURE_MARGIN_PX)
         self._apply_feature_mask()
 
@@ -184,9 +197,15 @@ class VoCore:
             self._vo.matcher.mask = self._feature_mask
         if self._looming is not None:
             self._looming.mask = self._feature_mask
+        if self.loops is not None:
+            self.loops.mask = self._feature_mask
+
+    def _published(self, T_world_cam_raw: np.ndarray) -> np.ndarray:
+        """The VO's pose as published: corrected by the loop closures so far, if loops are closed."""
+        return T_world_cam_raw.copy() if self.loops is None else self.loops.correction @ T_world_cam_raw
 
     def _not_stepped(self, frame: Frame) -> VoPose:
-        T = self._vo.T_world_cam.copy()
+        T = self._published(self._vo.T_world_cam)
         return VoPose(frame.seq, frame.stamp_ns, T, TrackingState.LOST, 0, self.vo_config.backend)
 
     def update_frame(self, frame: Frame) -> tuple[VoPose, Looming | None]:
@@ -213,6 +232,8 @@ class VoCore:
             self._looming = LoomingEstimator(self._K, self.looming_config)
             self._apply_feature_mask()
             self._prev = None
+            if self.loops is not None:
+                self.loops.gap()
         # RANSAC draws from OpenCV's global RNG: seeding it per frame makes a replay of the same
         # frames give the same poses, whatever ran before. (The seed is a C int: seq 2**31 raised.)
         cv2.setRNGSeed(frame.seq % 2**31)
@@ -225,7 +246,7 @@ class VoCore:
         self.counters.vo_s += time.perf_counter() - start
         if not is_rigid(estimate.T_world_cam):  # never published: VoPose would refuse it
             self.counters.invalid += 1
-            good = self._prev[1].T_world_cam if self._prev is not None else self._vo.T_world_start
+            good = self._prev_raw if self._prev is not None else self._vo.T_world_start
             self._vo.restart_at(good)
             estimate = dataclasses.replace(
                 estimate, T_world_cam=good.copy(), state=TrackingState.LOST, n_inliers=0, keyframe=False
@@ -235,10 +256,19 @@ class VoCore:
         c.with_depth += depth_now is not None
         c.losses += estimate.state is TrackingState.LOST
         c.keyframes += estimate.keyframe
+        tracking = estimate.state is TrackingState.TRACKING
+        if self.loops is None:
+            T_published = estimate.T_world_cam
+        else:
+            start = time.perf_counter()
+            T_published = self.loops.correct(
+                frame.seq, frame.stamp_ns / 1e9, gray, self._valid_mask, estimate.T_world_cam, tracking
+            )
+            c.loops_s += time.perf_counter() - start
         pose = VoPose(
             frame.seq,
             frame.stamp_ns,
-            estimate.T_world_cam,
+            T_published,
             estimate.state,
             estimate.n_inliers,
             self.vo_config.backend,
@@ -250,12 +280,13 @@ class VoCore:
             prev_seq, prev_pose = self._prev
             depth_prev = self._depth_at(prev_seq)
             tracked = (TrackingState.TRACKING, TrackingState.TRACKING)
-            if (prev_pose.state, pose.state) == tracked:
-                R_cur_prev = pose.T_world_cam[:3, :3].T @ prev_pose.T_world_cam[:3, :3]
+            if (prev_pose.state, pose.state) == tracked:  # the VO's own turn, not a closure's jump
+                R_cur_prev = estimate.T_world_cam[:3, :3].T @ self._prev_raw[:3, :3]
         start = time.perf_counter()
         cue = self._looming.update(gray, frame.stamp_ns / 1e9, depth_prev, R_cur_prev)
         c.looming_s += time.perf_counter() - start
         self._prev = (frame.seq, pose)
+        self._prev_raw = estimate.T_world_cam.copy()
         if cue is None:
             return pose, None
         speed = 0.0 if cue.speed_mm_s is None else cue.speed_mm_s
