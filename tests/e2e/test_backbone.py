@@ -109,6 +109,13 @@ def test_dry_run_prints_the_commands(tmp_path):
     assert "-m services.recorder" in lines[1] and "--out r.mcap" in lines[1]
 
 
+def test_up_loops_and_vo_backend_reach_the_vo_service_only():
+    result = _up("--source", "images:x", "--only", "source,vo", "--vo-backend", "orb", "--loops", "--dry-run")
+    source, vo = result.stdout.strip().splitlines()
+    assert "-m services.vo" in vo and "--backend orb" in vo and vo.rstrip().endswith("--loops")
+    assert "--loops" not in source
+
+
 @pytest.fixture()
 def live_pair(tmp_path):
     """A looping source and a recorder as real processes, plus a test session joined to both."""
