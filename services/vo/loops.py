@@ -32,7 +32,7 @@ import time
 
 import numpy as np
 
-from services.vo.places import Place, PlaceConfig, PlaceRecognizer
+from services.vo.places import Place, PlaceConfig, PlaceRecognizer, Recognition
 from services.vo.pose_graph import Edge, PoseGraph
 from shared.geometry import invert
 
@@ -57,6 +57,8 @@ class LoopConfig:
     loop_sigma_deg: float = 2.0
     gate_mm: float = 10.0  # the drift gate (see LoopCloser._recognise): this plus a share of the path
     gate_share: float = 1.0
+    consistency_mm: float = 3.0  # two successive recognitions must agree this well to be closures
+    consistency_deg: float = 8.0
     places: PlaceConfig = dataclasses.field(default_factory=PlaceConfig)
 
 
@@ -77,6 +79,7 @@ class LoopCounters:
     queries: int = 0  # places compared with older ones
     closures: int = 0
     gated: int = 0  # recognitions refused by the drift gate
+    unconfirmed: int = 0  # recognitions the place before did not confirm
     solve_s: float = 0.0
 
 
@@ -94,6 +97,8 @@ class LoopCloser:
         self._path_mm: list[float] = []  # the VO's path length from the first place to each place
         self.correction = np.eye(4)  # world (corrected) from world (raw)
         self._lost_since_place = False
+        # The last place's recognition, if it had one: (new node, old node, Recognition, added).
+        self._last_recognition: tuple[int, int, Recognition, bool] | None = None
 
     @property
     def mask(self) -> np.ndarray | None:
@@ -156,43 +161,71 @@ class LoopCloser:
         self._path_mm.append(path_mm)
         self._lost_since_place = False
         self.counters.places += 1
-        closure = self._recognise(place, node)
+        closures = self._recognise(place, node)
         start = time.perf_counter()
-        self.graph.solve(extra_iterations=LOOP_ITERATIONS if closure is not None else 0)
+        self.graph.solve(extra_iterations=LOOP_ITERATIONS if closures else 0)
         self.counters.solve_s += time.perf_counter() - start
         before = self.correction @ T_raw
         after = self.graph.pose(node)
         self.correction = after @ invert(T_raw)
-        if closure is not None:
-            moved = float(np.linalg.norm(after[:3, 3] - before[:3, 3]))
+        moved = float(np.linalg.norm(after[:3, 3] - before[:3, 3]))
+        for closure in closures:
             self.closures.append(dataclasses.replace(closure, correction_mm=moved))
             self.counters.closures += 1
-            log.debug("loop closed: place %d seen from %d (%d inliers), moved %.1f mm", seq, closure.old_seq,
-                      closure.inliers, moved)  # fmt: skip
+            log.debug("loop closed: place %d seen from %d (%d inliers), moved %.1f mm", closure.seq,
+                      closure.old_seq, closure.inliers, moved)  # fmt: skip
 
-    def _recognise(self, place: Place, node: int) -> Closure | None:
-        """Compare the new place with the old ones; on a plausible match, add the loop edge."""
+    def _recognise(self, place: Place, node: int) -> list[Closure]:
+        """Compare the new place with the old ones; the loop edges of the closures it confirms.
+
+        A recognition is *confirmed* when the place before this one was recognised too and the two
+        agree (:meth:`_consistent`); then both loop edges go in (the earlier one if it is not in
+        yet). Two views of different carinas can agree by chance once; two in a row, placed where
+        the VO's short odometry between them says, hardly.
+        """
         c = self.config
         old = [p for p in self.places[:-1] if place.t_s - p.t_s >= c.min_age_s]
+        last, self._last_recognition = self._last_recognition, None
         if not old:
-            return None
+            return []
         self.counters.queries += 1
         found = self.recognizer.recognise(place, old)
         if found is None:
-            return None
+            return []
         old_node = self.places.index(found.place)
         # The drift gate: the closure may move the new place at most this far from where the
-        # corrected VO has it, a few mm plus a share of the path driven since the old place. Two
-        # views of different carinas can agree by chance; the VO does not drift 40 mm in 10 s.
+        # corrected VO has it, a few mm plus a share of the path driven since the old place.
         implied = self.graph.pose(old_node) @ found.T_place_query
         jump_mm = float(np.linalg.norm(implied[:3, 3] - (self.correction @ self._raw[node])[:3, 3]))
         allowed_mm = c.gate_mm + c.gate_share * (self._path_mm[node] - self._path_mm[old_node])
         if jump_mm > allowed_mm:
             self.counters.gated += 1
-            return None
-        edge = Edge(old_node, node, found.T_place_query, c.loop_sigma_mm, c.loop_sigma_deg, "loop")
-        self.graph.add_edge(edge)
-        return Closure(place.seq, found.place.seq, found.T_place_query, found.inliers, 0.0)
+            return []
+        self._last_recognition = (node, old_node, found, False)
+        if last is None or last[0] != node - 1 or not self._consistent(last, self._last_recognition):
+            self.counters.unconfirmed += 1
+            return []
+        out = []
+        for new_node, old_k, rec, added in (last, self._last_recognition):
+            if not added:
+                self.graph.add_edge(
+                    Edge(old_k, new_node, rec.T_place_query, c.loop_sigma_mm, c.loop_sigma_deg, "loop")
+                )
+                seq = self.places[new_node].seq
+                out.append(Closure(seq, rec.place.seq, rec.T_place_query, rec.inliers, 0.0))
+        self._last_recognition = (node, old_node, found, True)
+        return out
+
+    def _consistent(self, a: tuple, b: tuple) -> bool:
+        """Two recognitions of successive places agree: the second new place, reached from the first
+        old place along the old places' odometry, lies where it does along the new places' odometry,
+        within ``consistency_mm`` and ``consistency_deg``. Raw odometry on both sides: over a few
+        places it hardly drifts, while the solved old poses bend with every closure."""
+        (new_a, old_a, rec_a, _), (new_b, old_b, rec_b, _) = a, b
+        via_old = invert(self._raw[old_a]) @ self._raw[old_b] @ rec_b.T_place_query
+        via_new = rec_a.T_place_query @ invert(self._raw[new_a]) @ self._raw[new_b]
+        moved_mm, turned_deg = _step(via_old, via_new)
+        return moved_mm <= self.config.consistency_mm and turned_deg <= self.config.consistency_deg
 
 
 def _step(T_a: np.ndarray, T_b: np.ndarray) -> tuple[float, float]:

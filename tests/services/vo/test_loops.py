@@ -162,3 +162,12 @@ def test_the_vo_service_closes_loops_only_when_asked():
 
     assert build_core(build_parser().parse_args([])).loop_config is None
     assert build_core(build_parser().parse_args(["--loops"])).loop_config == LoopConfig()
+
+
+def test_one_recognition_alone_is_not_a_closure_until_the_next_place_confirms_it(sim_run):
+    closer = LoopCloser(sim_run.frames[0].K, LoopConfig(min_age_s=8.0))
+    _pass(closer, sim_run, range(20, 60), 0.0, sim_run.T_world_cam)
+    _pass(closer, sim_run, [40], 20.0, sim_run.T_world_cam, seq0=1000)  # one glimpse of the old place
+    assert closer.counters.unconfirmed == 1 and not closer.closures
+    _pass(closer, sim_run, [41, 42, 43, 44, 45, 46], 20.6, sim_run.T_world_cam, seq0=2000)
+    assert closer.closures, "the places after it, seen where the odometry has them, confirm it"
