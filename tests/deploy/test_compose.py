@@ -639,8 +639,8 @@ def check_dockerfile(name: str, text: str, patterns=None) -> list[str]:
     if "cart" in name and specs != ["."]:
         problems.append(f"{name}: the cart image installs more than the core: {specs}")
     if "perception" in name:
-        if specs != [".[perception]"]:
-            problems.append(f"{name}: the perception image should install .[perception] ({specs})")
+        if specs != [".[perception,loops]"]:  # the VO runs there, and its --loops needs GTSAM
+            problems.append(f"{name}: the perception image should install .[perception,loops] ({specs})")
         apt = " ".join(a for i, a in final if i == "RUN" and "apt-get install" in a)
         for package in ("libgl1", "libglib2.0-0"):
             if package not in apt.split():
