@@ -9,6 +9,8 @@ import dataclasses
 
 import numpy as np
 
+from shared.geometry import rotation_angle
+
 
 @dataclasses.dataclass(frozen=True)
 class Sim3:
@@ -115,8 +117,7 @@ def rpe(T_est: np.ndarray, T_ref: np.ndarray, pairs: list[tuple[int, int]], scal
         ref_rel = np.linalg.inv(Q[i]) @ Q[j]
         est_rel = np.linalg.inv(P[i]) @ P[j]
         E = np.linalg.inv(ref_rel) @ est_rel
-        cos = np.clip((np.trace(E[:3, :3]) - 1.0) / 2.0, -1.0, 1.0)
-        rot.append(np.degrees(np.arccos(cos)))
+        rot.append(np.degrees(rotation_angle(E[:3, :3])))
         trans.append(np.linalg.norm(E[:3, 3]))
     return RpeResult(np.array(rot), np.array(trans), list(pairs), scale)
 

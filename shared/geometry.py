@@ -65,6 +65,11 @@ def invert(T: np.ndarray) -> np.ndarray:
     return out
 
 
+def rotation_angle(R: np.ndarray) -> float:
+    """The angle (rad) of the rotation R, from its trace (clipped, so rounding never leaves acos' domain)."""
+    return float(np.arccos(np.clip((np.trace(R) - 1.0) / 2.0, -1.0, 1.0)))
+
+
 def wrap_angle(a: float | np.ndarray) -> float | np.ndarray:
     """Into [-pi, pi)."""
     return (np.asarray(a) + np.pi) % (2 * np.pi) - np.pi

@@ -77,7 +77,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from shared.airway_map import AirwayMap
-from shared.geometry import orthonormal_frame
+from shared.geometry import orthonormal_frame, rotation_angle
 
 log = logging.getLogger(__name__)
 
@@ -721,7 +721,7 @@ class MapLocaliser:
         if vo_ok:
             if self.R_world_cam_vo is not None:
                 dR = self.R_world_cam_vo.T @ T_vo[:3, :3]
-                turn = math.acos(float(np.clip((np.trace(dR) - 1.0) / 2.0, -1.0, 1.0)))
+                turn = rotation_angle(dR)
                 hold = not self.vo_continuous or turn > c.vo_max_turn_rad_s * max(dt, 1.0 / 30.0)
                 if hold:
                     # Each particle's camera stays where it was: R_map_world R_old = R'_map_world R_new.

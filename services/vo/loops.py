@@ -34,7 +34,7 @@ import numpy as np
 
 from services.vo.places import Place, PlaceConfig, PlaceRecognizer, Recognition
 from services.vo.pose_graph import Edge, PoseGraph
-from shared.geometry import invert
+from shared.geometry import invert, rotation_angle
 
 log = logging.getLogger(__name__)
 
@@ -230,6 +230,5 @@ class LoopCloser:
 
 def _step(T_a: np.ndarray, T_b: np.ndarray) -> tuple[float, float]:
     """How far (mm) and how much (degrees) the camera moved from pose a to pose b."""
-    R = T_a[:3, :3].T @ T_b[:3, :3]
-    turned = np.degrees(np.arccos(np.clip((np.trace(R) - 1) / 2, -1.0, 1.0)))
+    turned = np.degrees(rotation_angle(T_a[:3, :3].T @ T_b[:3, :3]))
     return float(np.linalg.norm(T_b[:3, 3] - T_a[:3, 3])), float(turned)

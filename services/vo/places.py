@@ -19,9 +19,9 @@ compared with the older places in two steps:
 Why KLT rather than descriptors: on the simulator's smooth, vessel-textured walls SIFT found 13
 ratio-test matches between two views 0.5 mm and 2 degrees apart, and no revisit of seed 100 reached
 15 PnP inliers; KLT on local contrast closed 15 of the 24 revisiting keyframes of one retraction,
-and of 1,500 random pairs of views more than 15 mm apart none reached 20 inliers (bench loops, in
-the issue note). Its limit is the same as its strength: it only recognises views taken from nearly
-the same pose, which is what a retraction and a re-advance give.
+and of 1,500 random pairs of views more than 15 mm apart none reached 20 inliers (experiments on
+tuning seed 100, in the issue note). Its limit is the same as its strength: it only recognises
+views taken from nearly the same pose, which is what a retraction and a re-advance give.
 
 No learned weights: a global descriptor network (NetVLAD and its kin) would have to be trained on
 the simulator, and a thumbnail shortlist with a geometric check is what the verification needs.
@@ -35,6 +35,7 @@ import cv2
 import numpy as np
 
 from services.vo.features import local_contrast, sample_depth, track_klt
+from shared.geometry import rotation_angle
 
 THUMBNAIL_PX = 16
 
@@ -141,7 +142,7 @@ class PlaceRecognizer:
         T_query_place = np.eye(4)
         T_query_place[:3, :3], T_query_place[:3, 3] = cv2.Rodrigues(rvec)[0], tvec.ravel()
         T_place_query = np.linalg.inv(T_query_place)
-        turn_deg = np.degrees(np.arccos(np.clip((np.trace(T_place_query[:3, :3]) - 1) / 2, -1.0, 1.0)))
+        turn_deg = np.degrees(rotation_angle(T_place_query[:3, :3]))
         if np.linalg.norm(T_place_query[:3, 3]) > c.max_offset_mm or turn_deg > c.max_turn_deg:
             return None
         return Recognition(place, T_place_query, len(inliers))

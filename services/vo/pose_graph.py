@@ -62,7 +62,6 @@ class PoseGraph:
         self._new_values = self._g.Values()
         self._estimate = None
         self._n = 0
-        self.edges: list[Edge] = []
 
     def __len__(self) -> int:
         return self._n
@@ -91,7 +90,6 @@ class PoseGraph:
             noise = g.noiseModel.Robust.Create(g.noiseModel.mEstimator.Cauchy.Create(ROBUST_SCALE), noise)
         measured = g.Pose3(np.asarray(edge.T_i_j, dtype=np.float64))
         self._new_factors.add(g.BetweenFactorPose3(edge.i, edge.j, measured, noise))
-        self.edges.append(edge)
 
     def solve(self, extra_iterations: int = 0) -> None:
         """Fold the new nodes and edges into the estimate; ``extra_iterations`` relinearise further
