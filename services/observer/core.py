@@ -50,8 +50,7 @@ Measurements (the paper's ``p_m``, ``d_m``, ``v_tilde``):
 - ``d_m``: the heading's camera-frame direction, rotated into the world with
   the VO's orientation of the same frame, ``d_world = R_world_cam(VO) d_cam``;
   while the VO is not tracking, with the last orientation it gave (the camera
-  is taken not to have turned since: using the observer's own orientation
-  instead would feed its turn back into the next d_m and chase itself);
+  is taken not to have turned since);
 - ``v_tilde``: one looming cue, chosen by ``speed_cue`` (the depth-aware
   ``speed_mm_s`` by default, the paper's ``rho_dot_median`` if asked).
 
@@ -59,12 +58,14 @@ Orientation: the estimator has the paper's roll-free forward axis
 ``d_hat(phi, theta)`` only, the direction the tip travels along the airway.
 The camera is not pointed exactly along it (the tip bends, wobbles, nears a
 wall), and near ``theta = 0`` the model's roll, set by ``phi``, is noise. So
-the published camera orientation ``R_world_cam`` is the VO's while it tracks;
-while it does not, the last one turned with the fused axis (by the smallest
-rotation taking the previous ``d_hat`` to the new one), so the roll and the
-camera's offset from the airway are carried, not invented. Turning the VO's
-camera axis onto ``d_hat`` instead was tried: RPE rose from 4.8 to 7.4 deg on
-seed 102, because the heading is the airway's direction, not the camera's.
+the published camera orientation ``R_world_cam`` is the VO's: while it tracks,
+its pose's; while it does not, the last one it gave, as the VO itself holds it.
+Two alternatives were measured and dropped. Turning the VO's camera axis onto
+``d_hat``: RPE rose from 4.8 to 7.4 deg on seed 102, because the heading is
+the airway's direction, not the camera's. Turning the held orientation with
+``d_hat`` during a loss: the VO's next map starts at its own last good pose,
+so the published orientation snapped back when it did, and the fused RPE
+was above the VO's (Table I, drift gains: 8.2 against 7.5 deg).
 
 Map-aided mode (``--airway``): each stepped join also goes to a
 :class:`~services.observer.map_mode.MapNavigator`, the particle filter over the airway map, whose
@@ -91,7 +92,6 @@ from collections.abc import Callable
 from typing import TYPE_CHECKING, Literal
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 from services.observer.estimator import HighGainObserver, ObserverGains, ObserverState
 from shared.errors import MessageError
@@ -201,7 +201,6 @@ class ObserverCore:
         self._last_usable_s: dict[str, float] = {}  # input -> observer time it last gave a measurement
         self._R_world_cam = R_world_body(self.observer.phi, self.observer.theta) @ R_BODY_CAM
         self._R_last_vo = self._R_world_cam  # the VO's world starts at the first camera, so do we
-        self._d_hat = self._R_world_cam[:, 2]
 
     def snapshot(self) -> dict:
         """The estimate and what the next step needs of the last one, in plain values: a checkpoint.
@@ -218,7 +217,6 @@ class ObserverCore:
             "last_usable_s": dict(self._last_usable_s),
             "R_world_cam": self._R_world_cam.tolist(),
             "R_last_vo": self._R_last_vo.tolist(),
-            "d_hat": np.asarray(self._d_hat).tolist(),
             "latest": None if self.latest is None else self.latest.to_msgpack(),
             "map": None if self.navigator is None else self.navigator.state_dict(),
         }
@@ -259,7 +257,6 @@ class ObserverCore:
 
         self.observer.load_state_dict(snapshot["observer"])
         self._R_world_cam, self._R_last_vo = rotation("R_world_cam"), rotation("R_last_vo")
-        self._d_hat = np.asarray(snapshot["d_hat"], dtype=np.float64).reshape(3)
         self._positioned = bool(snapshot["positioned"])
         self._last_seq, self._last_stamp_ns = int(snapshot["last_seq"]), int(snapshot["last_stamp_ns"])
         last_stamp_s = snapshot["last_stamp_s"]
@@ -416,14 +413,14 @@ class ObserverCore:
         while len(self._stepped) > STEPPED_MEMORY:
             self._stepped.popitem(last=False)
 
-        p_m = R_world_cam = None
+        p_m = None
         if p.vo is not None and p.vo.state is TrackingState.TRACKING:
             p_m = p.vo.T_world_cam[:3, 3]
-            R_world_cam = self._R_last_vo = p.vo.T_world_cam[:3, :3]
+            self._R_last_vo = p.vo.T_world_cam[:3, :3]
         d_m = None
         if p.heading is not None and p.heading.valid:
             if p.heading.d_cam[2] > 0:
-                d_m = (R_world_cam if R_world_cam is not None else self._R_last_vo) @ p.heading.d_cam
+                d_m = self._R_last_vo @ p.heading.d_cam
             else:  # behind the camera: no ray through the image has z <= 0, so no vanishing point does
                 c.invalid += 1
         v_tilde = None
@@ -444,11 +441,7 @@ class ObserverCore:
             self.observer = HighGainObserver(self.config.gains, self.config.dt_s)
             self._positioned = False
             return None
-        if R_world_cam is not None:
-            self._R_world_cam = R_world_cam
-        else:  # the camera turns with the fused forward axis while the VO cannot say
-            self._R_world_cam = turned_with(self._R_world_cam, self._d_hat, state.direction)
-        self._d_hat = state.direction
+        self._R_world_cam = self._R_last_vo  # the VO's, or while it is lost the last one it gave
         for name, usable in zip(INPUTS, state.measured, strict=True):
             if usable:
                 self._last_usable_s[name] = t_s
@@ -525,13 +518,6 @@ def live_status(status: ObserverStatus, seconds_since_update: float | None, stal
     if quiet > stale_s and status is ObserverStatus.OK:
         return ObserverStatus.DEGRADED
     return status
-
-
-def turned_with(R_world_cam: np.ndarray, d_from: np.ndarray, d_to: np.ndarray) -> np.ndarray:
-    """``R_world_cam`` turned by the smallest rotation that takes ``d_from`` to ``d_to``."""
-    turn, _ = Rotation.align_vectors([d_to], [d_from])
-    u, _, vt = np.linalg.svd(turn.as_matrix() @ R_world_cam)  # exactly orthonormal over many steps
-    return u @ vt
 
 
 class TrajectoryLog:

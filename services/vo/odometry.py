@@ -16,7 +16,10 @@ Scale: a monocular map has none of its own. With a depth map of the frame
 (the depth service's estimate, never the truth; in the service, the newest one
 at most a few frames old, so insertion biases it by a percent or so) the first map is scaled so the
 triangulated depths match it, which puts the trajectory in millimetres; without
-one the first baseline is the unit. After a loss, a new map starts at the last
+one the first baseline is the unit. At each keyframe the map is rescaled to the
+depth map again (``depth_scale_gain``, by default all the way: triangulation
+alone lets the scale random-walk, and it runs away where the airway is long
+and the features far). After a loss, a new map starts at the last
 good pose, scaled by depth again or, failing that, by the last map's mean
 keyframe baseline, so the trajectory stays continuous.
 
@@ -51,7 +54,11 @@ class VoConfig:
     pnp_ransac_px: float = 2.0
     min_triangulation_deg: float = 0.5
     max_reprojection_px: float = 2.0
-    depth_scale_gain: float = 0.3  # 0: scale from triangulation alone, after the first map
+    # 1: each keyframe takes the depth network's scale; 0: triangulation alone, after the first map.
+    # 0.3 (what shipped before) let the scale run away down long, far airways: on tuning seeds
+    # 100-103 (120 s) the map drifted to 2x the depth network's within seconds and the flow VO's
+    # ATE was 46.7 mm on average; with 1.0 it is 36.2 mm, better on all four (RPE 8.8 -> 7.9 deg).
+    depth_scale_gain: float = 1.0
 
     def __post_init__(self) -> None:
         if self.backend not in BACKENDS:
@@ -228,7 +235,7 @@ class MonocularVO:
 
         Triangulation keeps the scale consistent from keyframe to keyframe but
         lets it random-walk; the depth network's estimate is noisy per pixel but
-        has no drift, so a fraction ``depth_scale_gain`` of their median ratio is
+        has no drift, so their median ratio, raised to ``depth_scale_gain``, is
         applied at each keyframe.
         """
         has_3d = np.isfinite(mapped).all(axis=1)

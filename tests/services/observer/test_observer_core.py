@@ -117,7 +117,9 @@ def test_the_chosen_speed_cue_feeds_the_observer(cue, expected):
     assert state.innovations.r_v == pytest.approx(expected)  # v_hat starts at 0
 
 
-def test_the_fused_orientation_is_the_vos_and_turns_with_d_hat_while_the_vo_is_lost():
+def test_the_fused_orientation_is_the_vos_and_held_while_the_vo_is_lost():
+    # Held, as the VO holds it: its next map starts at that pose, so an orientation turned with
+    # d_hat during the loss would snap back when the VO recovers (the RPE rose above the VO's).
     from scipy.spatial.transform import Rotation
 
     R_vo = Rotation.from_euler("zyx", [20, -10, 35], degrees=True).as_matrix()
@@ -126,18 +128,13 @@ def test_the_fused_orientation_is_the_vos_and_turns_with_d_hat_while_the_vo_is_l
     for seq in range(30):
         states += core.update(_vo(seq, R=R_vo)) + core.update(_looming(seq))
         states += core.update(_heading(seq, d_cam=(0.1, 0.0, 1.0)))
-    last = states[-1]
-    assert np.allclose(last.R_world_cam, R_vo)
-    # VO lost: the heading keeps turning d_hat, and the camera turns with it, keeping its offset.
+    assert np.allclose(states[-1].R_world_cam, R_vo)
     lost = []
     for seq in range(30, 40):
         lost += core.update(_vo(seq, state=TrackingState.LOST)) + core.update(_looming(seq))
         lost += core.update(_heading(seq, d_cam=(0.3, 0.0, 1.0)))
-    turned = lost[-1]
-    offset_before = np.degrees(np.arccos(last.R_world_cam[:, 2] @ last.d_hat))
-    offset_after = np.degrees(np.arccos(turned.R_world_cam[:, 2] @ turned.d_hat))
-    assert abs(offset_after - offset_before) < 0.5
-    assert np.degrees(np.arccos(turned.d_hat @ last.d_hat)) > 5.0  # it did turn
+    assert np.degrees(np.arccos(lost[-1].d_hat @ states[-1].d_hat)) > 5.0  # the fused axis turned
+    assert np.allclose(lost[-1].R_world_cam, R_vo)  # the camera's orientation did not
 
 
 def test_seqs_that_begin_again_restart_the_estimate():

@@ -85,3 +85,20 @@ def test_a_replay_gives_identical_poses(sim_run):
 def test_unknown_backend_is_a_clear_error():
     with pytest.raises(ValueError, match="orb, sift, flow"):
         VoConfig(backend="loftr")
+
+
+def test_a_keyframe_takes_the_depth_networks_scale_when_the_map_has_drifted_from_it():
+    # A map at twice the depth map's distances (seen down long airways, where triangulating far
+    # features lets the scale run away): the keyframe's rescale brings it back, not 30 % of the way.
+    K = np.array([[100.0, 0, 64], [0, 100.0, 64], [0, 0, 1]])
+    vo = MonocularVO(K, VoConfig())
+    rng = np.random.default_rng(0)
+    pixels = rng.uniform(20, 108, (50, 2))
+    rays = np.c_[(pixels - 64) / 100.0, np.ones(50)]
+    T_cam_world = np.linalg.inv(vo.T_world_cam)
+    mapped_cam = rays * 40.0  # the map says 40 mm
+    mapped = (mapped_cam - T_cam_world[:3, 3]) @ T_cam_world[:3, :3]  # into the world frame
+    depth = np.full((128, 128), 20.0, np.float32)  # the network says 20 mm
+    rescaled = vo._rescale_to_depth(mapped, pixels, depth)
+    z = rescaled @ T_cam_world[2, :3] + T_cam_world[2, 3]
+    assert np.median(z) == pytest.approx(20.0, rel=0.02)
