@@ -40,3 +40,21 @@ def test_a_cold_start_or_another_runs_state_starts_at_the_origin(sim_run):
     unsure.serve_latest(Stream.STATE, lambda: _fused(time.time_ns(), ObserverStatus.INITIALIZING))
     for bus in (nobody, old, unsure):
         np.testing.assert_allclose(_first_pose(bus, sim_run)[:3, 3], 0.0)
+
+
+def test_the_loop_closers_counters_are_served_with_the_vos(sim_run):
+    import threading
+
+    from services.vo.loops import LoopConfig
+    from services.vo.service import run
+
+    bus = FakeBus("vo")
+    stop = threading.Event()
+    stop.set()  # attach, announce, and return
+    core = VoCore(loop_config=LoopConfig())
+    run(bus, core, stop)
+    assert bus.snapshot()["counters"]["loops"] == {}  # no frame yet, no closer
+    core.update_frame(sim_run.frames[0])
+    counters = bus.snapshot()["counters"]["loops"]
+    assert {"places", "queries", "closures", "gated", "unconfirmed"} <= set(counters)
+    assert counters["closures"] == 0
