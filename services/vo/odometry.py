@@ -16,10 +16,10 @@ Scale: a monocular map has none of its own. With a depth map of the frame
 (the depth service's estimate, never the truth; in the service, the newest one
 at most a few frames old, so insertion biases it by a percent or so) the first map is scaled so the
 triangulated depths match it, which puts the trajectory in millimetres; without
-one the first baseline is the unit. At each keyframe the map is rescaled to the
-depth map again (``depth_scale_gain``, by default all the way: triangulation
-alone lets the scale random-walk, and it runs away where the airway is long
-and the features far). After a loss, a new map starts at the last
+one the first baseline is the unit. At each keyframe the map is pulled towards the
+depth map's scale again (``depth_scale_gain`` of the way, in log scale:
+triangulation alone lets the scale random-walk, and it runs away where the
+airway is long and the features far). After a loss, a new map starts at the last
 good pose, scaled by depth again or, failing that, by the last map's mean
 keyframe baseline, so the trajectory stays continuous.
 
@@ -55,10 +55,13 @@ class VoConfig:
     min_triangulation_deg: float = 0.5
     max_reprojection_px: float = 2.0
     # 1: each keyframe takes the depth network's scale; 0: triangulation alone, after the first map.
-    # 0.3 (what shipped before) let the scale run away down long, far airways: on tuning seeds
-    # 100-103 (120 s) the map drifted to 2x the depth network's within seconds and the flow VO's
-    # ATE was 46.7 mm on average; with 1.0 it is 36.2 mm, better on all four (RPE 8.8 -> 7.9 deg).
-    depth_scale_gain: float = 1.0
+    # 0.3 lets the scale run away down long, far airways (seen: 2x the depth network's within 3 s),
+    # and 1 stops that: on Table I (seeds 200-207) the flow VO scores 23.5 mm against 28.9 and the
+    # drift preset 18.4 against 23.4, and on tuning seeds 100-103 the VO alone 36.2 against 46.7 mm.
+    # It is not the default because the map-aided mode got worse with it (bench navigation, 9
+    # procedures: 3.5 mm against 2.7; procedure 313 took a wrong branch in 2 of 3 filter seeds).
+    # Without a map, pass --depth-scale-gain 1.
+    depth_scale_gain: float = 0.3
 
     def __post_init__(self) -> None:
         if self.backend not in BACKENDS:

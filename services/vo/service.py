@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import dataclasses
-
 import logging
 import threading
 import time
@@ -46,8 +45,9 @@ def run(bus: Bus, core: VoCore, stop: threading.Event) -> None:
     depths = bus.subscribe(Stream.DEPTH)
     resume_from_fused_pose(bus, core)
     bus.stats.attach("vo", core.counters)
-    if core.loop_config is not None:  # the closer is made with the first frame, and again at a restart
-        bus.stats.attach("loops", lambda: {} if core.loops is None else dataclasses.asdict(core.loops.counters))
+    if core.loop_config is not None:
+        # The closer is made with the first frame (it needs K), and made again at a restart.
+        bus.stats.attach("loops", lambda: dataclasses.asdict(core.loops.counters) if core.loops else {})
     bus.announce()
     while not stop.is_set():
         while (item := depths.pop()) is not None:

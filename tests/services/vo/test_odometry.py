@@ -87,11 +87,12 @@ def test_unknown_backend_is_a_clear_error():
         VoConfig(backend="loftr")
 
 
-def test_a_keyframe_takes_the_depth_networks_scale_when_the_map_has_drifted_from_it():
+@pytest.mark.parametrize("gain, expected_mm", [(1.0, 20.0), (0.3, 40.0 * 0.5**0.3), (0.0, 40.0)])
+def test_a_keyframe_pulls_the_maps_scale_towards_the_depth_networks(gain, expected_mm):
     # A map at twice the depth map's distances (seen down long airways, where triangulating far
-    # features lets the scale run away): the keyframe's rescale brings it back, not 30 % of the way.
+    # features lets the scale run away): the keyframe's rescale takes it ``gain`` of the way back.
     K = np.array([[100.0, 0, 64], [0, 100.0, 64], [0, 0, 1]])
-    vo = MonocularVO(K, VoConfig())
+    vo = MonocularVO(K, VoConfig(depth_scale_gain=gain))
     rng = np.random.default_rng(0)
     pixels = rng.uniform(20, 108, (50, 2))
     rays = np.c_[(pixels - 64) / 100.0, np.ones(50)]
@@ -101,4 +102,4 @@ def test_a_keyframe_takes_the_depth_networks_scale_when_the_map_has_drifted_from
     depth = np.full((128, 128), 20.0, np.float32)  # the network says 20 mm
     rescaled = vo._rescale_to_depth(mapped, pixels, depth)
     z = rescaled @ T_cam_world[2, :3] + T_cam_world[2, 3]
-    assert np.median(z) == pytest.approx(20.0, rel=0.02)
+    assert np.median(z) == pytest.approx(expected_mm, rel=0.02)
