@@ -56,7 +56,11 @@ class LoopConfig:
     loop_sigma_mm: float = 1.0
     loop_sigma_deg: float = 2.0
     gate_mm: float = 10.0  # the drift gate (see LoopCloser._recognise): this plus a share of the path
-    gate_share: float = 1.0
+    # Half, not all, of the path: with all of it no drift the path itself allowed was ever refused,
+    # and on tuning seeds 100-103 (120 s) 5 of 33 closures joined places 46-84 mm apart; with half,
+    # none of 26 did, and the mean ATE of the flow VO with loops was about the same (41.4 against
+    # 40.7 mm: seed 101 gained 7 mm, 100 lost 10 mm with two true closures fewer).
+    gate_share: float = 0.5
     consistency_mm: float = 3.0  # two successive recognitions must agree this well to be closures
     consistency_deg: float = 8.0
     places: PlaceConfig = dataclasses.field(default_factory=PlaceConfig)

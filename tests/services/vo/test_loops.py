@@ -138,6 +138,19 @@ def test_a_revisit_with_drifted_odometry_is_closed_and_the_pose_corrected(sim_ru
     assert error_mm < 5.0, f"still {error_mm:.1f} mm off after {closer.counters.closures} closures"
 
 
+def test_a_revisit_farther_off_than_the_odometry_could_have_drifted_is_refused(sim_run):
+    """The same views, but the VO puts the second pass 80 mm off after about 100 mm of path: no
+    drift of half the path does that, a view of another airway that looks the same does (seen on
+    a tuning seed: closures between places 46-84 mm apart)."""
+    closer = LoopCloser(sim_run.frames[0].K, LoopConfig(min_age_s=8.0))
+    frames = range(20, 60)
+    _pass(closer, sim_run, frames, 0.0, sim_run.T_world_cam)
+    far = sim_run.T_world_cam.copy()
+    far[:, :3, 3] += [0.0, 80.0, 0.0]
+    _pass(closer, sim_run, frames, 20.0, far, seq0=1000)
+    assert closer.counters.gated >= 1 and not closer.closures
+
+
 def test_places_that_are_too_recent_are_never_closed_against(sim_run):
     closer = LoopCloser(sim_run.frames[0].K, LoopConfig(min_age_s=8.0))
     _pass(closer, sim_run, range(0, 60), 0.0, sim_run.T_world_cam)  # 6 s, all one pass
