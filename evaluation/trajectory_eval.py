@@ -11,9 +11,9 @@ translation error in mm after scaling the estimate by the alignment's scale.
 
 Orientation of a fused state: the observer's forward axis has no roll (the
 paper's psi = 0), so the state carries ``R_world_cam``: the VO's orientation
-while it tracks, turned with d_hat while it does not
-(``services/observer/core.py``). RPE rotation scores that, so while the VO
-tracks, the fused RPE is the VO's own. The roll-free model's orientation,
+while it tracks, and its last one while it does not, as the VO holds it
+(``services/observer/core.py``). RPE rotation scores that, so the fused RPE
+is the VO's own. The roll-free model's orientation,
 ``R_world_body(phi, theta) R_BODY_CAM``, would make RPE mostly a measure of phi
 near theta = 0, where the forward axis hardly depends on it (58 deg RPE
 against 1.7 deg for VO on the demo run).

@@ -544,7 +544,7 @@ class FusedState(Message):
     theta: float = spec(Float(), "bend angle of d_hat, rad")
     d_hat: np.ndarray = spec(_VEC3, "unit forward axis, world frame")
     R_world_cam: np.ndarray = spec(
-        _MAT3, "camera orientation, world frame: the VO's, turned with d_hat while VO is lost"
+        _MAT3, "camera orientation, world frame: the VO's (its last one while the VO is lost)"
     )
     v_hat: float = spec(Float(), "insertion speed, mm/s")
     kappa_hat: float = spec(Float(), "scale of the looming cue, v_tilde = kappa v")

@@ -9,8 +9,8 @@ request carries ``Authorization: Bearer <token>``; the OpenAPI document (/openap
 open and declares the scheme.
 
 Orientation: the fused state's ``R_world_cam``: the VO's camera orientation
-while it tracks, turned with the fused forward axis ``d_hat`` while it does not
-(see ``services/observer/core.py``).
+while it tracks, and its last one while it does not (see
+``services/observer/core.py``).
 """
 
 from __future__ import annotations
@@ -65,7 +65,7 @@ class Pose(BaseModel):
     phi: float = Field(description="twist angle of d_hat, rad")
     theta: float = Field(description="bend angle of d_hat, rad")
     orientation_quat_xyzw: list[float] = Field(
-        description="camera-to-world rotation: the VO's, or turned with d_hat while VO is lost"
+        description="camera-to-world rotation: the VO's (its last one while the VO is lost)"
     )
     speed_mm_s: float = Field(description="insertion speed v_hat, mm/s")
     kappa: float = Field(description="scale of the looming cue, v_tilde = kappa v")
