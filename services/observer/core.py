@@ -199,8 +199,9 @@ class ObserverCore:
         self._last_stamp_s: float | None = None  # the previous step's stamp, s
         self._time_offset_s = 0.0  # stamp time minus observer time, grown by clock jumps
         self._last_usable_s: dict[str, float] = {}  # input -> observer time it last gave a measurement
+        # The VO's last tracked orientation: published as the camera's, and it turns the heading
+        # into the world. The VO's world starts at the first camera, so do we.
         self._R_world_cam = R_world_body(self.observer.phi, self.observer.theta) @ R_BODY_CAM
-        self._R_last_vo = self._R_world_cam  # the VO's world starts at the first camera, so do we
 
     def snapshot(self) -> dict:
         """The estimate and what the next step needs of the last one, in plain values: a checkpoint.
@@ -216,7 +217,6 @@ class ObserverCore:
             "time_offset_s": self._time_offset_s,
             "last_usable_s": dict(self._last_usable_s),
             "R_world_cam": self._R_world_cam.tolist(),
-            "R_last_vo": self._R_last_vo.tolist(),
             "latest": None if self.latest is None else self.latest.to_msgpack(),
             "map": None if self.navigator is None else self.navigator.state_dict(),
         }
@@ -256,7 +256,7 @@ class ObserverCore:
             return R
 
         self.observer.load_state_dict(snapshot["observer"])
-        self._R_world_cam, self._R_last_vo = rotation("R_world_cam"), rotation("R_last_vo")
+        self._R_world_cam = rotation("R_world_cam")
         self._positioned = bool(snapshot["positioned"])
         self._last_seq, self._last_stamp_ns = int(snapshot["last_seq"]), int(snapshot["last_stamp_ns"])
         last_stamp_s = snapshot["last_stamp_s"]
@@ -416,11 +416,11 @@ class ObserverCore:
         p_m = None
         if p.vo is not None and p.vo.state is TrackingState.TRACKING:
             p_m = p.vo.T_world_cam[:3, 3]
-            self._R_last_vo = p.vo.T_world_cam[:3, :3]
+            self._R_world_cam = p.vo.T_world_cam[:3, :3]
         d_m = None
         if p.heading is not None and p.heading.valid:
             if p.heading.d_cam[2] > 0:
-                d_m = self._R_last_vo @ p.heading.d_cam
+                d_m = self._R_world_cam @ p.heading.d_cam
             else:  # behind the camera: no ray through the image has z <= 0, so no vanishing point does
                 c.invalid += 1
         v_tilde = None
@@ -441,7 +441,6 @@ class ObserverCore:
             self.observer = HighGainObserver(self.config.gains, self.config.dt_s)
             self._positioned = False
             return None
-        self._R_world_cam = self._R_last_vo  # the VO's, or while it is lost the last one it gave
         for name, usable in zip(INPUTS, state.measured, strict=True):
             if usable:
                 self._last_usable_s[name] = t_s

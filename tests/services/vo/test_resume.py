@@ -1,12 +1,14 @@
 """A restarted VO service goes on in the world frame it left, from the observer's fused pose."""
 
 import dataclasses
+import threading
 import time
 
 import numpy as np
 
 from services.vo.core import VoCore
-from services.vo.service import resume_from_fused_pose
+from services.vo.loops import LoopConfig
+from services.vo.service import resume_from_fused_pose, run
 from shared.fake_bus import FakeBus
 from shared.messages import ObserverStatus, Stream
 from tests.helpers import every_message
@@ -43,11 +45,6 @@ def test_a_cold_start_or_another_runs_state_starts_at_the_origin(sim_run):
 
 
 def test_the_loop_closers_counters_are_served_with_the_vos(sim_run):
-    import threading
-
-    from services.vo.loops import LoopConfig
-    from services.vo.service import run
-
     bus = FakeBus("vo")
     stop = threading.Event()
     stop.set()  # attach, announce, and return
