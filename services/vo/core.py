@@ -43,7 +43,7 @@ import time
 import cv2
 import numpy as np
 
-from services.vo.features import FEATURE_MARGIN_PX
+from services.vo.features import FEATURE_MARGIN_PX, local_contrast
 from services.vo.looming import LoomingConfig, LoomingCue, LoomingEstimator
 from services.vo.loops import LoopCloser, LoopConfig
 from services.vo.odometry import MonocularVO, VoConfig
@@ -238,11 +238,13 @@ class VoCore:
         # frames give the same poses, whatever ran before. (The seed is a C int: seq 2**31 raised.)
         cv2.setRNGSeed(frame.seq % 2**31)
         gray = cv2.cvtColor(frame.image(), cv2.COLOR_BGR2GRAY)
+        sigma = self.vo_config.contrast_sigma_px
+        tracked_on = local_contrast(gray, sigma) if sigma > 0 else gray
         # The previous frame's depth at the newest: whether this frame's own map has arrived yet
         # depends on timing, and a VO that depended on it would differ between runs.
         depth_now = self._depth_at(frame.seq - 1)
         start = time.perf_counter()
-        estimate = self._vo.update(gray, depth_now)
+        estimate = self._vo.update(tracked_on, depth_now)
         self.counters.vo_s += time.perf_counter() - start
         if not is_rigid(estimate.T_world_cam):  # never published: VoPose would refuse it
             self.counters.invalid += 1
@@ -283,7 +285,16 @@ class VoCore:
             if (prev_pose.state, pose.state) == tracked:  # the VO's own turn, not a closure's jump
                 R_cur_prev = estimate.T_world_cam[:3, :3].T @ self._prev_raw[:3, :3]
         start = time.perf_counter()
-        cue = self._looming.update(gray, frame.stamp_ns / 1e9, depth_prev, R_cur_prev)
+        same_image = sigma == self.looming_config.contrast_sigma_px
+        cue = self._looming.update(
+            gray,
+            frame.stamp_ns / 1e9,
+            depth_prev,
+            R_cur_prev,
+            # The VO's tracks from the frame the looming pair started at (the last one stepped).
+            tracks=self._vo.matcher.last_step if same_image and self._prev is not None else None,
+            contrast=tracked_on if same_image else None,
+        )
         c.looming_s += time.perf_counter() - start
         self._prev = (frame.seq, pose)
         self._prev_raw = estimate.T_world_cam.copy()

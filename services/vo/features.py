@@ -120,6 +120,9 @@ class DescriptorMatcher:
         self._seen_desc: np.ndarray | None = None  # with the descriptor it had then
         self._last: tuple[np.ndarray, np.ndarray | None, np.ndarray] | None = None  # pts, desc, cur_idx
         self.mask: np.ndarray | None = None  # where features may be found (uint8, 255); None: anywhere
+        # A match is to the keyframe's features as last seen, maybe frames ago: no frame-to-frame
+        # tracks for the looming cue to reuse (see FlowMatcher.last_step).
+        self.last_step: tuple[np.ndarray, np.ndarray] | None = None
 
     def _detect(self, gray: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
         mask = self.mask if self.mask is not None and self.mask.shape == gray.shape else None
@@ -183,6 +186,9 @@ class FlowMatcher:
         self._alive_idx = np.zeros(0, np.int64)  # reference indices still tracked
         self._alive_pts = np.zeros((0, 2), np.float32)  # where they are in the previous frame
         self.mask: np.ndarray | None = None  # where features may be found (uint8, 255); None: anywhere
+        # The last match's tracks from the previous frame to this one, (prev (N, 2), cur (N, 2)), or
+        # None if it tracked nothing (a first frame, after a reset): the looming cue reuses them.
+        self.last_step: tuple[np.ndarray, np.ndarray] | None = None
 
     def _usable_mask(self, gray: np.ndarray) -> np.ndarray | None:
         return self.mask if self.mask is not None and self.mask.shape == gray.shape else None
@@ -196,6 +202,7 @@ class FlowMatcher:
         return np.zeros((0, 2), np.float32) if found is None else found.reshape(-1, 2).astype(np.float32)
 
     def match(self, gray: np.ndarray) -> Matches:
+        self.last_step = None
         if self._ref_pts is None:
             self._ref_pts = self._corners(gray, np.zeros((0, 2)), self.n_features)
             self._alive_idx = np.arange(len(self._ref_pts))
@@ -207,6 +214,7 @@ class FlowMatcher:
             h, w = gray.shape
             ok &= (p1[:, 0] >= 0) & (p1[:, 0] < w) & (p1[:, 1] >= 0) & (p1[:, 1] < h)
             ok &= on_valid_pixels(self._usable_mask(gray), p1)  # a track that slid onto the mask is lost
+            self.last_step = (self._alive_pts[ok].copy(), p1[ok].astype(np.float32))
             self._alive_idx, self._alive_pts = self._alive_idx[ok], p1[ok].astype(np.float32)
         self._prev = gray
         return Matches(self._alive_idx, self._ref_pts[self._alive_idx], self._alive_pts.copy())

@@ -101,6 +101,10 @@ class LoomingEstimator:
     """``update(gray, t_s, depth_mm=None) -> LoomingCue | None``: the cue between this frame and the last.
 
     ``depth_mm`` is the depth map of the *previous* frame (where the features were found), if known.
+    ``tracks``, features already tracked from the previous frame to this one on this same local
+    contrast (the flow VO's, see ``FlowMatcher.last_step``), are used instead of finding and tracking
+    features of its own, which cost as much as the VO's own tracking (about 12 ms of 35 a frame at
+    256x256 here). With fewer than ``min_features`` of them, it tracks its own.
     """
 
     def __init__(self, K: np.ndarray, config: LoomingConfig | None = None) -> None:
@@ -115,24 +119,36 @@ class LoomingEstimator:
         t_s: float,
         depth_mm: np.ndarray | None = None,
         R_cur_prev: np.ndarray | None = None,
+        tracks: tuple[np.ndarray, np.ndarray] | None = None,
+        contrast: np.ndarray | None = None,
     ) -> LoomingCue | None:
+        """``contrast``: this frame's ``local_contrast`` at the config's sigma, if the caller has it."""
         c = self.config
-        image = local_contrast(gray, c.contrast_sigma_px) if c.contrast_sigma_px > 0 else gray
+        image = contrast
+        if image is None:
+            image = local_contrast(gray, c.contrast_sigma_px) if c.contrast_sigma_px > 0 else gray
         prev, self._prev = self._prev, (image, t_s)
         if prev is None or t_s <= prev[1]:
             return None
-        return self._cue(prev[0], image, t_s - prev[1], depth_mm, R_cur_prev)
+        if tracks is None or len(tracks[0]) < c.min_features:
+            tracks = self._track(prev[0], image)
+        return self._cue(*tracks, t_s - prev[1], depth_mm, R_cur_prev)
 
-    def _cue(self, prev, gray, dt: float, depth_mm, R_cur_prev) -> LoomingCue:
+    def _track(self, prev: np.ndarray, image: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Features of the previous image and where they are in this one: (p0 (N, 2), p1 (N, 2))."""
         c = self.config
         mask = self.mask if self.mask is not None and self.mask.shape == prev.shape else None
         found = cv2.goodFeaturesToTrack(prev, c.n_features, 0.01, 5, mask=mask, blockSize=7)
         if found is None:
-            return LoomingCue(0.0, 0.0, None, 0, False)
+            return np.zeros((0, 2)), np.zeros((0, 2))
         p0 = found.reshape(-1, 2).astype(np.float32)
-        p1, ok = track_klt(prev, gray, p0, c.fb_max_px)
+        p1, ok = track_klt(prev, image, p0, c.fb_max_px)
         ok &= on_valid_pixels(mask, p1)  # only the scene's own pixels loom
-        p0, p1 = p0[ok].astype(np.float64), p1[ok].astype(np.float64)
+        return p0[ok], p1[ok]
+
+    def _cue(self, p0: np.ndarray, p1: np.ndarray, dt: float, depth_mm, R_cur_prev) -> LoomingCue:
+        c = self.config
+        p0, p1 = np.asarray(p0, np.float64), np.asarray(p1, np.float64)
         if len(p0) < c.min_features:
             return LoomingCue(0.0, 0.0, None, len(p0), False)
         z = sample_depth(depth_mm, p0) if depth_mm is not None else None

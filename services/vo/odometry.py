@@ -62,6 +62,14 @@ class VoConfig:
     # procedures: 3.5 mm against 2.7; procedure 313 took a wrong branch in 2 of 3 filter seeds).
     # Without a map, pass --depth-scale-gain 1.
     depth_scale_gain: float = 0.3
+    # The VO finds and tracks its features on the image's local contrast (features.local_contrast,
+    # this sigma in px; 0: the grey image as it is), as the looming cue has since it was measured
+    # there: the scope's LED shades the wall in a pattern that moves with the scope, not the wall,
+    # and on a smooth wall its gradients are the corners KLT holds on to. Flow VO alone on tuning
+    # seeds 100-103 (120 s, network depth), ATE / RPE on the grey image -> on the contrast:
+    # 53.5 / 9.8 -> 21.7 / 5.1, 53.6 / 7.9 -> 56.1 / 4.4, 41.8 / 5.9 -> 17.7 / 4.1,
+    # 37.9 / 11.6 -> 12.5 / 2.4 (mm / deg), and 100 losses -> 31.
+    contrast_sigma_px: float = 8.0
 
     def __post_init__(self) -> None:
         if self.backend not in BACKENDS:

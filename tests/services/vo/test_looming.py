@@ -198,3 +198,31 @@ def test_both_speed_models_track_the_true_speed_on_the_simulator(sim_run):
     for model in ("radial", "translation"):
         speed = np.array([c.speed_mm_s for c in _cues(sim_run, order, LoomingConfig(speed_model=model))])
         assert pearsonr(v, speed)[0] > 0.5, model
+
+
+def test_tracks_given_are_used_and_too_few_of_them_are_tracked_again(sim_run, monkeypatch):
+    from services.vo import looming
+    from services.vo.features import local_contrast, track_klt
+
+    own_tracking = []
+    monkeypatch.setattr(looming, "track_klt", lambda *a: own_tracking.append(1) or track_klt(*a))
+    K = sim_run.frames[0].K
+    given, own = LoomingEstimator(K), LoomingEstimator(K)
+    for est in (given, own):
+        est.update(sim_run.gray(0), sim_run.t_s[0])
+    # The same features the estimator would track itself, found and tracked outside it.
+    c0, c1 = (local_contrast(sim_run.gray(i), 8.0) for i in (0, 1))
+    import cv2
+
+    p0 = cv2.goodFeaturesToTrack(c0, 300, 0.01, 5, blockSize=7).reshape(-1, 2)
+    p1, ok = track_klt(c0, c1, p0, 1.0)
+    depth = sim_run.depth_mm[0]
+    from_tracks = given.update(sim_run.gray(1), sim_run.t_s[1], depth, tracks=(p0[ok], p1[ok]))
+    assert own_tracking == []
+    tracked_itself = own.update(sim_run.gray(1), sim_run.t_s[1], depth)
+    assert own_tracking == [1]
+    assert from_tracks.n_features == tracked_itself.n_features
+    assert from_tracks.speed_mm_s == tracked_itself.speed_mm_s
+    # Fewer than min_features given: it finds and tracks its own.
+    few = given.update(sim_run.gray(2), sim_run.t_s[2], sim_run.depth_mm[1], tracks=(p0[:5], p1[:5]))
+    assert own_tracking == [1, 1] and few.n_features >= LoomingConfig().min_features

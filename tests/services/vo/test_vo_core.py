@@ -159,3 +159,28 @@ def test_a_start_pose_no_tip_can_have_is_refused(sim_run):
     assert core.counters.invalid == 2
     pose, _ = core.update_frame(sim_run.frames[0])
     assert np.allclose(pose.T_world_cam[:3, 3], 0)  # at the origin, as on a cold start
+
+
+def test_the_looming_cue_reuses_the_flow_vos_tracks_and_still_tracks_the_speed(sim_run, monkeypatch):
+    from scipy.stats import pearsonr
+
+    from evaluation.sequences import forward_speed
+    from services.vo import looming
+
+    own_tracking = []
+    real = looming.track_klt
+    monkeypatch.setattr(looming, "track_klt", lambda *a: own_tracking.append(1) or real(*a))
+    core = VoCore()
+    speeds = []
+    for i, frame in enumerate(sim_run.frames):
+        if i:
+            core.update_depth(sim_run.depth_message(i - 1))
+        pose, cue = core.update_frame(frame)
+        if cue is not None:
+            speeds.append(cue.speed_mm_s)
+    # The looming tracks features of its own only where the VO had too few tracks to lend it.
+    assert core.counters.losses == 0 and own_tracking == []
+    true = forward_speed(sim_run.t_s, sim_run.T_world_cam)[1:]
+    ok = np.array([s is not None for s in speeds])
+    assert ok.mean() > 0.9
+    assert pearsonr(true[ok], np.array(speeds, dtype=object)[ok].astype(float))[0] > 0.5
