@@ -65,14 +65,6 @@ TIMEOUT_S = 240
 NUMBER = r"-?\d+(?:\.\d+)?"
 
 
-@pytest.fixture(scope="module", autouse=True)
-def _one_thread_each():
-    # The children inherit it: the machine's cores are shared.
-    with pytest.MonkeyPatch.context() as patch:
-        patch.setenv("OMP_NUM_THREADS", "1")
-        yield
-
-
 def bronchovo(*args: str) -> str:
     """Run ``bronchovo ARGS``; its stdout, once it has exited 0."""
     result = run_cli(*args, timeout=TIMEOUT_S)
