@@ -311,6 +311,17 @@ def _add_bench(sub) -> None:
     sp.add_argument("--p95-ms", type=float, default=150.0, help="end-to-end p95 latency target")
     sp.add_argument("--live-sim", action="store_true", help="render the simulator live in the source")
     sp.add_argument("--json", default=None, metavar="FILE")
+    su = verbs.add_parser(
+        "startup",
+        help="bronchovo up on the simulator, cold: seconds to each service's liveliness and the first pose",
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    )
+    su.add_argument("--runs", type=int, default=3, help="cold starts")
+    su.add_argument("--seed", type=int, default=300, help="simulated fly-through")
+    su.add_argument("--size", default="256x256", help="frame size WxH")
+    su.add_argument("--rate", type=float, default=10.0, help="source rate, fps")
+    su.add_argument("--timeout", type=float, default=60.0, help="seconds to wait for the first pose")
+    su.add_argument("--json", default=None, metavar="FILE")
     fd = verbs.add_parser(
         "faults",
         help="kill -9 each service in turn during a live run: detection, restart and recovery times",
@@ -391,6 +402,10 @@ def _cmd_bench(args) -> int:
 
         rates = [float(r) for r in args.rates.split(",")]
         return bench(rates, args.duration, args.size, args.p95_ms, args.live_sim, args.json)
+    if args.bench_verb == "startup":
+        from evaluation.bench_startup import main as bench
+
+        return bench(args.runs, args.seed, args.size, args.rate, args.timeout, args.json)
     if args.bench_verb == "faults":
         from evaluation.fault_drill import main as bench
 

@@ -30,6 +30,7 @@ of this module). ``test_every_verb_is_named_in_this_table`` fails on a verb miss
 | `bench accuracy` | test_bench_accuracy_writes_the_table_the_json_and_the_plots |
 | `bench ablation` | test_bench_ablation_prints_the_fused_ate_with_each_oracle |
 | `bench speed` | test_bench_speed_prints_fps_latency_per_stage_and_processes |
+| `bench startup` | test_bench_startup_prints_each_services_liveliness_and_the_first_pose |
 | `bench faults` | tests/e2e/test_faults.py::test_each_killed_service_is_restarted_and_the_pipeline_resumes |
 | `bench two-host` | tests/e2e/test_two_host.py::test_the_pipeline_works_across_the_link |
 | `bench observer` | test_bench_observer_prints_each_presets_rmse_and_the_update_cost |
@@ -411,3 +412,14 @@ def test_bench_speed_prints_fps_latency_per_stage_and_processes(tmp_path):
     assert r["exit_code"] == 0 and r["frames"] == 5 and r["states"] > 0
     assert finite(r["fused_fps"], r["latency_ms"]["state"]["p50"], r["latency_ms"]["state"]["p95"])
     assert set(r["processes"]) == {"source", "detector", "depth", "vo", "observer", "recorder"}
+
+
+def test_bench_startup_prints_each_services_liveliness_and_the_first_pose(tmp_path):
+    out = bronchovo(
+        "bench", "startup", "--runs", "1", "--size", "64x64", "--timeout", "120",
+        "--json", str(tmp_path / "s.json"),
+    )  # fmt: skip
+    assert re.search(rf"run 1: alive at \(s\) .*; first frame {NUMBER} s; first fused pose {NUMBER} s", out)
+    (r,) = json.loads((tmp_path / "s.json").read_text())
+    assert set(r["alive_s"]) == {"source", "detector", "depth", "vo", "observer"}
+    assert 0 < r["first_frame_s"] <= r["first_pose_s"] < 120
