@@ -54,6 +54,7 @@ log = logging.getLogger(__name__)
 
 DEPTH_WINDOW = 8  # depth maps kept, by seq
 DEPTH_LAG = 3  # how many frames older than wanted a depth map may be
+MIN_STEP_S = 1 / 60  # the shortest frame interval the speed gate allows for (stamps can bunch up)
 RESTART_SEQS = 64  # a frame this many seqs from the last belongs to another run
 MAX_START_MM = 1e6  # a fused position this far out is no place to resume from (the observer's own bound)
 
@@ -73,6 +74,7 @@ class VoCounters:
     stamp_backwards: int = 0  # newer frames stamped at or before the last: no looming cue
     depth_size_mismatch: int = 0  # depth maps of another size than the frames, not used
     invalid: int = 0  # VO estimates or looming cues that were not finite (or not rigid), dropped
+    too_fast: int = 0  # tracked steps faster than a scope moves (VoConfig.max_speed_mm_s): a new map
     vo_s: float = 0.0  # time spent in the VO step, s
     looming_s: float = 0.0  # time spent in the looming cue, s
     loops_s: float = 0.0  # time spent closing loops (places, recognition, the pose graph), s
@@ -208,6 +210,16 @@ class VoCore:
         T = self._published(self._vo.T_world_cam)
         return VoPose(frame.seq, frame.stamp_ns, T, TrackingState.LOST, 0, self.vo_config.backend)
 
+    def _faster_than_a_scope(self, estimate, frame: Frame) -> bool:
+        """A tracked step from the last frame faster than ``max_speed_mm_s``: PnP locked onto a map
+        whose scale ran away (seen: 20-40 mm a frame, for 100 frames, against a true 0.5 mm), not
+        the scope's motion. The frame then counts as a loss and a new map starts at the last pose."""
+        if self._prev is None or estimate.state is not TrackingState.TRACKING:
+            return False
+        dt = max((frame.stamp_ns - self._prev[1].stamp_ns) / 1e9, MIN_STEP_S)
+        step = float(np.linalg.norm(estimate.T_world_cam[:3, 3] - self._prev_raw[:3, 3]))
+        return step > self.vo_config.max_speed_mm_s * dt
+
     def update_frame(self, frame: Frame) -> tuple[VoPose, Looming | None]:
         size = (frame.width, frame.height)
         if self._K is None or not np.array_equal(self._K, frame.K) or size != self._size:
@@ -246,8 +258,11 @@ class VoCore:
         start = time.perf_counter()
         estimate = self._vo.update(tracked_on, depth_now)
         self.counters.vo_s += time.perf_counter() - start
-        if not is_rigid(estimate.T_world_cam):  # never published: VoPose would refuse it
-            self.counters.invalid += 1
+        rigid = is_rigid(estimate.T_world_cam)  # a pose that is not is never published: VoPose refuses it
+        too_fast = rigid and self._faster_than_a_scope(estimate, frame)
+        if not rigid or too_fast:
+            self.counters.invalid += not rigid
+            self.counters.too_fast += too_fast
             good = self._prev_raw if self._prev is not None else self._vo.T_world_start
             self._vo.restart_at(good)
             estimate = dataclasses.replace(

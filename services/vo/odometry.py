@@ -70,6 +70,9 @@ class VoConfig:
     # 53.5 / 9.8 -> 21.7 / 5.1, 53.6 / 7.9 -> 56.1 / 4.4, 41.8 / 5.9 -> 17.7 / 4.1,
     # 37.9 / 11.6 -> 12.5 / 2.4 (mm / deg), and 100 losses -> 31.
     contrast_sigma_px: float = 8.0
+    # A tracked step faster than this is no scope's (insertion runs at a few mm/s, a quick pull back
+    # at a few tens): the VO core declares the frame lost and starts a new map (VoCore._faster_than_a_scope).
+    max_speed_mm_s: float = 50.0
 
     def __post_init__(self) -> None:
         if self.backend not in BACKENDS:

@@ -149,6 +149,28 @@ def test_an_estimate_that_is_not_a_rigid_pose_is_not_published(sim_run, monkeypa
     assert core.counters.invalid == 1
 
 
+def test_a_tracked_step_faster_than_a_scope_moves_is_a_loss_and_a_new_map(sim_run, monkeypatch):
+    core = VoCore()
+    for i in range(12):
+        core.update_depth(sim_run.depth_message(i))
+        good, _ = core.update_frame(sim_run.frames[i])
+    assert good.state is TrackingState.TRACKING and core.counters.too_fast == 0  # the scope's own steps
+    real = core._vo.update
+    dt = (sim_run.frames[12].stamp_ns - sim_run.frames[11].stamp_ns) / 1e9
+
+    def runaway(gray, depth_mm=None, step_mm=1.2 * core.vo_config.max_speed_mm_s * dt):
+        estimate = real(gray, depth_mm)
+        T = estimate.T_world_cam.copy()
+        T[:3, 3] = good.T_world_cam[:3, 3] + [step_mm, 0, 0]
+        return dataclasses.replace(estimate, T_world_cam=T)
+
+    monkeypatch.setattr(core._vo, "update", runaway)
+    pose, _ = core.update_frame(sim_run.frames[12])
+    assert pose.state is TrackingState.LOST and np.allclose(pose.T_world_cam, good.T_world_cam)
+    assert core.counters.too_fast == 1 and core.counters.invalid == 0
+    assert not core._vo.tracking  # the next frames start a new map, at the last good pose
+
+
 def test_a_start_pose_no_tip_can_have_is_refused(sim_run):
     core = VoCore()
     far = np.eye(4)
