@@ -213,8 +213,12 @@ class VoCore:
     def _faster_than_a_scope(self, estimate, frame: Frame) -> bool:
         """A tracked step from the last frame faster than ``max_speed_mm_s``: PnP locked onto a map
         whose scale ran away (seen: 20-40 mm a frame, for 100 frames, against a true 0.5 mm), not
-        the scope's motion. The frame then counts as a loss and a new map starts at the last pose."""
-        if self._prev is None or estimate.state is not TrackingState.TRACKING:
+        the scope's motion. The frame then counts as a loss and a new map starts at the last pose.
+
+        Only a step between two tracked frames is gated: a map's first pose comes after the frames it
+        waited for parallax, and its step from the last one spans them all."""
+        tracked = (TrackingState.TRACKING, TrackingState.TRACKING)
+        if self._prev is None or (self._prev[1].state, estimate.state) != tracked:
             return False
         dt = max((frame.stamp_ns - self._prev[1].stamp_ns) / 1e9, MIN_STEP_S)
         step = float(np.linalg.norm(estimate.T_world_cam[:3, 3] - self._prev_raw[:3, 3]))
