@@ -19,7 +19,6 @@ from bronchovo import launcher
 from shared.api_token import auth_headers
 
 POLL_S = 0.05
-SEED = 300  # an evaluation seed
 
 
 def _frames_published(services: dict) -> int:

@@ -46,7 +46,7 @@ import numpy as np
 from services.vo.features import FEATURE_MARGIN_PX, local_contrast
 from services.vo.looming import LoomingConfig, LoomingCue, LoomingEstimator
 from services.vo.loops import LoopCloser, LoopConfig
-from services.vo.odometry import MonocularVO, VoConfig
+from services.vo.odometry import MonocularVO, VoConfig, VoEstimate
 from shared.fov import inner_mask
 from shared.messages import DepthMap, Frame, Looming, TrackingState, VoPose
 
@@ -57,6 +57,7 @@ DEPTH_LAG = 3  # how many frames older than wanted a depth map may be
 MIN_STEP_S = 1 / 60  # the shortest frame interval the speed gate allows for (stamps can bunch up)
 RESTART_SEQS = 64  # a frame this many seqs from the last belongs to another run
 MAX_START_MM = 1e6  # a fused position this far out is no place to resume from (the observer's own bound)
+BOTH_TRACKED = (TrackingState.TRACKING, TrackingState.TRACKING)  # a step the VO itself made, frame to frame
 
 
 @dataclasses.dataclass
@@ -210,15 +211,14 @@ class VoCore:
         T = self._published(self._vo.T_world_cam)
         return VoPose(frame.seq, frame.stamp_ns, T, TrackingState.LOST, 0, self.vo_config.backend)
 
-    def _faster_than_a_scope(self, estimate, frame: Frame) -> bool:
+    def _faster_than_a_scope(self, estimate: VoEstimate, frame: Frame) -> bool:
         """A tracked step from the last frame faster than ``max_speed_mm_s``: PnP locked onto a map
         whose scale ran away (seen: 20-40 mm a frame, for 100 frames, against a true 0.5 mm), not
         the scope's motion. The frame then counts as a loss and a new map starts at the last pose.
 
         Only a step between two tracked frames is gated: a map's first pose comes after the frames it
         waited for parallax, and its step from the last one spans them all."""
-        tracked = (TrackingState.TRACKING, TrackingState.TRACKING)
-        if self._prev is None or (self._prev[1].state, estimate.state) != tracked:
+        if self._prev is None or (self._prev[1].state, estimate.state) != BOTH_TRACKED:
             return False
         dt = max((frame.stamp_ns - self._prev[1].stamp_ns) / 1e9, MIN_STEP_S)
         step = float(np.linalg.norm(estimate.T_world_cam[:3, 3] - self._prev_raw[:3, 3]))
@@ -300,8 +300,7 @@ class VoCore:
         if self._prev is not None:
             prev_seq, prev_pose = self._prev
             depth_prev = self._depth_at(prev_seq)
-            tracked = (TrackingState.TRACKING, TrackingState.TRACKING)
-            if (prev_pose.state, pose.state) == tracked:  # the VO's own turn, not a closure's jump
+            if (prev_pose.state, pose.state) == BOTH_TRACKED:  # the VO's own turn, not a closure's jump
                 R_cur_prev = estimate.T_world_cam[:3, :3].T @ self._prev_raw[:3, :3]
         start = time.perf_counter()
         same_image = sigma == self.looming_config.contrast_sigma_px
@@ -311,7 +310,7 @@ class VoCore:
             depth_prev,
             R_cur_prev,
             # The VO's tracks from the frame the looming pair started at (the last one stepped).
-            tracks=self._vo.matcher.last_step if same_image and self._prev is not None else None,
+            tracks=self._vo.matcher.last_step if same_image else None,
             contrast=tracked_on if same_image else None,
         )
         c.looming_s += time.perf_counter() - start
