@@ -9,10 +9,11 @@ import sys
 import threading
 from pathlib import Path
 
-from bronchovo import calibrate
+from bronchovo import calibrate, export
 from shared.camera import parse_size
 from shared.errors import EXIT_CONFIG, BronchovoError, ConfigError
 from shared.service import install_stop_handlers, setup_logging
+from sim.seeds import parse_seeds
 
 # The simulator's appearance presets (sim.render.LOOKS; not imported here, to keep the CLI light).
 LOOK_HELP = "default, or phantom (a smooth silicone phantom with wet specular highlights)"
@@ -379,24 +380,24 @@ def _cmd_bench(args) -> int:
     if args.bench_verb == "depth":
         from evaluation.bench_accuracy_perception import bench_depth
 
-        return bench_depth(_seed_list(args.seeds), args.duration, args.every, args.json)
+        return bench_depth(parse_seeds(args.seeds), args.duration, args.every, args.json)
     if args.bench_verb == "heading":
         from evaluation.bench_accuracy_perception import bench_heading
 
-        return bench_heading(_seed_list(args.seeds), args.duration, args.json)
+        return bench_heading(parse_seeds(args.seeds), args.duration, args.json)
     if args.bench_verb == "vo":
         from evaluation.bench_vo import main as bench
 
-        return bench(_seed_list(args.seeds), args.duration, args.fps, args.json, args.look)
+        return bench(parse_seeds(args.seeds), args.duration, args.fps, args.json, args.look)
     if args.bench_verb == "accuracy":
         from evaluation.bench_accuracy import main as bench
 
         durations = [float(d) for d in args.durations.split(",")]
-        return bench(_seed_list(args.seeds), durations, args.out, args.json)
+        return bench(parse_seeds(args.seeds), durations, args.out, args.json)
     if args.bench_verb == "ablation":
         from evaluation.bench_ablation import main as bench
 
-        return bench(_seed_list(args.seeds), args.duration, args.json)
+        return bench(parse_seeds(args.seeds), args.duration, args.json)
     if args.bench_verb == "speed":
         from evaluation.bench_speed import main as bench
 
@@ -418,7 +419,7 @@ def _cmd_bench(args) -> int:
     if args.bench_verb == "clinical":
         from evaluation.bench_clinical import main as bench
 
-        return bench(_seed_list(args.seeds), args.duration, args.fps, args.json)
+        return bench(parse_seeds(args.seeds), args.duration, args.fps, args.json)
     if args.bench_verb == "navigation":
         from evaluation.bench_navigation import run as bench
 
@@ -498,21 +499,6 @@ def _sim_config(args):
     )
 
 
-def _seed_list(text: str) -> list[int]:
-    """``"0-9,20"`` -> [0, 1, ..., 9, 20]."""
-    seeds: list[int] = []
-    try:
-        for part in text.split(","):
-            if "-" in part:
-                lo, hi = part.split("-")
-                seeds += list(range(int(lo), int(hi) + 1))
-            elif part.strip():
-                seeds.append(int(part))
-    except ValueError:
-        raise BronchovoError(f"seeds {text!r}: expected e.g. 0-9,20") from None
-    return seeds
-
-
 def _add_sim(sub) -> None:
     p = sub.add_parser("sim", help="the airway simulator")
     verbs = p.add_subparsers(dest="sim_verb", required=True)
@@ -568,15 +554,15 @@ def _cmd_sim(args) -> int:
     elif args.sim_verb == "dataset":
         out = outputs.write_yolo_dataset(
             args.out,
-            _seed_list(args.train_seeds),
-            _seed_list(args.val_seeds),
+            parse_seeds(args.train_seeds),
+            parse_seeds(args.val_seeds),
             _sim_config(args),
             every=args.every,
         )
         print(f"wrote {out / 'dataset.yaml'}")
     elif args.sim_verb == "preview":
         out = outputs.write_preview(
-            args.out, _seed_list(args.seeds), args.per_seed, _sim_config(args), args.boxes, args.randomize
+            args.out, parse_seeds(args.seeds), args.per_seed, _sim_config(args), args.boxes, args.randomize
         )
         print(f"wrote {out}")
     elif args.sim_verb == "bench":
@@ -673,14 +659,14 @@ def _cmd_train(args) -> int:
     from sim.simulation import SimConfig
 
     if args.data is None:
-        train_seeds, val_seeds = _seed_list(args.render_seeds), _seed_list(args.render_val_seeds)
+        train_seeds, val_seeds = parse_seeds(args.render_seeds), parse_seeds(args.render_val_seeds)
         seeds.check_disjoint(train_seeds, list(seeds.EVALUATION) + list(seeds.TEST) + val_seeds)
         base = SimConfig(duration_s=36.0, width=args.imgsz, height=args.imgsz)
         labelled = write_yolo_dataset(Path(args.runs) / "labelled", train_seeds, val_seeds, base, every=6)
         args.data = str(labelled / "dataset.yaml")
         if args.unlabelled is None and args.render_unlabelled_seeds:
             unlabelled = write_yolo_dataset(
-                Path(args.runs) / "unlabelled", _seed_list(args.render_unlabelled_seeds), [], base, every=6
+                Path(args.runs) / "unlabelled", parse_seeds(args.render_unlabelled_seeds), [], base, every=6
             )
             args.unlabelled = str(unlabelled / "images" / "train")  # their labels are never read
     params = TrainParams(args.epochs, args.imgsz, args.batch, args.threads)
@@ -815,6 +801,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_replay(sub)
     _add_health(sub)
     calibrate.add_parser(sub)
+    export.add_parser(sub)
     return parser
 
 
@@ -829,6 +816,7 @@ COMMANDS = {
     "replay": _cmd_replay,
     "health": _cmd_health,
     "calibrate": calibrate.run,
+    "export": export.run,
 }
 
 

@@ -33,14 +33,13 @@ from pathlib import Path
 import numpy as np
 
 from services.depth.heading import HeadingEstimate, lead_lumen, vanishing_heading, weighted_direction
-from services.depth.network import depth_metrics, load_depth_net, predict_depth_mm
+from services.depth.inference import load_depth_estimator
+from services.depth.network import depth_metrics
 from services.depth.photometric import photometric_depth_mm
 from services.detector.model import DetectorParams, LumenDetector
 from services.detector.sort import SortTracker
-from shared.paths import models_dir
+from shared.paths import default_weights
 from sim.simulation import SimConfig, Simulation
-
-MODELS = models_dir()
 
 
 def _summary(values: list[float]) -> dict[str, float]:
@@ -56,7 +55,7 @@ def _summary(values: list[float]) -> dict[str, float]:
 
 
 def bench_depth(seeds: list[int], duration_s: float, every: int, json_path: str | None) -> int:
-    net = load_depth_net(MODELS / "depth_unet.pt", threads=2)
+    estimate_depth = load_depth_estimator(default_weights("depth"), threads=2)
     rows: dict[str, list[dict]] = {
         "network_metric": [],
         "network_median_scaled": [],
@@ -65,7 +64,7 @@ def bench_depth(seeds: list[int], duration_s: float, every: int, json_path: str 
     for seed in seeds:
         sim = Simulation(SimConfig(seed=seed, duration_s=duration_s, randomize=True))
         for frame in sim.frames(step=every):
-            pred = predict_depth_mm(net, frame.image_bgr)
+            pred = estimate_depth(frame.image_bgr)
             rows["network_metric"].append(depth_metrics(pred, frame.depth_mm, median_scaled=False))
             rows["network_median_scaled"].append(depth_metrics(pred, frame.depth_mm, median_scaled=True))
             photo = photometric_depth_mm(frame.image_bgr)
@@ -148,8 +147,8 @@ LEAD_BOOST = 3.0  # the lead-weighted variant: the lead lumen's weight tripled
 
 
 def bench_heading(seeds: list[int], duration_s: float, json_path: str | None) -> int:
-    detector = LumenDetector(MODELS / "lumen_yolov8n.onnx", params=DetectorParams(threads=2))
-    net = load_depth_net(MODELS / "depth_unet.pt", threads=2)
+    detector = LumenDetector(default_weights("detector"), params=DetectorParams(threads=2))
+    estimate_depth = load_depth_estimator(default_weights("depth"), threads=2)
     names = ("ours", "ours_lead_x3", "lead_by_truth_x3", "photometric_depth", "oracle", "optical_axis")
     # Per pipeline: (situation, error to the branch axis, error to the path direction) per valid heading.
     errors: dict[str, list[tuple[str, float, float]]] = {name: [] for name in names}
@@ -168,7 +167,7 @@ def bench_heading(seeds: list[int], duration_s: float, json_path: str | None) ->
             tracks = tracker.update(det.boxes_xyxy, det.scores)
             boxes = np.array([t.box_xyxy for t in tracks]).reshape(-1, 4)
             ids = np.array([t.track_id for t in tracks], dtype=np.int64)
-            ours_depth = predict_depth_mm(net, frame.image_bgr)
+            ours_depth = estimate_depth(frame.image_bgr)
             variants = {
                 "photometric_depth": (photometric_depth_mm(frame.image_bgr), boxes),
                 "oracle": (frame.depth_mm, np.array([b.box_xyxy for b in frame.lumens]).reshape(-1, 4)),

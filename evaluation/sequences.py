@@ -8,7 +8,7 @@ import dataclasses
 import numpy as np
 
 from shared.messages import DepthEncoding, DepthMap, Frame, FrameEncoding
-from shared.paths import models_dir
+from shared.paths import default_weights
 
 
 @dataclasses.dataclass(frozen=True)
@@ -60,10 +60,9 @@ def render_sequence(
     )
     estimate = None
     if with_depth:
-        from services.depth.network import load_depth_net, predict_depth_mm
+        from services.depth.inference import load_depth_estimator
 
-        net = load_depth_net(models_dir() / "depth_unet.pt", threads=2)
-        estimate = lambda image: predict_depth_mm(net, image)  # noqa: E731
+        estimate = load_depth_estimator(default_weights("depth"), threads=2)
     t, frames, depth, truth = [], [], [], []
     for f in sim.frames():
         t.append(f.t_s)

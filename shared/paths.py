@@ -13,7 +13,7 @@ def models_dir() -> Path:
 
 
 # The shipped weights each perception service loads unless given --weights (models/README.md).
-DEFAULT_WEIGHT_FILES = {"detector": "lumen_yolov8n.onnx", "depth": "depth_unet.pt"}
+DEFAULT_WEIGHT_FILES = {"detector": "lumen_yolov8n_int8.onnx", "depth": "depth_unet.onnx"}
 
 
 def default_weights(service: str) -> Path:

@@ -18,3 +18,20 @@ def check_disjoint(train: list[int], held_out: list[int]) -> None:
         from shared.errors import ConfigError
 
         raise ConfigError(f"seeds {overlap[:5]} are both trained on and held out")
+
+
+def parse_seeds(text: str) -> list[int]:
+    """``"0-9,20"`` -> [0, 1, ..., 9, 20]."""
+    from shared.errors import BronchovoError
+
+    seeds: list[int] = []
+    try:
+        for part in text.split(","):
+            if "-" in part:
+                lo, hi = part.split("-")
+                seeds += list(range(int(lo), int(hi) + 1))
+            elif part.strip():
+                seeds.append(int(part))
+    except ValueError:
+        raise BronchovoError(f"seeds {text!r}: expected e.g. 0-9,20") from None
+    return seeds

@@ -21,8 +21,12 @@ def build_parser():
         default="network",
         help="network: the trained U-Net; photometric: weight-free 1/r^2 shading",
     )
-    parser.add_argument("--weights", default=str(DEFAULT_WEIGHTS), help="depth U-Net weights (.pt)")
-    parser.add_argument("--threads", type=int, default=1, help="torch threads (2 cores are shared)")
+    parser.add_argument(
+        "--weights",
+        default=str(DEFAULT_WEIGHTS),
+        help="depth U-Net weights: .onnx (onnxruntime) or .pt (torch)",
+    )
+    parser.add_argument("--threads", type=int, default=1, help="the network's threads (2 cores are shared)")
     parser.add_argument("--device", default="auto", help=f"where the U-Net runs: {DEVICE_CHOICES_HELP}")
     parser.add_argument(
         "--encoding",
@@ -36,10 +40,9 @@ def build_parser():
 def build_core(args) -> DepthCore:
     """The service's pure core from its flags (the offline pipeline builds it the same way)."""
     if args.method == "network":
-        from services.depth.network import load_depth_net, predict_depth_mm
+        from services.depth.inference import load_depth_estimator
 
-        model = load_depth_net(args.weights, args.threads, args.device)
-        estimate = lambda image: predict_depth_mm(model, image)  # noqa: E731
+        estimate = load_depth_estimator(args.weights, args.threads, args.device)
     else:
         from services.depth.photometric import photometric_depth_mm as estimate
     return DepthCore(estimate, DepthEncoding(args.encoding))

@@ -24,11 +24,11 @@ import torch
 from torch import nn
 from torch.nn import functional as F  # noqa: N812 - the usual name
 
+from services.depth.inference import INPUT_SIZE, to_depth_mm, to_input_array
 from shared.errors import ConfigError
 
 log = logging.getLogger(__name__)
 
-INPUT_SIZE = 128  # the network sees frames at this size; depth is resized back to the frame's
 MIN_DEPTH_MM = 0.5
 MAX_DEPTH_MM = 400.0
 
@@ -79,9 +79,7 @@ class DepthNet(nn.Module):
 
 
 def to_input(image_bgr: np.ndarray) -> torch.Tensor:
-    small = cv2.resize(image_bgr, (INPUT_SIZE, INPUT_SIZE), interpolation=cv2.INTER_AREA)
-    rgb = small[..., ::-1].astype(np.float32) / 255.0
-    return torch.from_numpy(np.ascontiguousarray(rgb.transpose(2, 0, 1)))
+    return torch.from_numpy(to_input_array(image_bgr))
 
 
 def silog_loss(
@@ -243,6 +241,23 @@ def predict_depth_mm(model: DepthNet, image_bgr: np.ndarray) -> np.ndarray:
     device = next(model.parameters()).device
     with torch.no_grad():
         log_depth = model(to_input(image_bgr)[None].to(device))[0, 0].cpu().numpy()
-    depth = np.exp(log_depth).astype(np.float32)
-    h, w = image_bgr.shape[:2]
-    return cv2.resize(depth, (w, h), interpolation=cv2.INTER_LINEAR)
+    return to_depth_mm(log_depth, image_bgr.shape)
+
+
+def export_depth_onnx(weights: str | Path, out: str | Path) -> Path:
+    """The checkpoint as ONNX (opset 17, a static 1x3xINPUT_SIZE^2 input) that onnxruntime runs."""
+    model = load_depth_net(weights)
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    example = torch.zeros(1, 3, INPUT_SIZE, INPUT_SIZE)
+    # The TorchScript exporter: the dynamo one needs onnxscript, which nothing else here uses.
+    torch.onnx.export(
+        model,
+        example,
+        str(out),
+        input_names=["image"],
+        output_names=["log_depth_mm"],
+        opset_version=17,
+        dynamo=False,
+    )
+    return out

@@ -104,25 +104,9 @@ class LumenDetector:
         return run
 
     def _onnx_runner(self):
-        import onnxruntime as ort
+        from shared.onnx_session import onnx_session
 
-        options = ort.SessionOptions()
-        options.intra_op_num_threads = self.params.threads
-        options.inter_op_num_threads = 1
-        providers = ["CPUExecutionProvider"]
-        gpu = "CUDAExecutionProvider" in ort.get_available_providers()
-        if self.device.startswith("cuda") and not gpu:
-            raise ConfigError(
-                f"--device {self.device}: this onnxruntime has no CUDA provider; use the .pt weights "
-                "(torch) on the GPU, or --device cpu"
-            )
-        if gpu and self.device != "cpu":
-            providers.insert(0, "CUDAExecutionProvider")
-        self.device = "cuda" if providers[0].startswith("CUDA") else "cpu"
-        try:
-            session = ort.InferenceSession(str(self.weights), options, providers=providers)
-        except Exception as exc:  # onnxruntime raises its own exception types for a bad file
-            raise ConfigError(f"{self.weights} is not a loadable ONNX model: {exc}") from None
+        session, self.device = onnx_session(self.weights, self.params.threads, self.device, "detector")
         name = session.get_inputs()[0].name
         return lambda x: session.run(None, {name: x})[0]
 

@@ -162,16 +162,24 @@ def mixture_yaml(
 
 
 def export_onnx(weights: str | Path, out: str | Path, imgsz: int = 256) -> Path:
+    """The checkpoint as a static-shape ONNX (opset 17) at ``out``.
+
+    ultralytics writes its export beside the checkpoint, where it would replace an ONNX of the
+    same name (the shipped one, for the shipped weights): it exports a copy in a folder of its own.
+    """
     offline_ultralytics(2)
     from ultralytics import YOLO
 
-    exported = Path(
-        YOLO(str(weights)).export(
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    with tempfile.TemporaryDirectory() as tmp:
+        copy = Path(tmp) / Path(weights).name
+        shutil.copy(weights, copy)
+        exported = YOLO(str(copy)).export(
             format="onnx", imgsz=imgsz, dynamic=False, simplify=False, opset=17, device="cpu"
         )
-    )
-    shutil.move(str(exported), out)
-    return Path(out)
+        shutil.move(str(exported), out)
+    return out
 
 
 @dataclasses.dataclass(frozen=True)

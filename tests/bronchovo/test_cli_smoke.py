@@ -21,6 +21,8 @@ of this module). ``test_every_verb_is_named_in_this_table`` fails on a verb miss
 | `sim tree` | test_sim_tree_prints_the_statistics_of_a_generated_tree |
 | `train detector` | test_train_detector_runs_both_stages_and_ships_weights_with_a_card |
 | `train depth` | test_train_depth_writes_weights_and_prints_validation_metrics |
+| `export detector` | test_export_detector_writes_float_and_int8_models_beside_nothing_shipped |
+| `export depth` | test_export_depth_writes_an_onnx_with_the_checkpoints_depth |
 | `bench bus` | test_bench_bus_prints_latency_and_throughput_for_each_size |
 | `bench recorder` | test_bench_recorder_counts_what_it_sent_and_what_was_recorded |
 | `bench perception` | test_bench_perception_prints_latency_and_memory_of_each_stage |
@@ -54,6 +56,7 @@ import math
 import re
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from bronchovo.cli import build_parser
@@ -215,6 +218,45 @@ def test_train_depth_init_fine_tunes_the_given_weights(tiny_dataset, tmp_path):
     assert json.loads(weights.with_suffix(".json").read_text())["init"] == str(shipped)
 
 
+# --- export ---------------------------------------------------------------------------------------
+
+
+def _report(out: str) -> dict:
+    """The JSON report an export prints last (ultralytics prints its own lines before it)."""
+    return json.loads(re.search(r"^\{$.*", out, re.MULTILINE | re.DOTALL).group(0))
+
+
+def test_export_detector_writes_float_and_int8_models_beside_nothing_shipped(tiny_dataset, tmp_path):
+    from services.detector.model import LumenDetector
+
+    shipped = REPO / "models" / "lumen_yolov8n.onnx"  # ultralytics exports beside the checkpoint
+    before = shipped.read_bytes()
+    out = bronchovo(
+        "export", "detector", "--weights", str(REPO / "models" / "lumen_yolov8n.pt"),
+        "--out", str(tmp_path / "d.onnx"), "--int8", str(tmp_path / "d8.onnx"),
+        "--calibration-images", str(tiny_dataset / "images" / "train"),
+    )  # fmt: skip
+    agreement = _report(out)["int8_against_float"]
+    assert agreement["frames"] == 2 and 0 <= agreement["found_again"] <= 1
+    assert shipped.read_bytes() == before
+    black = np.zeros((64, 64, 3), np.uint8)
+    for model in ("d.onnx", "d8.onnx"):
+        assert LumenDetector(tmp_path / model).detect(black).boxes_xyxy.shape[1] == 4
+    nope = str(tmp_path / "nope.pt")
+    missing = run_cli("export", "detector", "--weights", nope, "--out", str(tmp_path / "x"))
+    assert missing.returncode != 0 and "nope.pt" in missing.stderr
+
+
+def test_export_depth_writes_an_onnx_with_the_checkpoints_depth(tiny_dataset, tmp_path):
+    out = bronchovo(
+        "export", "depth", "--weights", str(REPO / "models" / "depth_unet.pt"),
+        "--out", str(tmp_path / "depth.onnx"), "--calibration-images", str(tiny_dataset / "images" / "train"),
+    )  # fmt: skip
+    report = _report(out)
+    assert report["frames"] == 2 and report["max_relative_difference"] < 1e-4
+    assert (tmp_path / "depth.onnx").is_file()
+
+
 def test_train_detector_init_must_exist(tmp_path):
     from services.detector.training import TrainParams, train_two_stage
     from shared.errors import ConfigError
@@ -265,7 +307,8 @@ def test_bench_perception_prints_latency_and_memory_of_each_stage(tmp_path):
     out = bronchovo(
         "bench", "perception", "--sizes", "64x64", "--frames", "2", "--json", str(tmp_path / "p.json")
     )
-    stages = ("detector_torch", "detector_onnx", "sort", "depth_network", "depth_photometric", "heading")
+    stages = ("detector_torch", "detector_onnx", "detector_onnx_int8", "sort", "depth_torch", "depth_onnx")
+    stages += ("depth_photometric", "heading")
     for stage in stages:
         assert re.search(rf"^{stage} +{NUMBER} / {NUMBER}", out, re.MULTILINE)
     assert re.search(r"peak RSS of this process: \d+ MB", out)

@@ -46,7 +46,7 @@ def test_a_busy_port_is_refused_with_the_flag_that_chose_it():
 
 def test_missing_weights_and_a_missing_recording_folder_are_named(tmp_path, monkeypatch):
     monkeypatch.setenv("BRONCHOVO_MODELS", str(tmp_path))
-    with pytest.raises(ConfigError, match=f"detector weights not found: {tmp_path}/lumen_yolov8n.onnx"):
+    with pytest.raises(ConfigError, match=f"detector weights not found: {tmp_path}/lumen_yolov8n_int8.onnx"):
         check_up(["detector"], None)
     with pytest.raises(ConfigError, match="the recording's folder not found: /no/where"):
         check_up(["recorder"], None, folders={"the recording's folder": "/no/where"})

@@ -7,9 +7,9 @@ weights were fine-tuned on frames that do (models/README.md); this holds them to
 
 import numpy as np
 
-from services.depth.network import load_depth_net, predict_depth_mm
+from services.depth.inference import load_depth_estimator
 from shared.geometry import orthonormal_frame, unit
-from shared.paths import models_dir
+from shared.paths import default_weights
 
 
 def _looking_down(direction: np.ndarray, position: np.ndarray) -> np.ndarray:
@@ -26,7 +26,7 @@ def test_the_shipped_network_reads_a_leafs_end_within_two_times_its_true_depth()
 
     # A held-out test tree (sim/seeds.py), with its randomised look; a small one, to build quickly.
     sim = Simulation(SimConfig(seed=2500, duration_s=1.0, randomize=True, tree=TreeParams(generations=4)))
-    net = load_depth_net(models_dir() / "depth_unet.pt")
+    estimate_depth = load_depth_estimator(default_weights("depth"))
     log_ratios = []
     for leaf in sim.tree.leaves[:6]:
         for radii_back in (1.0, 2.0):  # 6-12 mm from the wall ahead
@@ -35,6 +35,6 @@ def test_the_shipped_network_reads_a_leafs_end_within_two_times_its_true_depth()
             true = frame.depth_mm
             seen = true > 0.5
             assert np.median(true[seen]) < 15.0  # the view is a near one
-            pred = predict_depth_mm(net, frame.image_bgr)
+            pred = estimate_depth(frame.image_bgr)
             log_ratios.append(np.median(np.log(pred[seen] / true[seen])))
     assert np.exp(np.mean(log_ratios)) < 1.9  # the first weights: 2.5

@@ -1,4 +1,5 @@
-"""The shipped detector: torch and onnxruntime agree, and it finds the simulator's lumens."""
+"""The shipped detector: torch and onnxruntime agree, the int8 model finds the float one's lumens,
+and each finds the simulator's."""
 
 from pathlib import Path
 
@@ -29,8 +30,26 @@ def test_torch_and_onnx_give_the_same_boxes(frames):
             assert np.allclose(a.scores, b.scores, atol=1e-3)
 
 
-def test_the_detector_finds_most_ground_truth_lumens(frames):
-    detector = LumenDetector(MODELS / "lumen_yolov8n.onnx", params=DetectorParams(threads=1))
+def test_the_int8_model_finds_the_float_models_lumens_again(frames):
+    """Its head kept in float (services/detector/quantize.py), the int8 model loses almost nothing:
+    quantised with it, the scores round to zero and it finds no lumen at all."""
+    from bronchovo.export import detection_agreement
+
+    params = DetectorParams(threads=1)
+    agreement = detection_agreement(
+        LumenDetector(MODELS / "lumen_yolov8n.onnx", params=params),
+        LumenDetector(MODELS / "lumen_yolov8n_int8.onnx", params=params),
+        [f.image_bgr for f in frames],
+    )
+    assert agreement["reference_boxes"] > 10
+    assert agreement["found_again"] >= 0.9
+    extra = agreement["candidate_boxes"] - agreement["reference_boxes"]
+    assert abs(extra) <= 0.1 * agreement["reference_boxes"]
+
+
+@pytest.mark.parametrize("weights", ["lumen_yolov8n.onnx", "lumen_yolov8n_int8.onnx"])
+def test_the_detector_finds_most_ground_truth_lumens(frames, weights):
+    detector = LumenDetector(MODELS / weights, params=DetectorParams(threads=1))
     found = total = 0
     for frame in frames:
         truth = np.array([b.box_xyxy for b in frame.lumens], dtype=float).reshape(-1, 4)
