@@ -268,9 +268,10 @@ def _with_attributes(vertices: np.ndarray, faces: np.ndarray, tree: AirwayTree |
     return AirwayMesh(vertices, faces, normals, tree=tree, **coords)
 
 
-def cache_dir() -> Path:
+def cache_dir(kind: str = "meshes") -> Path:
+    """``$BRONCHOVO_CACHE/KIND`` (default ``~/.cache/bronchovo/KIND``), made if missing."""
     root = os.environ.get("BRONCHOVO_CACHE") or os.path.join(os.path.expanduser("~"), ".cache", "bronchovo")
-    path = Path(root) / "meshes"
+    path = Path(root) / kind
     path.mkdir(parents=True, exist_ok=True)
     return path
 

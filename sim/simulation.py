@@ -13,7 +13,7 @@ from shared.errors import ConfigError
 from sim.lumens import LumenBox, LumenLabelParams, lumen_boxes
 from sim.mesh import AirwayMesh, cached_mesh_from_tree, load_surface
 from sim.render import Renderer, look_named, randomized
-from sim.trajectory import FlyThrough, OperatorParams, fly_through
+from sim.trajectory import FlyThrough, OperatorParams, cached_fly_through
 from sim.tree import AirwayTree, TreeParams, generate_tree
 
 log = logging.getLogger(__name__)
@@ -99,7 +99,7 @@ class Simulation:
             if config.randomize
             else look_named(config.look)
         )
-        self.flight: FlyThrough = fly_through(
+        self.flight: FlyThrough = cached_fly_through(
             self.tree, config.seed * 1009 + 1, config.duration_s, config.fps, config.operator
         )
         self.renderer = Renderer(self.mesh, self.intrinsics, self.appearance, texture_seed=config.seed)

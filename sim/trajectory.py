@@ -18,10 +18,16 @@ keeps the tip inside the lumen; the tests check it never leaves.
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import math
+import os
+import sys
+import zipfile
+from pathlib import Path
 
 import numpy as np
 
+from shared import geometry
 from shared.geometry import (
     T_world_cam_from_state,
     angles_from_axis,
@@ -265,3 +271,46 @@ def fly_through(
         tuple(visited),
         corrections,
     )
+
+
+def _flight_key(tree: AirwayTree, seed: int, duration_s: float, fps: float, params: OperatorParams) -> str:
+    """The fly-through's inputs and the code that plans it: a change to either is a new key."""
+    from sim import tree as tree_module
+
+    h = hashlib.sha256()
+    h.update(f"{seed}:{duration_s!r}:{fps!r}:{params!r}:{np.__version__}".encode())
+    for b in tree.branches:
+        parent = -1 if b.parent is None else b.parent
+        h.update(np.concatenate([b.start, b.end, [b.radius_start_mm, b.radius_end_mm, parent]]).tobytes())
+        h.update(str(b.lobe).encode())
+    for module in (sys.modules[__name__], geometry, tree_module):
+        h.update(Path(module.__file__).read_bytes())
+    return h.hexdigest()[:20]
+
+
+def cached_fly_through(
+    tree: AirwayTree, seed: int, duration_s: float, fps: float, params: OperatorParams = OperatorParams()
+) -> FlyThrough:
+    """:func:`fly_through`, kept on disk by its inputs: planning a minute takes seconds, and a live
+    ``sim:SEED`` source does it before its first frame (#17: the first pose within 5 s)."""
+    from sim.mesh import cache_dir
+
+    path = cache_dir("flights") / f"flight-{_flight_key(tree, seed, duration_s, fps, params)}.npz"
+    if path.exists():
+        try:
+            with np.load(path) as z:
+                return FlyThrough(
+                    z["t_s"], z["q"], z["controls"], z["branch"], tuple(int(t) for t in z["targets"]),
+                    int(z["containment_corrections"]),
+                )  # fmt: skip
+        except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile):
+            pass  # unreadable: planned again and rewritten
+    flight = fly_through(tree, seed, duration_s, fps, params)
+    tmp = path.with_suffix(f".{os.getpid()}.tmp.npz")  # two processes may plan the same flight
+    np.savez(
+        tmp, t_s=flight.t_s, q=flight.q, controls=flight.controls, branch=flight.branch,
+        targets=np.array(flight.targets, dtype=np.int64),
+        containment_corrections=flight.containment_corrections,
+    )  # fmt: skip
+    tmp.replace(path)
+    return flight

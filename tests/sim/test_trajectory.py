@@ -57,3 +57,31 @@ def test_breathing_moves_the_truth_periodically_and_more_distally():
     assert breathing_offset(proximal, 2.0, config, 150.0)[0] == pytest.approx(2.0)
     assert np.allclose(breathing_offset(distal, 4.0, config, 150.0), 0, atol=1e-9)  # one period
     assert np.allclose(breathing_offset(distal, 2.0, SimConfig(), 150.0), 0)  # off by default
+
+
+def test_a_cached_flight_is_the_planned_one_and_a_broken_cache_file_is_planned_again(
+    small_tree, monkeypatch, tmp_path
+):
+    from sim import trajectory
+
+    monkeypatch.setenv("BRONCHOVO_CACHE", str(tmp_path))
+    planned = trajectory.cached_fly_through(small_tree, seed=9, duration_s=10.0, fps=10.0)
+    (cached,) = (tmp_path / "flights").glob("flight-*.npz")
+
+    def no_planning(*args, **kwargs):
+        raise AssertionError("planned again, though it is cached")
+
+    monkeypatch.setattr(trajectory, "fly_through", no_planning)
+    loaded = trajectory.cached_fly_through(small_tree, seed=9, duration_s=10.0, fps=10.0)
+    for field in ("t_s", "q", "controls", "branch"):
+        assert np.array_equal(getattr(loaded, field), getattr(planned, field))
+    assert loaded.targets == planned.targets
+    assert loaded.containment_corrections == planned.containment_corrections
+    with pytest.raises(AssertionError, match="planned again"):  # another duration is another flight
+        trajectory.cached_fly_through(small_tree, seed=9, duration_s=11.0, fps=10.0)
+    monkeypatch.undo()
+    monkeypatch.setenv("BRONCHOVO_CACHE", str(tmp_path))
+    cached.write_bytes(b"not an npz")
+    again = trajectory.cached_fly_through(small_tree, seed=9, duration_s=10.0, fps=10.0)
+    assert np.array_equal(again.q, planned.q)
+    assert np.array_equal(planned.q, fly_through(small_tree, seed=9, duration_s=10.0, fps=10.0).q)
