@@ -70,13 +70,6 @@ EXTERNAL_SEED = 305  # its tree is written out as an external surface + centreli
 EXTERNAL_DURATION_S = 60.0
 
 
-def cache_root() -> Path:
-    root = os.environ.get("BRONCHOVO_CACHE") or os.path.join(os.path.expanduser("~"), ".cache", "bronchovo")
-    path = Path(root) / "nav"
-    path.mkdir(parents=True, exist_ok=True)
-    return path
-
-
 @dataclasses.dataclass
 class Recorded:
     """One procedure as the perception published it, with the truth for scoring."""
@@ -184,8 +177,10 @@ def record(
     seed: int, duration_s: float, external: bool = False, width: int = 256, generations: int = 7
 ) -> Recorded:
     """Render a procedure, run the perception and the VO on it, and cache what they published."""
+    from sim.mesh import cache_dir
+
     key = _cache_key(seed, duration_s, external, width, generations)
-    path = cache_root() / f"seq{seed}{'-ext' if external else ''}-{key}.pkl"
+    path = cache_dir("nav") / f"seq{seed}{'-ext' if external else ''}-{key}.pkl"
     if path.exists():
         try:
             with path.open("rb") as f:
