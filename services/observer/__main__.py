@@ -21,6 +21,7 @@ import numpy as np
 from services.observer import checkpoint
 from services.observer.core import ObserverConfig, ObserverCore, SpeedCue, TrajectoryLog
 from services.observer.estimator import PRESETS, ObserverGains
+from services.observer.live import LiveFeed
 from services.observer.service import RestServer, health_report, run
 from shared.api_token import TOKEN_ENV
 from shared.api_token import api_token as read_api_token
@@ -42,6 +43,11 @@ def build_parser():
     parser.add_argument("--stale-after", type=float, default=defaults.stale_after_s, metavar="S")
     parser.add_argument("--http-host", default="127.0.0.1", help="REST bind address")
     parser.add_argument("--http-port", type=int, default=8080, help="REST port")
+    parser.add_argument(
+        "--no-live",
+        action="store_true",
+        help="no live page (/live): the observer then subscribes to no frames or lumens",
+    )
     parser.add_argument("--no-http", action="store_true", help="do not serve REST")
     parser.add_argument(
         "--http-token-file",
@@ -232,17 +238,19 @@ def make_run(args):
             return run(bus, core, trajectory, stop, writer)
         from services.observer.api import create_app
 
+        live = None if args.no_live else LiveFeed()
         app = create_app(
             trajectory,
             lambda: health_report(bus, core, trajectory, writer),
             stale_after_s=config.stale_after_s,
             lost_after_s=config.lost_after_s,
             token=token,
+            live=live,
         )
         if token:
             log.info("observer REST requires a bearer token")
         with RestServer(app, args.http_host, args.http_port):
-            run(bus, core, trajectory, stop, writer)
+            run(bus, core, trajectory, stop, writer, live)
 
     return run_with_rest
 

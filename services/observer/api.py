@@ -18,19 +18,25 @@ from __future__ import annotations
 import hmac
 import time
 from collections.abc import Callable
+from pathlib import Path
 from typing import Annotated
 
-from fastapi import Depends, FastAPI, HTTPException, Query
+from fastapi import Depends, FastAPI, HTTPException, Query, Request, WebSocket, WebSocketDisconnect
+from fastapi.responses import FileResponse, RedirectResponse
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
+from fastapi.staticfiles import StaticFiles
 from pydantic import BaseModel, Field
 from scipy.spatial.transform import Rotation
 
 from services.observer.core import TrajectoryLog, live_status
+from services.observer.live import LiveFeed
 from shared.messages import FusedState, MapPose
 
 NO_STATE = "no fused state yet: the observer has not received a frame's measurements"
 UNAUTHORIZED = "missing or wrong bearer token"
 INT64_MAX = 2**63 - 1  # stamps are int64 nanoseconds
+STATIC = Path(__file__).resolve().parent / "static"  # the live page and its vendored three.js
+WAIT_FRAME_S = 1.0  # a live client waiting this long for a frame waits again (and notices a close)
 # Module level, so the dependency's (postponed) annotation below can name it.
 BEARER = HTTPBearer(auto_error=False, description="the observer's API token (--http-token-file)")
 
@@ -131,13 +137,16 @@ def map_view(m: MapPose) -> dict:
     }
 
 
+def _same_token(given: str | None, expected: str) -> bool:
+    # Compared as bytes: compare_digest takes str only when it is ASCII.
+    return given is not None and hmac.compare_digest(given.encode(), expected.encode())
+
+
 def bearer_guard(token: str) -> Callable:
     """A FastAPI dependency that lets a request through only with ``Authorization: Bearer <token>``."""
-    expected = token.encode()
 
     def require_token(credentials: Annotated[HTTPAuthorizationCredentials | None, Depends(BEARER)]) -> None:
-        # Compared as bytes: compare_digest takes str only when it is ASCII.
-        if credentials is None or not hmac.compare_digest(credentials.credentials.encode(), expected):
+        if not _same_token(credentials and credentials.credentials, token):
             raise HTTPException(status_code=401, detail=UNAUTHORIZED, headers={"WWW-Authenticate": "Bearer"})
 
     return require_token
@@ -150,8 +159,10 @@ def create_app(
     stale_after_s: float = 0.5,
     lost_after_s: float = 2.0,
     token: str | None = None,
+    live: LiveFeed | None = None,
 ) -> FastAPI:
-    """The REST app; with ``token`` set, /pose, /trajectory and /health need it as a bearer token."""
+    """The REST app; with ``token`` set, /pose, /trajectory and /health need it as a bearer token.
+    With ``live``, also the live page (``/live``, and ``/`` redirects to it) and its frames."""
     app = FastAPI(
         title="bronchovo observer",
         version="1",
@@ -200,4 +211,56 @@ def create_app(
         """Liveliness, rates and error counters of every service on the scope."""
         return health()
 
+    if live is not None:
+        _add_live_page(app, live, token, refused)
     return app
+
+
+def _add_live_page(app: FastAPI, live: LiveFeed, token: str | None, refused: dict) -> None:
+    """``/live``: the page, which a browser opens as ``/live?token=...`` (it cannot send a bearer
+    header when it navigates); ``/live/ws``: its frames, the token as the WebSocket's second
+    subprotocol after ``bearer`` (nor on a WebSocket); ``/live/assets``: its code, which holds no
+    data and needs no token."""
+
+    @app.get("/", include_in_schema=False)
+    def root(request: Request) -> RedirectResponse:
+        query = request.url.query
+        return RedirectResponse("/live" + (f"?{query}" if query else ""))
+
+    @app.get("/live", response_class=FileResponse, responses=refused)
+    def live_page(
+        credentials: Annotated[HTTPAuthorizationCredentials | None, Depends(BEARER)],
+        query_token: str | None = Query(None, alias="token", description="the API token, for a browser"),
+    ) -> FileResponse:
+        """The operator's live view: video with lumens and heading, trajectory, status, speed."""
+        if token and not (
+            _same_token(query_token, token) or _same_token(credentials and credentials.credentials, token)
+        ):
+            raise HTTPException(status_code=401, detail=UNAUTHORIZED, headers={"WWW-Authenticate": "Bearer"})
+        return FileResponse(STATIC / "live.html", media_type="text/html")
+
+    app.mount("/live/assets", StaticFiles(directory=STATIC), name="live-assets")
+
+    @app.websocket("/live/ws")
+    async def live_frames(ws: WebSocket) -> None:
+        offered = [p.strip() for p in ws.headers.get("sec-websocket-protocol", "").split(",") if p.strip()]
+        bearer = offered[:1] == ["bearer"]
+        if token and not (bearer and len(offered) > 1 and _same_token(offered[1], token)):
+            await ws.close(code=1008)  # before accepting: the handshake is refused (HTTP 403)
+            return
+        await ws.accept(subprotocol="bearer" if bearer else None)
+        live.client(+1)
+        last = 0
+        try:
+            while True:
+                await ws.receive_text()  # the page asks for one frame at a time: its backpressure
+                frame = None
+                while frame is None:
+                    frame = await live.wait_newer(last, WAIT_FRAME_S)
+                await ws.send_bytes(live.packet(frame))
+                live.sent(frame, last)
+                last = frame.version
+        except WebSocketDisconnect:
+            pass
+        finally:
+            live.client(-1)

@@ -8,6 +8,7 @@ import time
 
 from services.observer.checkpoint import CheckpointWriter
 from services.observer.core import ObserverCore, TrajectoryLog, live_status
+from services.observer.live import LiveFeed
 from shared.bus import Bus
 from shared.errors import ConfigError
 from shared.messages import Stream
@@ -15,6 +16,7 @@ from shared.messages import Stream
 log = logging.getLogger(__name__)
 
 INPUT_STREAMS = (Stream.VO, Stream.HEADING, Stream.LOOMING)
+LIVE_STREAMS = (Stream.FRAME, Stream.LUMENS)  # what only the live page needs
 POLL_S = 0.02  # how often join timeouts are checked when nothing arrives
 REST_START_TIMEOUT_S = 10.0
 
@@ -49,10 +51,14 @@ def run(
     trajectory: TrajectoryLog,
     stop: threading.Event,
     checkpoint: CheckpointWriter | None = None,
+    live: LiveFeed | None = None,
 ) -> None:
     inboxes = {stream: bus.subscribe(stream) for stream in INPUT_STREAMS}
+    live_inboxes = {stream: bus.subscribe(stream) for stream in LIVE_STREAMS} if live else {}
     bus.serve_latest(Stream.STATE, trajectory.latest)
     bus.stats.attach("join", core.counters)
+    if live is not None:
+        bus.stats.attach("live", live.counters)
     bus.announce()
     while not stop.is_set():
         busy = False
@@ -62,18 +68,29 @@ def run(
                 message = bus.decode(stream, item)
                 if message is not None:
                     with bus.guard(stream, message.seq):
-                        _publish(bus, trajectory, core.update(message))
-        _publish(bus, trajectory, core.poll())
+                        _publish(bus, trajectory, core.update(message), live)
+                        if live is not None and stream is Stream.HEADING:
+                            live.update_heading(message)
+        for stream, inbox in live_inboxes.items():
+            while (item := inbox.pop()) is not None:
+                busy = True
+                message = bus.decode(stream, item)  # a JPEG frame is passed on undecoded
+                if message is not None:
+                    with bus.guard(stream, message.seq):
+                        live.update(message)
+        _publish(bus, trajectory, core.poll(), live)
         if checkpoint is not None:
             checkpoint.maybe_write(core)
         if not busy:
             bus.wait(POLL_S)
 
 
-def _publish(bus: Bus, trajectory: TrajectoryLog, states) -> None:
+def _publish(bus: Bus, trajectory: TrajectoryLog, states, live: LiveFeed | None = None) -> None:
     for state in states:
         trajectory.append(state)
         bus.publish(Stream.STATE, state)
+        if live is not None:
+            live.update_state(state)
 
 
 class RestServer:

@@ -1,0 +1,194 @@
+"""What the live page shows, kept by the observer: the newest frame as JPEG, with the lumens and the
+vanishing point of the same frame and the newest fused state, for any number of web clients.
+
+The feed is latest-only. A client is sent the newest frame whenever it is ready for one, so a slow
+client sees fewer frames rather than older ones, and it never holds up the observer: the bus thread
+only replaces a reference and wakes the waiting clients (``LiveCounters.skipped`` counts the frames
+a client never got, and ``/health`` shows it). JPEG frames are passed on as they arrived, so the
+observer decodes no image; a BGR8 frame is encoded once, for every client.
+
+Each message to a client is one binary WebSocket message: a 4-byte big-endian length, a JSON header
+of that length (seq, stamp_ns, size, lumen boxes with their SORT ids, the vanishing point in px, the
+newest fused state), then the JPEG bytes.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import dataclasses
+import json
+import struct
+import threading
+
+import cv2
+import numpy as np
+
+from shared.messages import Frame, FrameEncoding, FusedState, Heading, LumenTracks
+
+JPEG_QUALITY = 80  # for BGR8 frames only; JPEG frames are sent as the source encoded them
+OVERLAY_MEMORY = 32  # lumens and headings kept by seq, waiting for their frame (or it for them)
+
+
+@dataclasses.dataclass
+class LiveCounters:
+    frames: int = 0  # frames the feed was given
+    sent: int = 0  # frames sent, over all clients
+    skipped: int = 0  # frames a client never got because it was still busy with an earlier one
+    clients: int = 0  # clients connected now
+    encoded: int = 0  # BGR8 frames JPEG-encoded for the page
+
+
+@dataclasses.dataclass(frozen=True)
+class LiveFrame:
+    version: int  # increases by one with every frame the feed is given
+    seq: int
+    stamp_ns: int
+    width: int
+    height: int
+    jpeg: bytes
+    K: np.ndarray
+
+
+def vanishing_point_px(heading: Heading, K: np.ndarray) -> list[float] | None:
+    """Where the heading's direction meets the image, px; None when it is invalid or not ahead."""
+    d = np.asarray(heading.d_cam, dtype=np.float64)
+    if not heading.valid or d[2] <= 1e-6:
+        return None
+    uvw = K @ d
+    return [float(uvw[0] / uvw[2]), float(uvw[1] / uvw[2])]
+
+
+def state_summary(state: FusedState | None) -> dict | None:
+    if state is None:
+        return None
+    out = {
+        "seq": state.seq,
+        "stamp_ns": state.stamp_ns,
+        "status": state.status.value,
+        "position_mm": [float(x) for x in state.p_hat],
+        "speed_mm_s": float(state.v_hat),
+    }
+    if state.map is not None:
+        m = state.map
+        out["map"] = {
+            "position_mm": [float(x) for x in m.T_map_cam[:3, 3]],
+            "label": m.label,
+            "confidence": float(m.confidence),
+            "target_distance_mm": m.target_distance_mm,
+        }
+    return out
+
+
+class LiveFeed:
+    """``update_frame/lumens/heading/state`` from the bus thread; ``packet()`` and ``wait_newer()``
+    from the web server's event loop."""
+
+    def __init__(self) -> None:
+        self.counters = LiveCounters()
+        self._lock = threading.Lock()
+        self._frame: LiveFrame | None = None
+        self._lumens: dict[int, list[list[float]]] = {}
+        self._vp: dict[int, list[float] | None] = {}
+        self._state: FusedState | None = None
+        self._waiters: set[tuple[asyncio.AbstractEventLoop, asyncio.Event]] = set()
+
+    # --- the bus side ---------------------------------------------------------------------------
+
+    def update(self, message: Frame | LumenTracks) -> None:
+        if isinstance(message, Frame):
+            self.update_frame(message)
+        else:
+            self.update_lumens(message)
+
+    def update_frame(self, frame: Frame) -> None:
+        if frame.encoding is FrameEncoding.JPEG:
+            jpeg = bytes(frame.data)
+        else:
+            ok, buf = cv2.imencode(".jpg", frame.image(), [cv2.IMWRITE_JPEG_QUALITY, JPEG_QUALITY])
+            if not ok:
+                return
+            jpeg = buf.tobytes()
+            self.counters.encoded += 1
+        with self._lock:
+            version = self._frame.version + 1 if self._frame else 1
+            self._frame = LiveFrame(
+                version, frame.seq, frame.stamp_ns, frame.width, frame.height, jpeg, frame.K
+            )
+            self.counters.frames += 1
+            waiters = list(self._waiters)
+        for loop, event in waiters:
+            loop.call_soon_threadsafe(event.set)
+
+    def update_lumens(self, tracks: LumenTracks) -> None:
+        boxes = [[*map(float, t.box_xyxy), float(t.track_id)] for t in tracks.tracks]
+        with self._lock:
+            _remember(self._lumens, tracks.seq, boxes)
+
+    def update_heading(self, heading: Heading, K: np.ndarray | None = None) -> None:
+        with self._lock:
+            K = K if K is not None else (self._frame.K if self._frame else None)
+            if K is not None:
+                _remember(self._vp, heading.seq, vanishing_point_px(heading, K))
+
+    def update_state(self, state: FusedState) -> None:
+        with self._lock:
+            self._state = state
+
+    # --- the web side ---------------------------------------------------------------------------
+
+    def newest(self) -> LiveFrame | None:
+        with self._lock:
+            return self._frame
+
+    def packet(self, frame: LiveFrame) -> bytes:
+        """The frame as one WebSocket message: length, JSON header, JPEG."""
+        with self._lock:
+            header = {
+                "seq": frame.seq,
+                "stamp_ns": frame.stamp_ns,
+                "width": frame.width,
+                "height": frame.height,
+                "lumens": self._lumens.get(frame.seq),  # [x1, y1, x2, y2, track id] each; None: not yet
+                "vanishing_point_px": self._vp.get(frame.seq),
+                "state": state_summary(self._state),
+                "counters": dataclasses.asdict(self.counters),
+            }
+        text = json.dumps(header).encode()
+        return struct.pack(">I", len(text)) + text + frame.jpeg
+
+    async def wait_newer(self, version: int, timeout_s: float) -> LiveFrame | None:
+        """The newest frame once it is newer than ``version``; None after ``timeout_s`` without one."""
+        frame = self.newest()
+        if frame is not None and frame.version > version:
+            return frame
+        key = (asyncio.get_running_loop(), asyncio.Event())
+        with self._lock:
+            self._waiters.add(key)
+        try:
+            frame = self.newest()  # one may have come between the first look and the registration
+            if frame is None or frame.version <= version:
+                await asyncio.wait_for(key[1].wait(), timeout_s)
+                frame = self.newest()
+        except TimeoutError:
+            return None
+        finally:
+            with self._lock:
+                self._waiters.discard(key)
+        return frame if frame is not None and frame.version > version else None
+
+    def sent(self, frame: LiveFrame, last_version: int) -> None:
+        """Count a frame sent to a client whose previous one was ``last_version``."""
+        with self._lock:
+            self.counters.sent += 1
+            if last_version:
+                self.counters.skipped += max(0, frame.version - last_version - 1)
+
+    def client(self, delta: int) -> None:
+        with self._lock:
+            self.counters.clients += delta
+
+
+def _remember(store: dict, seq: int, value) -> None:
+    store[seq] = value
+    while len(store) > OVERLAY_MEMORY:
+        del store[min(store)]
