@@ -209,6 +209,17 @@ def score_map(recording: Path, airway_path: Path) -> str:
     )
 
 
+def live_url(http_port: int) -> str:
+    """The live page's address, with the API token when the environment names one (a browser cannot
+    send it as a header when it opens a page)."""
+    from urllib.parse import quote
+
+    from shared.api_token import api_token
+
+    token = api_token()
+    return f"http://127.0.0.1:{http_port}/live" + (f"?token={quote(token)}" if token else "")
+
+
 def run_demo(out: Path, seed: int, duration_s: float, stop: threading.Event) -> int:
     out.mkdir(parents=True, exist_ok=True)
     print("bronchovo demo: a simulated bronchoscopy through the whole pipeline")
@@ -238,6 +249,7 @@ def run_demo(out: Path, seed: int, duration_s: float, stop: threading.Event) -> 
         },
     )
     print(f"   while it runs, the fused pose is at http://127.0.0.1:{http_port}/pose (spec: /openapi.json)")
+    print(f"   and the live view at {live_url(http_port)}: open it in a browser")
     watcher = RestWatcher(http_port)
     code = launcher.run(
         commands, None, str(out / "logs"), stop, started=watcher.start, restart=launcher.RestartPolicy()

@@ -219,8 +219,8 @@ def create_app(
 def _add_live_page(app: FastAPI, live: LiveFeed, token: str | None, refused: dict) -> None:
     """``/live``: the page, which a browser opens as ``/live?token=...`` (it cannot send a bearer
     header when it navigates); ``/live/ws``: its frames, the token as the WebSocket's second
-    subprotocol after ``bearer`` (nor on a WebSocket); ``/live/assets``: its code, which holds no
-    data and needs no token."""
+    subprotocol after ``bearer`` (nor on a WebSocket) or as ``?token=``; ``/live/assets``: its
+    code, which holds no data and needs no token."""
 
     @app.get("/", include_in_schema=False)
     def root(request: Request) -> RedirectResponse:
@@ -245,7 +245,9 @@ def _add_live_page(app: FastAPI, live: LiveFeed, token: str | None, refused: dic
     async def live_frames(ws: WebSocket) -> None:
         offered = [p.strip() for p in ws.headers.get("sec-websocket-protocol", "").split(",") if p.strip()]
         bearer = offered[:1] == ["bearer"]
-        if token and not (bearer and len(offered) > 1 and _same_token(offered[1], token)):
+        # A token with "/", "+" or "=" (RFC 6750 allows them) is no subprotocol: it comes as ?token=.
+        given = offered[1] if bearer and len(offered) > 1 else ws.query_params.get("token")
+        if token and not _same_token(given, token):
             await ws.close(code=1008)  # before accepting: the handshake is refused (HTTP 403)
             return
         await ws.accept(subprotocol="bearer" if bearer else None)

@@ -7,6 +7,11 @@ only replaces a reference and wakes the waiting clients (``LiveCounters.skipped`
 a client never got, and ``/health`` shows it). JPEG frames are passed on as they arrived, so the
 observer decodes no image; a BGR8 frame is encoded once, for every client.
 
+"Newest" is the newest frame whose lumens and heading have come: the detector and the depth
+service are a few tens of ms behind the frame, and boxes drawn on a frame they are not of would
+mislead. A frame waits for them only while it is among the last ``FRAME_MEMORY``; with no detector
+or depth service running, frames go out with what there is.
+
 Each message to a client is one binary WebSocket message: a 4-byte big-endian length, a JSON header
 of that length (seq, stamp_ns, size, lumen boxes with their SORT ids, the vanishing point in px, the
 newest fused state), then the JPEG bytes.
@@ -15,6 +20,7 @@ newest fused state), then the JPEG bytes.
 from __future__ import annotations
 
 import asyncio
+import collections
 import dataclasses
 import json
 import struct
@@ -27,6 +33,7 @@ from shared.messages import Frame, FrameEncoding, FusedState, Heading, LumenTrac
 
 JPEG_QUALITY = 80  # for BGR8 frames only; JPEG frames are sent as the source encoded them
 OVERLAY_MEMORY = 32  # lumens and headings kept by seq, waiting for their frame (or it for them)
+FRAME_MEMORY = 8  # recent frames, the newest of which with its lumens is the one sent
 
 
 @dataclasses.dataclass
@@ -86,7 +93,7 @@ class LiveFeed:
     def __init__(self) -> None:
         self.counters = LiveCounters()
         self._lock = threading.Lock()
-        self._frame: LiveFrame | None = None
+        self._frames: collections.deque[LiveFrame] = collections.deque(maxlen=FRAME_MEMORY)
         self._lumens: dict[int, list[list[float]]] = {}
         self._vp: dict[int, list[float] | None] = {}
         self._state: FusedState | None = None
@@ -110,25 +117,31 @@ class LiveFeed:
             jpeg = buf.tobytes()
             self.counters.encoded += 1
         with self._lock:
-            version = self._frame.version + 1 if self._frame else 1
-            self._frame = LiveFrame(
-                version, frame.seq, frame.stamp_ns, frame.width, frame.height, jpeg, frame.K
+            version = self._frames[-1].version + 1 if self._frames else 1
+            self._frames.append(
+                LiveFrame(version, frame.seq, frame.stamp_ns, frame.width, frame.height, jpeg, frame.K)
             )
             self.counters.frames += 1
-            waiters = list(self._waiters)
-        for loop, event in waiters:
-            loop.call_soon_threadsafe(event.set)
+        self._wake()
 
     def update_lumens(self, tracks: LumenTracks) -> None:
         boxes = [[*map(float, t.box_xyxy), float(t.track_id)] for t in tracks.tracks]
         with self._lock:
             _remember(self._lumens, tracks.seq, boxes)
+        self._wake()
+
+    def _wake(self) -> None:
+        with self._lock:
+            waiters = list(self._waiters)
+        for loop, event in waiters:
+            loop.call_soon_threadsafe(event.set)
 
     def update_heading(self, heading: Heading, K: np.ndarray | None = None) -> None:
         with self._lock:
-            K = K if K is not None else (self._frame.K if self._frame else None)
+            K = K if K is not None else (self._frames[-1].K if self._frames else None)
             if K is not None:
                 _remember(self._vp, heading.seq, vanishing_point_px(heading, K))
+        self._wake()
 
     def update_state(self, state: FusedState) -> None:
         with self._lock:
@@ -137,8 +150,17 @@ class LiveFeed:
     # --- the web side ---------------------------------------------------------------------------
 
     def newest(self) -> LiveFrame | None:
+        """The newest recent frame with its lumens and heading, else with its lumens, else any."""
         with self._lock:
-            return self._frame
+            for ready in (
+                lambda f: f.seq in self._lumens and f.seq in self._vp,
+                lambda f: f.seq in self._lumens,
+                lambda f: True,
+            ):
+                frames = [f for f in self._frames if ready(f)]
+                if frames:
+                    return frames[-1]
+            return None
 
     def packet(self, frame: LiveFrame) -> bytes:
         """The frame as one WebSocket message: length, JSON header, JPEG."""
@@ -161,20 +183,26 @@ class LiveFeed:
         frame = self.newest()
         if frame is not None and frame.version > version:
             return frame
-        key = (asyncio.get_running_loop(), asyncio.Event())
+        loop = asyncio.get_running_loop()
+        deadline = loop.time() + timeout_s
+        key = (loop, asyncio.Event())
         with self._lock:
             self._waiters.add(key)
         try:
-            frame = self.newest()  # one may have come between the first look and the registration
-            if frame is None or frame.version <= version:
-                await asyncio.wait_for(key[1].wait(), timeout_s)
-                frame = self.newest()
+            while True:
+                key[1].clear()
+                frame = self.newest()  # one may have come between the first look and the registration
+                if frame is not None and frame.version > version:
+                    return frame
+                left = deadline - loop.time()
+                if left <= 0:
+                    return None
+                await asyncio.wait_for(key[1].wait(), left)
         except TimeoutError:
             return None
         finally:
             with self._lock:
                 self._waiters.discard(key)
-        return frame if frame is not None and frame.version > version else None
 
     def sent(self, frame: LiveFrame, last_version: int) -> None:
         """Count a frame sent to a client whose previous one was ``last_version``."""

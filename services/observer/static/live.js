@@ -32,7 +32,7 @@ const scene = new THREE.Scene();
 scene.background = new THREE.Color(0x151515);
 const camera = new THREE.PerspectiveCamera(50, 1, 0.1, 5000);
 camera.up.set(1, 0, 0); // world x is along the trachea, toward the lungs
-camera.position.set(-60, 80, 120);
+camera.position.set(-20, 25, 40);
 const controls = new OrbitControls(camera, renderer.domElement);
 scene.add(new THREE.AxesHelper(20));
 const MAX_POINTS = 20000;
@@ -57,7 +57,10 @@ function addPoint(p) {
   fused.geometry.attributes.position.needsUpdate = true;
   fused.geometry.setDrawRange(0, n + 1);
   stats.trajectoryPoints = n + 1;
+  // The view follows the tip, keeping the angle and distance the user chose.
+  const delta = new THREE.Vector3(p[0], p[1], p[2]).sub(tip.position);
   tip.position.set(p[0], p[1], p[2]);
+  camera.position.add(delta);
   controls.target.copy(tip.position);
 }
 function resize() {
@@ -171,7 +174,10 @@ async function onFrame(data) {
 
 function connect() {
   const scheme = location.protocol === "https:" ? "wss" : "ws";
-  const ws = new WebSocket(`${scheme}://${location.host}/live/ws`, token ? ["bearer", token] : []);
+  // A subprotocol is an HTTP token: one with "/", "+" or "=" goes in the query instead.
+  const asProtocol = token && /^[A-Za-z0-9\-._~]+$/.test(token);
+  const query = token && !asProtocol ? "?token=" + encodeURIComponent(token) : "";
+  const ws = new WebSocket(`${scheme}://${location.host}/live/ws${query}`, asProtocol ? ["bearer", token] : []);
   ws.binaryType = "arraybuffer";
   ws.onopen = () => ws.send("next");
   ws.onmessage = async (event) => {

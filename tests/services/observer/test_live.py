@@ -128,11 +128,29 @@ def test_frames_over_the_websocket_need_the_token_and_come_one_per_request():
             assert header["seq"] == 0 and header["lumens"][0][4] == 7.0
             for seq in range(1, 4):
                 feed.update_frame(_frame(seq))
+                feed.update_lumens(_lumens(seq))
             await ws.send("next")
             header, _jpeg = _unpack(await asyncio.wait_for(ws.recv(), 5))
             assert header["seq"] == 3  # the newest, not the next
             assert header["counters"]["clients"] == 1
+        async with websockets.connect(url + "?token=" + TOKEN) as ws:  # a token that is no subprotocol
+            await ws.send("next")
+            header, _jpeg = _unpack(await asyncio.wait_for(ws.recv(), 5))
+            assert header["seq"] == 3
 
     with _server(feed) as address:
         asyncio.run(scenario(address))
     assert feed.counters.skipped == 2 and feed.counters.clients == 0
+
+
+def test_the_frame_sent_is_the_newest_with_its_lumens_and_a_bare_one_when_no_detector_runs():
+    feed = LiveFeed()
+    for seq in range(3):
+        feed.update_frame(_frame(seq))
+    assert feed.newest().seq == 2  # no lumens at all yet: the newest, bare
+    feed.update_lumens(_lumens(1))
+    assert feed.newest().seq == 1  # frame 2's lumens are still on their way
+    feed.update_lumens(_lumens(2))
+    assert feed.newest().seq == 2
+    feed.update_heading(_heading(1))
+    assert feed.newest().seq == 1  # the newest with its vanishing point too

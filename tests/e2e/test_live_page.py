@@ -1,0 +1,116 @@
+"""The live page in a real browser (headless Chromium, driven by Playwright) against a live pipeline
+on ``sim:SEED``: refused without the token, a frame drawn within 2 s, the counter and the status
+moving, the trajectory in the 3D view, no console errors, and a screenshot kept as an artefact
+(``$BRONCHOVO_ARTEFACTS``, default ``test-artefacts/`` in the repository).
+
+Skipped, with the reason, where Chromium or Playwright is missing (``.ci/run`` installs both)."""
+
+import os
+import secrets
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import httpx
+import pytest
+
+from bronchovo.launcher import free_ports
+from tests.helpers import REPO, service_env, wait_until
+
+CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
+try:
+    from playwright.sync_api import sync_playwright
+except ImportError:  # pragma: no cover - the reason is given by the skip below
+    sync_playwright = None
+
+pytestmark = [
+    pytest.mark.e2e,
+    pytest.mark.skipif(CHROMIUM is None, reason="no chromium on this machine (Debian's chromium package)"),
+    pytest.mark.skipif(sync_playwright is None, reason="playwright is not installed (the dev extra)"),
+]
+
+# Chromium as root in a container, on a closed network, with software WebGL for three.js.
+CHROMIUM_ARGS = [
+    "--no-sandbox",
+    "--disable-gpu",
+    "--use-angle=swiftshader",
+    "--enable-unsafe-swiftshader",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--disable-sync",
+    "--no-first-run",
+    "--disable-quic",
+]
+
+
+@pytest.fixture(scope="module")
+def pipeline(tmp_path_factory):
+    """``bronchovo up --source sim:3`` at 10 fps with a token; (base URL, token) once a pose is served."""
+    logs = tmp_path_factory.mktemp("live-logs")
+    token = secrets.token_hex(16)
+    port = free_ports(1)[0]
+    env = service_env() | {"BRONCHOVO_API_TOKEN": token}
+    up = subprocess.Popen(
+        [
+            sys.executable, "-m", "bronchovo.cli", "up", "--source", "sim:3", "--sim-duration", "60",
+            "--rate", "10", "--http-port", str(port), "--scope", f"live{time.time_ns()}",
+            "--log-dir", str(logs),
+        ],
+        cwd=REPO, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+    )  # fmt: skip
+    base = f"http://127.0.0.1:{port}"
+
+    def serving() -> bool:
+        try:
+            return httpx.get(f"{base}/pose", headers={"Authorization": f"Bearer {token}"}).status_code == 200
+        except httpx.HTTPError:
+            return False
+
+    try:
+        assert wait_until(serving, 90), f"no pose within 90 s; logs in {logs}"
+        yield base, token
+    finally:
+        up.send_signal(signal.SIGINT)
+        try:
+            up.wait(30)
+        except subprocess.TimeoutExpired:
+            up.kill()
+
+
+def _artefacts() -> Path:
+    folder = Path(os.environ.get("BRONCHOVO_ARTEFACTS") or REPO / "test-artefacts")
+    folder.mkdir(parents=True, exist_ok=True)
+    return folder
+
+
+def test_the_live_page_draws_frames_status_and_trajectory_in_a_real_browser(pipeline):
+    base, token = pipeline
+    with sync_playwright() as p:
+        browser = p.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS, headless=True)
+        try:
+            page = browser.new_page(viewport={"width": 1100, "height": 800})
+            errors: list[str] = []
+            page.on("console", lambda m: errors.append(m.text) if m.type == "error" else None)
+            page.on("pageerror", lambda e: errors.append(str(e)))
+            assert page.goto(f"{base}/live").status == 401
+            errors.clear()  # the refusal itself is logged by the browser as a failed load
+            assert page.goto(f"{base}/live?token={token}").status == 200
+            assert "token=" not in page.url  # taken off the address bar once read
+            started = time.monotonic()
+            page.wait_for_function("window.bronchovoLive && window.bronchovoLive.shown > 0", timeout=2000)
+            first_frame_s = time.monotonic() - started
+            first_seq = page.evaluate("window.bronchovoLive.lastSeq")
+            page.wait_for_function(f"window.bronchovoLive.lastSeq > {first_seq} + 5", timeout=5000)
+            assert page.text_content("#frame-seq") != "-"
+            status = "document.querySelector('#status').textContent"
+            page.wait_for_function(f"['ok', 'degraded'].includes({status})")
+            page.wait_for_function("window.bronchovoLive.trajectoryPoints > 5", timeout=5000)
+            page.wait_for_function("document.querySelector('#services').textContent.includes('vo')")
+            page.screenshot(path=str(_artefacts() / "live_page.png"))
+            assert not errors, errors
+            assert first_frame_s < 2.0
+        finally:
+            browser.close()
