@@ -95,8 +95,8 @@ def test_the_live_page_draws_frames_status_and_trajectory_in_a_real_browser(pipe
             errors: list[str] = []
             page.on("console", lambda m: errors.append(m.text) if m.type == "error" else None)
             page.on("pageerror", lambda e: errors.append(str(e)))
-            assert page.goto(f"{base}/live").status == 401
-            errors.clear()  # the refusal itself is logged by the browser as a failed load
+            page.on("response", lambda r: errors.append(f"{r.status} {r.url}") if r.status >= 400 else None)
+            assert page.request.get(f"{base}/live").status == 401
             assert page.goto(f"{base}/live?token={token}").status == 200
             assert "token=" not in page.url  # taken off the address bar once read
             started = time.monotonic()
