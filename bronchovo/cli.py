@@ -56,6 +56,13 @@ def _add_up(sub) -> None:
     p.add_argument("--rate", default=None, help="source rate: orig, max or fps")
     p.add_argument("--max-frames", type=int, default=None, help="source stops after this many frames")
     p.add_argument("--http-port", type=int, default=8080, help="the observer's REST port (on 127.0.0.1)")
+    p.add_argument(
+        "--foxglove-port",
+        type=int,
+        default=None,
+        metavar="N",
+        help="the observer serves the recordings' Foxglove channels live on 127.0.0.1:N",
+    )
     p.add_argument("--vo-backend", default=None, help="the VO service's feature backend: orb, sift or flow")
     p.add_argument(
         "--loops", action="store_true", help="the VO closes loops on revisits (pose-graph corrected poses)"
@@ -152,6 +159,8 @@ def _cmd_up(args) -> int:
     only = tuple(s.strip() for s in args.only.split(",") if s.strip()) if args.only else None
     airway = _airway_for_up(args)
     observer_args = ["--http-port", str(args.http_port)]
+    if args.foxglove_port is not None:
+        observer_args += ["--foxglove-port", str(args.foxglove_port)]
     if airway:
         observer_args += ["--airway", airway]
     if args.target:
@@ -190,6 +199,7 @@ def _cmd_up(args) -> int:
         [c.name for c in commands],
         args.source,
         http_port=args.http_port,
+        foxglove_port=args.foxglove_port,
         listen_host=args.listen_host,
         ports=_port_range(args.port_base, only),
         folders=record_folder,

@@ -39,6 +39,7 @@ def check_up(
     *,
     http_host: str = "127.0.0.1",
     http_port: int | None = None,
+    foxglove_port: int | None = None,
     listen_host: str = "127.0.0.1",
     ports: list[int] | None = None,
     files: dict[str, str] | None = None,
@@ -66,6 +67,8 @@ def check_up(
             check_file(default_weights(name), f"{name} weights")
     if "observer" in services and http_port:
         check_port_free(http_host, http_port, "the observer's REST port (--http-port)")
+    if "observer" in services and foxglove_port:
+        check_port_free(http_host, foxglove_port, "the observer's Foxglove port (--foxglove-port)")
     for port in ports or ():
         check_port_free(listen_host, port, "a Zenoh port (--port-base)")
     for what, path in (files or {}).items():

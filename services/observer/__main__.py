@@ -7,6 +7,7 @@ address the observer refuses to start without one unless --http-no-auth is given
 
 from __future__ import annotations
 
+import contextlib
 import ipaddress
 import json
 import logging
@@ -43,6 +44,16 @@ def build_parser():
     parser.add_argument("--stale-after", type=float, default=defaults.stale_after_s, metavar="S")
     parser.add_argument("--http-host", default="127.0.0.1", help="REST bind address")
     parser.add_argument("--http-port", type=int, default=8080, help="REST port")
+    parser.add_argument(
+        "--foxglove-port",
+        type=int,
+        default=None,
+        metavar="N",
+        help="serve the recordings' Foxglove channels live on this port (foxglove-sdk); off by default",
+    )
+    parser.add_argument(
+        "--foxglove-host", default="127.0.0.1", help="where --foxglove-port binds (loopback by default)"
+    )
     parser.add_argument(
         "--no-live",
         action="store_true",
@@ -233,26 +244,42 @@ def make_run(args):
             core.offer_checkpoint(snapshot)
         writer = checkpoint.CheckpointWriter(checkpoint_file)
 
-    def run_with_rest(bus, stop):
-        if args.no_http:
-            return run(bus, core, trajectory, stop, writer)
-        from services.observer.api import create_app
+    def run_with_servers(bus, stop):
+        with contextlib.ExitStack() as servers:
+            viewers = []
+            if args.foxglove_port is not None:
+                viewers.append(foxglove_live(args))
+                servers.callback(viewers[-1].close)
+            if not args.no_http:
+                from services.observer.api import create_app
 
-        live = None if args.no_live else LiveFeed()
-        app = create_app(
-            trajectory,
-            lambda: health_report(bus, core, trajectory, writer),
-            stale_after_s=config.stale_after_s,
-            lost_after_s=config.lost_after_s,
-            token=token,
-            live=live,
-        )
-        if token:
-            log.info("observer REST requires a bearer token")
-        with RestServer(app, args.http_host, args.http_port):
-            run(bus, core, trajectory, stop, writer, live)
+                live = None if args.no_live else LiveFeed()
+                app = create_app(
+                    trajectory,
+                    lambda: health_report(bus, core, trajectory, writer),
+                    stale_after_s=config.stale_after_s,
+                    lost_after_s=config.lost_after_s,
+                    token=token,
+                    live=live,
+                )
+                if token:
+                    log.info("observer REST requires a bearer token")
+                servers.enter_context(RestServer(app, args.http_host, args.http_port))
+                viewers += [live] if live is not None else []
+            run(bus, core, trajectory, stop, writer, tuple(viewers))
 
-    return run_with_rest
+    return run_with_servers
+
+
+def foxglove_live(args):
+    """foxglove-sdk's WebSocket server on --foxglove-host:--foxglove-port, with the map if given."""
+    from services.observer.foxglove_live import FoxgloveLive
+    from shared.airway_map import AirwayMap
+
+    airway = AirwayMap.load(args.airway, surface=args.airway_surface) if args.airway else None
+    server = FoxgloveLive(args.foxglove_host, args.foxglove_port, airway)
+    log.info("observer: Foxglove live on ws://%s:%d", args.foxglove_host, server.port)
+    return server
 
 
 def main(argv: list[str] | None = None) -> int:

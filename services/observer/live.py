@@ -29,7 +29,7 @@ import threading
 import cv2
 import numpy as np
 
-from shared.messages import Frame, FrameEncoding, FusedState, Heading, LumenTracks
+from shared.messages import Frame, FrameEncoding, FusedState, Heading, LumenTracks, Message, Stream
 
 JPEG_QUALITY = 80  # for BGR8 frames only; JPEG frames are sent as the source encoded them
 OVERLAY_MEMORY = 32  # lumens and headings kept by seq, waiting for their frame (or it for them)
@@ -87,8 +87,11 @@ def state_summary(state: FusedState | None) -> dict | None:
 
 
 class LiveFeed:
-    """``update_frame/lumens/heading/state`` from the bus thread; ``packet()`` and ``wait_newer()``
-    from the web server's event loop."""
+    """``update(message)`` from the bus thread; ``packet()`` and ``wait_newer()`` from the web
+    server's event loop."""
+
+    NAME = "live"
+    STREAMS = (Stream.FRAME, Stream.LUMENS, Stream.HEADING, Stream.STATE)
 
     def __init__(self) -> None:
         self.counters = LiveCounters()
@@ -101,11 +104,15 @@ class LiveFeed:
 
     # --- the bus side ---------------------------------------------------------------------------
 
-    def update(self, message: Frame | LumenTracks) -> None:
+    def update(self, message: Message) -> None:
         if isinstance(message, Frame):
             self.update_frame(message)
-        else:
+        elif isinstance(message, LumenTracks):
             self.update_lumens(message)
+        elif isinstance(message, Heading):
+            self.update_heading(message)
+        elif isinstance(message, FusedState):
+            self.update_state(message)
 
     def update_frame(self, frame: Frame) -> None:
         if frame.encoding is FrameEncoding.JPEG:

@@ -5,18 +5,17 @@ from __future__ import annotations
 import logging
 import threading
 import time
+from typing import Protocol
 
 from services.observer.checkpoint import CheckpointWriter
 from services.observer.core import ObserverCore, TrajectoryLog, live_status
-from services.observer.live import LiveFeed
 from shared.bus import Bus
 from shared.errors import ConfigError
-from shared.messages import Stream
+from shared.messages import Message, Stream
 
 log = logging.getLogger(__name__)
 
 INPUT_STREAMS = (Stream.VO, Stream.HEADING, Stream.LOOMING)
-LIVE_STREAMS = (Stream.FRAME, Stream.LUMENS)  # what only the live page needs
 POLL_S = 0.02  # how often join timeouts are checked when nothing arrives
 REST_START_TIMEOUT_S = 10.0
 
@@ -45,52 +44,68 @@ def health_report(
     }
 
 
+class Viewer(Protocol):
+    """A display of the streams (the live page's feed, Foxglove live): given what it names, nothing
+    it does reaches the estimate."""
+
+    NAME: str  # its counters' name in /health
+    STREAMS: tuple[Stream, ...]
+    counters: object
+
+    def update(self, message: Message) -> None: ...
+
+
 def run(
     bus: Bus,
     core: ObserverCore,
     trajectory: TrajectoryLog,
     stop: threading.Event,
     checkpoint: CheckpointWriter | None = None,
-    live: LiveFeed | None = None,
+    viewers: tuple[Viewer, ...] = (),
 ) -> None:
     inboxes = {stream: bus.subscribe(stream) for stream in INPUT_STREAMS}
-    live_inboxes = {stream: bus.subscribe(stream) for stream in LIVE_STREAMS} if live else {}
+    wanted = {stream for viewer in viewers for stream in viewer.STREAMS}
+    # The observer's own output reaches the viewers as it is published, not over the bus.
+    extra = sorted(wanted - set(inboxes) - {Stream.STATE}, key=lambda s: s.value)
+    inboxes |= {stream: bus.subscribe(stream) for stream in extra}
+    by_stream = {stream: [v for v in viewers if stream in v.STREAMS] for stream in (*inboxes, Stream.STATE)}
     bus.serve_latest(Stream.STATE, trajectory.latest)
     bus.stats.attach("join", core.counters)
-    if live is not None:
-        bus.stats.attach("live", live.counters)
+    for viewer in viewers:
+        bus.stats.attach(viewer.NAME, viewer.counters)
     bus.announce()
+
+    def publish(states) -> None:
+        for state in states:
+            trajectory.append(state)
+            bus.publish(Stream.STATE, state)
+            _show(by_stream[Stream.STATE], state)
+
     while not stop.is_set():
         busy = False
         for stream, inbox in inboxes.items():
             while (item := inbox.pop()) is not None:
                 busy = True
-                message = bus.decode(stream, item)
+                message = bus.decode(stream, item)  # a JPEG frame's image is not decoded here
                 if message is not None:
                     with bus.guard(stream, message.seq):
-                        _publish(bus, trajectory, core.update(message), live)
-                        if live is not None and stream is Stream.HEADING:
-                            live.update_heading(message)
-        for stream, inbox in live_inboxes.items():
-            while (item := inbox.pop()) is not None:
-                busy = True
-                message = bus.decode(stream, item)  # a JPEG frame is passed on undecoded
-                if message is not None:
-                    with bus.guard(stream, message.seq):
-                        live.update(message)
-        _publish(bus, trajectory, core.poll(), live)
+                        if stream in INPUT_STREAMS:
+                            publish(core.update(message))
+                        _show(by_stream[stream], message)
+        publish(core.poll())
         if checkpoint is not None:
             checkpoint.maybe_write(core)
         if not busy:
             bus.wait(POLL_S)
 
 
-def _publish(bus: Bus, trajectory: TrajectoryLog, states, live: LiveFeed | None = None) -> None:
-    for state in states:
-        trajectory.append(state)
-        bus.publish(Stream.STATE, state)
-        if live is not None:
-            live.update_state(state)
+def _show(viewers: list[Viewer], message: Message) -> None:
+    for viewer in viewers:
+        try:
+            viewer.update(message)
+        except Exception:  # a display must never cost the estimate
+            log.warning("observer: %s could not show %s %d", type(viewer).__name__,
+                        message.STREAM.value, message.seq, exc_info=True)  # fmt: skip
 
 
 class RestServer:

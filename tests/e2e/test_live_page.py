@@ -1,10 +1,16 @@
-"""The live page in a real browser (headless Chromium, driven by Playwright) against a live pipeline
-on ``sim:SEED``: refused without the token, a frame drawn within 2 s, the counter and the status
-moving, the trajectory in the 3D view, no console errors, and a screenshot kept as an artefact
-(``$BRONCHOVO_ARTEFACTS``, default ``test-artefacts/`` in the repository).
+"""The live views of a running pipeline (``bronchovo up`` on ``sim:SEED``, with a token):
 
-Skipped, with the reason, where Chromium or Playwright is missing (``.ci/run`` installs both)."""
+- the live page in a real browser (headless Chromium, driven by Playwright): refused without the
+  token, a frame drawn within 2 s, the counter and the status moving, the trajectory in the 3D view,
+  no console errors, and a screenshot kept as an artefact (``$BRONCHOVO_ARTEFACTS``, default
+  ``test-artefacts/`` in the repository). Skipped, with the reason, where Chromium or Playwright is
+  missing (``.ci/run`` installs both);
+- Foxglove live (``--foxglove-port``): the recordings' channels advertised, and a subscription's
+  messages decode with the advertised schema."""
 
+import asyncio
+import base64
+import json
 import os
 import secrets
 import shutil
@@ -26,11 +32,7 @@ try:
 except ImportError:  # pragma: no cover - the reason is given by the skip below
     sync_playwright = None
 
-pytestmark = [
-    pytest.mark.e2e,
-    pytest.mark.skipif(CHROMIUM is None, reason="no chromium on this machine (Debian's chromium package)"),
-    pytest.mark.skipif(sync_playwright is None, reason="playwright is not installed (the dev extra)"),
-]
+pytestmark = pytest.mark.e2e
 
 # Chromium as root in a container, on a closed network, with software WebGL for three.js.
 CHROMIUM_ARGS = [
@@ -48,15 +50,17 @@ CHROMIUM_ARGS = [
 
 @pytest.fixture(scope="module")
 def pipeline(tmp_path_factory):
-    """``bronchovo up --source sim:3`` at 10 fps with a token; (base URL, token) once a pose is served."""
+    """``bronchovo up --source sim:3`` at 10 fps with a token and Foxglove live; (base URL, token,
+    Foxglove port) once a pose is served."""
     logs = tmp_path_factory.mktemp("live-logs")
     token = secrets.token_hex(16)
-    port = free_ports(1)[0]
+    port, foxglove_port = free_ports(2)
     env = service_env() | {"BRONCHOVO_API_TOKEN": token}
     up = subprocess.Popen(
         [
             sys.executable, "-m", "bronchovo.cli", "up", "--source", "sim:3", "--sim-duration", "60",
-            "--rate", "10", "--http-port", str(port), "--scope", f"live{time.time_ns()}",
+            "--rate", "10", "--http-port", str(port), "--foxglove-port", str(foxglove_port),
+            "--scope", f"live{time.time_ns()}",
             "--log-dir", str(logs),
         ],
         cwd=REPO, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
@@ -71,7 +75,7 @@ def pipeline(tmp_path_factory):
 
     try:
         assert wait_until(serving, 90), f"no pose within 90 s; logs in {logs}"
-        yield base, token
+        yield base, token, foxglove_port
     finally:
         up.send_signal(signal.SIGINT)
         try:
@@ -86,8 +90,10 @@ def _artefacts() -> Path:
     return folder
 
 
+@pytest.mark.skipif(CHROMIUM is None, reason="no chromium on this machine (Debian's chromium package)")
+@pytest.mark.skipif(sync_playwright is None, reason="playwright is not installed (the dev extra)")
 def test_the_live_page_draws_frames_status_and_trajectory_in_a_real_browser(pipeline):
-    base, token = pipeline
+    base, token, _foxglove_port = pipeline
     with sync_playwright() as p:
         browser = p.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS, headless=True)
         try:
@@ -114,3 +120,33 @@ def test_the_live_page_draws_frames_status_and_trajectory_in_a_real_browser(pipe
             assert first_frame_s < 2.0
         finally:
             browser.close()
+
+
+def test_foxglove_live_advertises_the_recordings_channels_and_a_subscription_decodes(pipeline):
+    import websockets
+    from mcap.records import Schema
+    from mcap_protobuf.decoder import DecoderFactory
+
+    _base, _token, foxglove_port = pipeline
+
+    async def scenario():
+        async with websockets.connect(
+            f"ws://127.0.0.1:{foxglove_port}", subprotocols=["foxglove.sdk.v1"]
+        ) as ws:
+            channels = {}
+            while {"/foxglove/camera", "/foxglove/lumens", "/foxglove/pose/fused"} - set(channels):
+                message = json.loads(await asyncio.wait_for(ws.recv(), 10))
+                if message["op"] == "advertise":
+                    channels |= {c["topic"]: c for c in message["channels"]}
+            fused = channels["/foxglove/pose/fused"]
+            await ws.send(
+                json.dumps({"op": "subscribe", "subscriptions": [{"id": 1, "channelId": fused["id"]}]})
+            )
+            while not isinstance(message := await asyncio.wait_for(ws.recv(), 10), bytes) or message[0] != 1:
+                pass
+            data = base64.b64decode(fused["schema"])
+            schema = Schema(id=1, name=fused["schemaName"], encoding="protobuf", data=data)
+            pose = DecoderFactory().decoder_for("protobuf", schema)(message[13:])
+            assert pose.frame_id == "world" and abs(pose.pose.orientation.w) <= 1.0
+
+    asyncio.run(scenario())
