@@ -253,7 +253,7 @@ def make_run(args):
             if not args.no_http:
                 from services.observer.api import create_app
 
-                live = None if args.no_live else LiveFeed()
+                live = None if args.no_live else LiveFeed(load_airway(args))
                 app = create_app(
                     trajectory,
                     lambda: health_report(bus, core, trajectory, writer),
@@ -271,13 +271,20 @@ def make_run(args):
     return run_with_servers
 
 
+def load_airway(args):
+    """The airway map for the displays (the estimator loads its own); None without --airway."""
+    if not args.airway:
+        return None
+    from shared.airway_map import AirwayMap
+
+    return AirwayMap.load(args.airway, surface=args.airway_surface)
+
+
 def foxglove_live(args):
     """foxglove-sdk's WebSocket server on --foxglove-host:--foxglove-port, with the map if given."""
     from services.observer.foxglove_live import FoxgloveLive
-    from shared.airway_map import AirwayMap
 
-    airway = AirwayMap.load(args.airway, surface=args.airway_surface) if args.airway else None
-    server = FoxgloveLive(args.foxglove_host, args.foxglove_port, airway)
+    server = FoxgloveLive(args.foxglove_host, args.foxglove_port, load_airway(args))
     log.info("observer: Foxglove live on ws://%s:%d", args.foxglove_host, server.port)
     return server
 

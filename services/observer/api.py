@@ -34,6 +34,7 @@ from shared.messages import FusedState, MapPose
 
 NO_STATE = "no fused state yet: the observer has not received a frame's measurements"
 UNAUTHORIZED = "missing or wrong bearer token"
+NO_MAP = "no airway map: the observer runs without --airway"
 INT64_MAX = 2**63 - 1  # stamps are int64 nanoseconds
 STATIC = Path(__file__).resolve().parent / "static"  # the live page and its vendored three.js
 WAIT_FRAME_S = 1.0  # a live client waiting this long for a frame waits again (and notices a close)
@@ -212,11 +213,11 @@ def create_app(
         return health()
 
     if live is not None:
-        _add_live_page(app, live, token, refused)
+        _add_live_page(app, live, token, deps, refused)
     return app
 
 
-def _add_live_page(app: FastAPI, live: LiveFeed, token: str | None, refused: dict) -> None:
+def _add_live_page(app: FastAPI, live: LiveFeed, token: str | None, deps: list, refused: dict) -> None:
     """``/live``: the page, which a browser opens as ``/live?token=...`` (it cannot send a bearer
     header when it navigates); ``/live/ws``: its frames, the token as the WebSocket's second
     subprotocol after ``bearer`` (nor on a WebSocket) or as ``?token=``; ``/live/assets``: its
@@ -238,6 +239,14 @@ def _add_live_page(app: FastAPI, live: LiveFeed, token: str | None, refused: dic
         ):
             raise HTTPException(status_code=401, detail=UNAUTHORIZED, headers={"WWW-Authenticate": "Bearer"})
         return FileResponse(STATIC / "live.html", media_type="text/html")
+
+    @app.get("/live/airway", dependencies=deps, responses={**refused, 404: {"description": NO_MAP}})
+    def live_airway() -> dict:
+        """The airway map's centrelines (map frame, mm) that the live page draws."""
+        lines = live.airway_lines()
+        if lines is None:
+            raise HTTPException(status_code=404, detail=NO_MAP)
+        return lines
 
     app.mount("/live/assets", StaticFiles(directory=STATIC), name="live-assets")
 

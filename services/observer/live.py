@@ -29,7 +29,17 @@ import threading
 import cv2
 import numpy as np
 
-from shared.messages import Frame, FrameEncoding, FusedState, Heading, LumenTracks, Message, Stream
+from shared.messages import (
+    Frame,
+    FrameEncoding,
+    FusedState,
+    Heading,
+    LumenTracks,
+    Message,
+    Stream,
+    TruthPose,
+    VoPose,
+)
 
 JPEG_QUALITY = 80  # for BGR8 frames only; JPEG frames are sent as the source encoded them
 OVERLAY_MEMORY = 32  # lumens and headings kept by seq, waiting for their frame (or it for them)
@@ -91,10 +101,13 @@ class LiveFeed:
     server's event loop."""
 
     NAME = "live"
-    STREAMS = (Stream.FRAME, Stream.LUMENS, Stream.HEADING, Stream.STATE)
+    # The VO's pose and the truth (a simulator's) are drawn beside the fused one; nothing else.
+    STREAMS = (Stream.FRAME, Stream.LUMENS, Stream.HEADING, Stream.STATE, Stream.VO, Stream.TRUTH)
 
-    def __init__(self) -> None:
+    def __init__(self, airway=None) -> None:
+        self.airway = airway  # an AirwayMap: the page draws it, and the tip in its frame
         self.counters = LiveCounters()
+        self._positions: dict[str, list[float]] = {}  # the newest VO and true positions, world mm
         self._lock = threading.Lock()
         self._frames: collections.deque[LiveFrame] = collections.deque(maxlen=FRAME_MEMORY)
         self._lumens: dict[int, list[list[float]]] = {}
@@ -113,6 +126,10 @@ class LiveFeed:
             self.update_heading(message)
         elif isinstance(message, FusedState):
             self.update_state(message)
+        elif isinstance(message, (VoPose, TruthPose)):
+            with self._lock:
+                key = "vo" if isinstance(message, VoPose) else "truth"
+                self._positions[key] = [float(x) for x in message.T_world_cam[:3, 3]]
 
     def update_frame(self, frame: Frame) -> None:
         if frame.encoding is FrameEncoding.JPEG:
@@ -180,6 +197,8 @@ class LiveFeed:
                 "lumens": self._lumens.get(frame.seq),  # [x1, y1, x2, y2, track id] each; None: not yet
                 "vanishing_point_px": self._vp.get(frame.seq),
                 "state": state_summary(self._state),
+                "vo_position_mm": self._positions.get("vo"),
+                "truth_position_mm": self._positions.get("truth"),
                 "counters": dataclasses.asdict(self.counters),
             }
         text = json.dumps(header).encode()
@@ -210,6 +229,16 @@ class LiveFeed:
         finally:
             with self._lock:
                 self._waiters.discard(key)
+
+    def airway_lines(self) -> dict | None:
+        """The map's centrelines for the page's 3D view (map frame, mm); None without a map."""
+        if self.airway is None:
+            return None
+        return {
+            "branches": [
+                {"label": b.label, "points_mm": np.round(b.points_mm, 2).tolist()} for b in self.airway
+            ]
+        }
 
     def sent(self, frame: LiveFrame, last_version: int) -> None:
         """Count a frame sent to a client whose previous one was ``last_version``."""

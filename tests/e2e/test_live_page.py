@@ -60,7 +60,7 @@ def pipeline(tmp_path_factory):
         [
             sys.executable, "-m", "bronchovo.cli", "up", "--source", "sim:3", "--sim-duration", "60",
             "--rate", "10", "--http-port", str(port), "--foxglove-port", str(foxglove_port),
-            "--scope", f"live{time.time_ns()}",
+            "--airway", "sim", "--scope", f"live{time.time_ns()}",
             "--log-dir", str(logs),
         ],
         cwd=REPO, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
@@ -114,6 +114,8 @@ def test_the_live_page_draws_frames_status_and_trajectory_in_a_real_browser(pipe
             status = "document.querySelector('#status').textContent"
             page.wait_for_function(f"['ok', 'degraded'].includes({status})")
             page.wait_for_function("window.bronchovoLive.trajectoryPoints > 5", timeout=5000)
+            assert page.evaluate("window.bronchovoLive.airwayBranches") > 10  # the map, in 3D
+            page.wait_for_function("document.querySelector('#branch').textContent.includes('%')")
             page.wait_for_function("document.querySelector('#services').textContent.includes('vo')")
             page.screenshot(path=str(_artefacts() / "live_page.png"))
             assert not errors, errors

@@ -45,18 +45,42 @@ function trajectoryLine(color) {
   scene.add(line);
   return line;
 }
+// With an airway map the view is the map's frame: the airway and the tip in it. Without one it is
+// the VO's world: the fused path (blue), the VO's (grey) and the truth's (green) when there is one.
 const fused = trajectoryLine(0x40c0ff);
-const tip = new THREE.Mesh(new THREE.SphereGeometry(1.5), new THREE.MeshBasicMaterial({ color: 0xffa040 }));
+const voLine = trajectoryLine(0x909090);
+const truthLine = trajectoryLine(0x40ff80);
+const tip = new THREE.Mesh(new THREE.SphereGeometry(1.0), new THREE.MeshBasicMaterial({ color: 0xffa040 }));
 scene.add(tip);
 let lastSeq = -1;
+let inMap = false;
 stats.trajectoryPoints = 0;
+stats.airwayBranches = 0;
+function extend(line, p) {
+  const n = line.geometry.drawRange.count;
+  if (n >= MAX_POINTS || !p) return n;
+  line.geometry.attributes.position.setXYZ(n, p[0], p[1], p[2]);
+  line.geometry.attributes.position.needsUpdate = true;
+  line.geometry.setDrawRange(0, n + 1);
+  return n + 1;
+}
+async function loadAirway() {
+  const r = await fetch("/live/airway", { headers: authHeaders });
+  if (!r.ok) return; // 404: no map
+  const airway = await r.json();
+  const material = new THREE.LineBasicMaterial({ color: 0x8080a0 });
+  for (const b of airway.branches) {
+    const points = b.points_mm.map(([x, y, z]) => new THREE.Vector3(x, y, z));
+    scene.add(new THREE.Line(new THREE.BufferGeometry().setFromPoints(points), material));
+  }
+  stats.airwayBranches = airway.branches.length;
+  inMap = true;
+  fused.geometry.setDrawRange(0, 0); // any points so far were in the world frame
+  stats.trajectoryPoints = 0;
+}
+loadAirway();
 function addPoint(p) {
-  const n = stats.trajectoryPoints;
-  if (n >= MAX_POINTS) return;
-  fused.geometry.attributes.position.setXYZ(n, p[0], p[1], p[2]);
-  fused.geometry.attributes.position.needsUpdate = true;
-  fused.geometry.setDrawRange(0, n + 1);
-  stats.trajectoryPoints = n + 1;
+  stats.trajectoryPoints = extend(fused, p);
   // The view follows the tip, keeping the angle and distance the user chose.
   const delta = new THREE.Vector3(p[0], p[1], p[2]).sub(tip.position);
   tip.position.set(p[0], p[1], p[2]);
@@ -129,7 +153,7 @@ function showState(state) {
   $("pose-age").textContent = (Date.now() - state.stamp_ns / 1e6).toFixed(0);
   if (state.seq !== lastSeq) {
     lastSeq = state.seq;
-    const p = state.map ? state.map.position_mm : state.position_mm;
+    const p = inMap && state.map ? state.map.position_mm : state.position_mm;
     addPoint(p);
     if (lastPos) insertion += Math.hypot(p[0] - lastPos[0], p[1] - lastPos[1], p[2] - lastPos[2]) * Math.sign(state.speed_mm_s || 1);
     lastPos = p;
@@ -170,6 +194,10 @@ async function onFrame(data) {
     $("rate").textContent = ((stats.arrivals.length - 1) / span).toFixed(1);
   }
   showState(header.state);
+  if (!inMap) {
+    extend(voLine, header.vo_position_mm);
+    extend(truthLine, header.truth_position_mm);
+  }
 }
 
 function connect() {

@@ -154,3 +154,23 @@ def test_the_frame_sent_is_the_newest_with_its_lumens_and_a_bare_one_when_no_det
     assert feed.newest().seq == 2
     feed.update_heading(_heading(1))
     assert feed.newest().seq == 1  # the newest with its vanishing point too
+
+
+def test_the_header_has_the_vo_and_true_positions_and_the_map_is_served_to_the_page():
+    from shared.airway_map import AirwayMap
+    from sim.tree import TreeParams, generate_tree
+    from tests.services.observer.test_observer_core import _vo
+
+    feed = LiveFeed(AirwayMap.from_tree(generate_tree(3, TreeParams(generations=3))))
+    feed.update(_frame(0))
+    feed.update(_vo(0))
+    header, _jpeg = _unpack(feed.packet(feed.newest()))
+    assert header["vo_position_mm"] is not None and header["truth_position_mm"] is None
+    lines = feed.airway_lines()
+    assert len(lines["branches"]) == len(feed.airway) and len(lines["branches"][0]["points_mm"][0]) == 3
+    with _server(feed) as address, httpx.Client(base_url=address) as client:
+        assert client.get("/live/airway").status_code == 401
+        got = client.get("/live/airway", headers={"Authorization": f"Bearer {TOKEN}"})
+        assert got.status_code == 200 and got.json() == lines
+    with _server(LiveFeed(), token=None) as address, httpx.Client(base_url=address) as client:
+        assert client.get("/live/airway").status_code == 404
