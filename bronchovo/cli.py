@@ -333,6 +333,15 @@ def _add_bench(sub) -> None:
     su.add_argument("--rate", type=float, default=10.0, help="source rate, fps")
     su.add_argument("--timeout", type=float, default=60.0, help="seconds to wait for the first pose")
     su.add_argument("--json", default=None, metavar="FILE")
+    lv = verbs.add_parser(
+        "live",
+        help="the live page's cost to the observer, frames and latency in a real browser, a slow client",
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    )
+    lv.add_argument("--rate", type=float, default=10.0, help="camera rate, fps")
+    lv.add_argument("--duration", type=float, default=20.0, help="seconds of video per run")
+    lv.add_argument("--slow-client-ms", type=float, default=300.0, help="the slow client's time per frame")
+    lv.add_argument("--json", default=None, metavar="FILE")
     fd = verbs.add_parser(
         "faults",
         help="kill -9 each service in turn during a live run: detection, restart and recovery times",
@@ -417,6 +426,10 @@ def _cmd_bench(args) -> int:
         from evaluation.bench_startup import main as bench
 
         return bench(args.runs, args.seed, args.size, args.rate, args.timeout, args.json)
+    if args.bench_verb == "live":
+        from evaluation.bench_live import main as bench
+
+        return bench(args.rate, args.duration, args.slow_client_ms, args.json)
     if args.bench_verb == "faults":
         from evaluation.fault_drill import main as bench
 

@@ -265,7 +265,9 @@ def make_run(args):
                 if token:
                     log.info("observer REST requires a bearer token")
                 servers.enter_context(RestServer(app, args.http_host, args.http_port))
-                viewers += [live] if live is not None else []
+                if live is not None:
+                    viewers.append(live)
+                    servers.callback(live.close)  # before the server stops: its clients are let go
             run(bus, core, trajectory, stop, writer, tuple(viewers))
 
     return run_with_servers

@@ -263,14 +263,17 @@ def _add_live_page(app: FastAPI, live: LiveFeed, token: str | None, deps: list, 
         live.client(+1)
         last = 0
         try:
-            while True:
+            while not live.closed:
                 await ws.receive_text()  # the page asks for one frame at a time: its backpressure
                 frame = None
-                while frame is None:
+                while frame is None and not live.closed:
                     frame = await live.wait_newer(last, WAIT_FRAME_S)
+                if frame is None:
+                    break
                 await ws.send_bytes(live.packet(frame))
                 live.sent(frame, last)
                 last = frame.version
+            await ws.close(code=1001)  # going away: the observer stops
         except WebSocketDisconnect:
             pass
         finally:

@@ -114,6 +114,7 @@ class LiveFeed:
         self._vp: dict[int, list[float] | None] = {}
         self._state: FusedState | None = None
         self._waiters: set[tuple[asyncio.AbstractEventLoop, asyncio.Event]] = set()
+        self.closed = False  # the observer is stopping: clients are let go
 
     # --- the bus side ---------------------------------------------------------------------------
 
@@ -152,6 +153,11 @@ class LiveFeed:
         boxes = [[*map(float, t.box_xyxy), float(t.track_id)] for t in tracks.tracks]
         with self._lock:
             _remember(self._lumens, tracks.seq, boxes)
+        self._wake()
+
+    def close(self) -> None:
+        """Let every waiting client go (its wait returns None), so that the server can stop."""
+        self.closed = True
         self._wake()
 
     def _wake(self) -> None:
@@ -215,7 +221,7 @@ class LiveFeed:
         with self._lock:
             self._waiters.add(key)
         try:
-            while True:
+            while not self.closed:
                 key[1].clear()
                 frame = self.newest()  # one may have come between the first look and the registration
                 if frame is not None and frame.version > version:
@@ -224,6 +230,7 @@ class LiveFeed:
                 if left <= 0:
                     return None
                 await asyncio.wait_for(key[1].wait(), left)
+            return None
         except TimeoutError:
             return None
         finally:

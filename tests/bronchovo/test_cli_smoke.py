@@ -33,6 +33,7 @@ of this module). ``test_every_verb_is_named_in_this_table`` fails on a verb miss
 | `bench ablation` | test_bench_ablation_prints_the_fused_ate_with_each_oracle |
 | `bench speed` | test_bench_speed_prints_fps_latency_per_stage_and_processes |
 | `bench startup` | test_bench_startup_prints_each_services_liveliness_and_the_first_pose |
+| `bench live` | test_bench_live_prints_the_pages_cost_frames_latency_and_the_slow_client |
 | `bench faults` | tests/e2e/test_faults.py::test_each_killed_service_is_restarted_and_the_pipeline_resumes |
 | `bench two-host` | tests/e2e/test_two_host.py::test_the_pipeline_works_across_the_link |
 | `bench observer` | test_bench_observer_prints_each_presets_rmse_and_the_update_cost |
@@ -60,6 +61,7 @@ import numpy as np
 import pytest
 
 from bronchovo.cli import build_parser
+from evaluation.browser import playwright_missing
 from shared.calibration import Board
 from shared.camera import Intrinsics
 from tests.calibration_helpers import render_board_views, write_views
@@ -466,3 +468,14 @@ def test_bench_startup_prints_each_services_liveliness_and_the_first_pose(tmp_pa
     (r,) = json.loads((tmp_path / "s.json").read_text())
     assert set(r["alive_s"]) == {"source", "detector", "depth", "vo", "observer"}
     assert 0 < r["first_frame_s"] <= r["first_pose_s"] < 120
+
+
+@pytest.mark.skipif(playwright_missing() is not None, reason=str(playwright_missing()))
+def test_bench_live_prints_the_pages_cost_frames_latency_and_the_slow_client(tmp_path):
+    out = bronchovo("bench", "live", "--duration", "8", "--json", str(tmp_path / "l.json"))
+    assert re.search(rf"observer CPU: {NUMBER} cores without the page, {NUMBER} with a browser", out)
+    assert re.search(rf"frames drawn in the browser: {NUMBER} fps, \d+% of the camera's", out)
+    assert re.search(rf"capture to screen, in the browser: p50 {NUMBER} / p95 {NUMBER} ms over \d+", out)
+    assert re.search(r"a slow client \(300 ms a frame\) got \d+ frames; /health counts \d+ frames", out)
+    r = json.loads((tmp_path / "l.json").read_text())
+    assert r["with_page"]["browser"]["shown"] > 0 and r["with_page"]["slow_client_frames"] > 0

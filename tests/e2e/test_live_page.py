@@ -13,7 +13,6 @@ import base64
 import json
 import os
 import secrets
-import shutil
 import signal
 import subprocess
 import sys
@@ -24,28 +23,10 @@ import httpx
 import pytest
 
 from bronchovo.launcher import free_ports
+from evaluation.browser import launch, playwright_missing
 from tests.helpers import REPO, service_env, wait_until
 
-CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
-try:
-    from playwright.sync_api import sync_playwright
-except ImportError:  # pragma: no cover - the reason is given by the skip below
-    sync_playwright = None
-
 pytestmark = pytest.mark.e2e
-
-# Chromium as root in a container, on a closed network, with software WebGL for three.js.
-CHROMIUM_ARGS = [
-    "--no-sandbox",
-    "--disable-gpu",
-    "--use-angle=swiftshader",
-    "--enable-unsafe-swiftshader",
-    "--disable-background-networking",
-    "--disable-component-update",
-    "--disable-sync",
-    "--no-first-run",
-    "--disable-quic",
-]
 
 
 @pytest.fixture(scope="module")
@@ -90,12 +71,13 @@ def _artefacts() -> Path:
     return folder
 
 
-@pytest.mark.skipif(CHROMIUM is None, reason="no chromium on this machine (Debian's chromium package)")
-@pytest.mark.skipif(sync_playwright is None, reason="playwright is not installed (the dev extra)")
+@pytest.mark.skipif(playwright_missing() is not None, reason=str(playwright_missing()))
 def test_the_live_page_draws_frames_status_and_trajectory_in_a_real_browser(pipeline):
+    from playwright.sync_api import sync_playwright
+
     base, token, _foxglove_port = pipeline
     with sync_playwright() as p:
-        browser = p.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS, headless=True)
+        browser = launch(p)
         try:
             page = browser.new_page(viewport={"width": 1100, "height": 800})
             errors: list[str] = []

@@ -35,6 +35,19 @@ camera.up.set(1, 0, 0); // world x is along the trachea, toward the lungs
 camera.position.set(-20, 25, 40);
 const controls = new OrbitControls(camera, renderer.domElement);
 scene.add(new THREE.AxesHelper(20));
+// Drawn when something changed, not at the display's rate: in software WebGL (a cart PC without a
+// GPU, or a headless browser) a continuous render loop costs the CPU the pipeline needs.
+let renderPending = false;
+function requestRender() {
+  if (renderPending) return;
+  renderPending = true;
+  requestAnimationFrame(() => {
+    renderPending = false;
+    renderer.render(scene, camera);
+  });
+}
+controls.addEventListener("change", requestRender);
+requestRender();
 const MAX_POINTS = 20000;
 function trajectoryLine(color) {
   const geometry = new THREE.BufferGeometry();
@@ -74,6 +87,7 @@ async function loadAirway() {
     scene.add(new THREE.Line(new THREE.BufferGeometry().setFromPoints(points), material));
   }
   stats.airwayBranches = airway.branches.length;
+  requestRender();
   inMap = true;
   fused.geometry.setDrawRange(0, 0); // any points so far were in the world frame
   stats.trajectoryPoints = 0;
@@ -86,20 +100,18 @@ function addPoint(p) {
   tip.position.set(p[0], p[1], p[2]);
   camera.position.add(delta);
   controls.target.copy(tip.position);
+  controls.update();
+  requestRender();
 }
 function resize() {
   const w = sceneEl.clientWidth, h = Math.max(320, sceneEl.clientHeight);
   renderer.setSize(w, h);
   camera.aspect = w / h;
   camera.updateProjectionMatrix();
+  requestRender();
 }
 window.addEventListener("resize", resize);
 resize();
-(function animate() {
-  controls.update();
-  renderer.render(scene, camera);
-  requestAnimationFrame(animate);
-})();
 
 // --- speed and insertion over the last minute --------------------------------------------------
 const history60 = []; // [t_s, speed_mm_s, insertion_mm]

@@ -174,3 +174,15 @@ def test_the_header_has_the_vo_and_true_positions_and_the_map_is_served_to_the_p
         assert got.status_code == 200 and got.json() == lines
     with _server(LiveFeed(), token=None) as address, httpx.Client(base_url=address) as client:
         assert client.get("/live/airway").status_code == 404
+
+
+def test_a_closed_feed_lets_a_waiting_client_go_at_once():
+    feed = LiveFeed()
+
+    async def scenario():
+        waiting = asyncio.create_task(feed.wait_newer(0, timeout_s=30.0))
+        await asyncio.sleep(0.05)
+        feed.close()
+        return await asyncio.wait_for(waiting, 1.0)
+
+    assert asyncio.run(scenario()) is None

@@ -1,0 +1,214 @@
+"""``bronchovo bench live``: what the live page costs and delivers, on the live pipeline.
+
+Two runs of the same pre-rendered fly-through at the camera rate, every service its own process:
+
+1. the observer with ``--no-live``: its CPU without the page;
+2. the observer with the page, one headless Chromium (Playwright) showing it for the whole run,
+   and one slow WebSocket client that asks for a frame only every ``--slow-client-ms``.
+
+It prints the observer's CPU in both (the page's cost, target at most 5 % of a core at 10 fps),
+the frames the browser drew against the camera's (target at least 95 %), the latency from each
+frame's capture stamp to its drawing, measured in the browser (target p95 at most 150 ms), and
+what the slow client did to the pipeline: the frames it skipped, counted in ``/health``, and the
+fused rate, which must not fall.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+
+from bronchovo import launcher
+from evaluation.bench_speed import SEED, ProcessSampler, prerender
+from evaluation.browser import launch, playwright_missing
+from services.recorder.reading import iter_recorded
+from shared.messages import Stream
+
+TARGETS = {"observer_cpu_delta": 0.05, "frames_shown": 0.95, "latency_p95_ms": 150.0}
+
+
+def _wait_for_pose(port: int, timeout_s: float) -> bool:
+    import httpx
+
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        try:
+            if httpx.get(f"http://127.0.0.1:{port}/pose", timeout=1.0).status_code == 200:
+                return True
+        except httpx.HTTPError:
+            pass
+        time.sleep(0.1)
+    return False
+
+
+class LiveClients:
+    """A browser on the page and a slow WebSocket client, each in a thread of its own, for the run."""
+
+    def __init__(self, port: int, slow_client_ms: float) -> None:
+        self.port = port
+        self.slow_client_ms = slow_client_ms
+        self.browser: dict = {}
+        self.slow: dict = {"frames": 0}
+        self.health: dict = {}
+        self._stop = threading.Event()
+        self._threads = [
+            threading.Thread(target=self._browse, daemon=True),
+            threading.Thread(target=lambda: asyncio.run(self._slow_client()), daemon=True),
+        ]
+
+    def start(self) -> None:
+        for thread in self._threads:
+            thread.start()
+
+    def stop(self) -> None:
+        self._stop.set()
+        for thread in self._threads:
+            thread.join(30)
+
+    def _browse(self) -> None:
+        from playwright.sync_api import sync_playwright
+
+        if not _wait_for_pose(self.port, 60):
+            return
+        with sync_playwright() as p:
+            browser = launch(p)
+            page = browser.new_page(viewport={"width": 1100, "height": 800})
+            page.goto(f"http://127.0.0.1:{self.port}/live")
+            first = None  # (monotonic s, frames drawn) at the first look with a frame drawn
+            while not self._stop.wait(0.5):
+                stats = page.evaluate("window.bronchovoLive ? {shown: window.bronchovoLive.shown, "
+                                      "latencies: window.bronchovoLive.latencies} : null")  # fmt: skip
+                now = time.monotonic()
+                if stats and stats["shown"]:
+                    first = first or (now, stats["shown"])
+                    span_s = now - first[0]
+                    drawn_fps = (stats["shown"] - first[1]) / span_s if span_s > 0 else 0.0
+                    self.browser = {"shown": stats["shown"], "latencies_ms": stats["latencies"],
+                                    "drawn_fps": drawn_fps, "seconds": span_s}  # fmt: skip
+                try:
+                    import httpx
+
+                    self.health = httpx.get(f"http://127.0.0.1:{self.port}/health", timeout=2.0).json()
+                except (httpx.HTTPError, ValueError):
+                    pass
+            browser.close()
+
+    async def _slow_client(self) -> None:
+        import websockets
+
+        if not await asyncio.to_thread(_wait_for_pose, self.port, 60):
+            return
+        try:
+            async with websockets.connect(f"ws://127.0.0.1:{self.port}/live/ws") as ws:
+                while not self._stop.is_set():
+                    await ws.send("next")
+                    await asyncio.wait_for(ws.recv(), 10)
+                    self.slow["frames"] += 1
+                    await asyncio.sleep(self.slow_client_ms / 1000)
+        except websockets.exceptions.ConnectionClosed:
+            pass  # the run ended and the observer let its clients go
+
+
+def run_once(
+    folder: Path, rate: float, duration_s: float, work_dir: Path, page: bool, slow_ms: float
+) -> dict:
+    port = launcher.free_ports(1)[0]
+    recording = work_dir / f"live_{'page' if page else 'none'}.mcap"
+    observer_args = ("--http-port", str(port)) + (() if page else ("--no-live",))
+    commands = launcher.plan(
+        f"images:{folder / 'frames'}",
+        None,
+        str(recording),
+        scope=f"live{time.time_ns()}",
+        source_args=(
+            "--rate",
+            f"{rate:g}",
+            "--intrinsics",
+            str(folder / "intrinsics.json"),
+            "--max-frames",
+            str(int(duration_s * rate)),
+        ),  # fmt: skip
+        service_args={"observer": observer_args},
+    )
+    sampler = ProcessSampler()
+    clients = LiveClients(port, slow_ms) if page else None
+
+    def started(pids):
+        sampler.start(pids)
+        if clients is not None:
+            clients.start()
+
+    code = launcher.run(commands, None, str(work_dir / f"logs_{'page' if page else 'none'}"), started=started)
+    if clients is not None:
+        clients.stop()
+    states = [
+        publish_ns for _k, stream, _p, _l, publish_ns in iter_recorded(recording) if stream is Stream.STATE
+    ]
+    span_s = (states[-1] - states[0]) / 1e9 if len(states) > 1 else 0.0
+    out = {
+        "exit_code": code,
+        "observer_cores": sampler.stop().get("observer", {}).get("cpu_cores"),
+        "fused_fps": (len(states) - 1) / span_s if span_s else 0.0,
+    }
+    if clients is not None:
+        out["browser"] = clients.browser
+        out["slow_client_frames"] = clients.slow["frames"]
+        counters = ((clients.health.get("services", {}).get("observer") or {}).get("stats") or {}).get(
+            "counters", {}
+        )
+        out["live_counters"] = counters.get("live")
+    return out
+
+
+def main(rate: float, duration_s: float, slow_client_ms: float, json_path: str | None) -> int:
+    missing = playwright_missing()
+    if missing:
+        print(f"bench live: {missing}")
+        return 1
+    with tempfile.TemporaryDirectory(prefix="bronchovo-live-") as tmp:
+        folder = prerender(SEED, duration_s, rate, "256x256", Path(tmp))
+        without = run_once(folder, rate, duration_s, Path(tmp), page=False, slow_ms=slow_client_ms)
+        with_page = run_once(folder, rate, duration_s, Path(tmp), page=True, slow_ms=slow_client_ms)
+    browser = with_page.get("browser") or {}
+    latencies = np.asarray(browser.get("latencies_ms") or [np.nan], dtype=float)
+    p50, p95 = (float(v) for v in np.nanpercentile(latencies, [50, 95]))
+    drawn_fps = browser.get("drawn_fps", 0.0)
+    share = drawn_fps / rate
+    delta = (with_page["observer_cores"] or 0.0) - (without["observer_cores"] or 0.0)
+    counters = with_page.get("live_counters") or {}
+    print(
+        f"bench live: {duration_s:g} s of pre-rendered 256x256 frames at {rate:g} fps, "
+        "each service its own process"
+    )
+    print(
+        f"  observer CPU: {without['observer_cores']:.3f} cores without the page, "
+        f"{with_page['observer_cores']:.3f} with a browser and a slow client: {delta:+.3f} "
+        f"(target <= +{TARGETS['observer_cpu_delta']:.2f}: {_met(delta <= TARGETS['observer_cpu_delta'])})"
+    )
+    print(
+        f"  frames drawn in the browser: {drawn_fps:.1f} fps, {share:.0%} of the camera's "
+        f"(target >= {TARGETS['frames_shown']:.0%}: {_met(share >= TARGETS['frames_shown'])})"
+    )
+    print(
+        f"  capture to screen, in the browser: p50 {p50:.0f} / p95 {p95:.0f} ms over {len(latencies)} frames "
+        f"(target p95 <= {TARGETS['latency_p95_ms']:.0f}: {_met(p95 <= TARGETS['latency_p95_ms'])})"
+    )
+    print(
+        f"  a slow client ({slow_client_ms:g} ms a frame) got {with_page.get('slow_client_frames', 0)} "
+        "frames; "
+        f"/health counts {counters.get('skipped', 'no')} frames skipped by slow clients; the fused rate "
+        f"{with_page['fused_fps']:.1f} fps, against {without['fused_fps']:.1f} without the page"
+    )
+    if json_path:
+        Path(json_path).write_text(json.dumps({"without_page": without, "with_page": with_page}, indent=2))
+    return 0 if without["exit_code"] == 0 and with_page["exit_code"] == 0 else 1
+
+
+def _met(ok: bool) -> str:
+    return "met" if ok else "NOT met"
