@@ -472,7 +472,7 @@ def test_bench_startup_prints_each_services_liveliness_and_the_first_pose(tmp_pa
 
 @pytest.mark.skipif(playwright_missing() is not None, reason=str(playwright_missing()))
 def test_bench_live_prints_the_pages_cost_frames_latency_and_the_slow_client(tmp_path):
-    out = bronchovo("bench", "live", "--duration", "8", "--json", str(tmp_path / "l.json"))
+    out = bronchovo("bench", "live", "--duration", "5", "--json", str(tmp_path / "l.json"))
     assert re.search(rf"observer CPU: {NUMBER} cores without the page, {NUMBER} with a browser", out)
     assert re.search(rf"frames drawn in the browser: {NUMBER} fps, \d+% of the camera's", out)
     assert re.search(rf"capture to screen, in the browser: p50 {NUMBER} / p95 {NUMBER} ms over \d+", out)
