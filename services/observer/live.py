@@ -65,6 +65,10 @@ class LiveFrame:
     jpeg: bytes
     K: np.ndarray
 
+    @property
+    def key(self) -> tuple[int, int]:
+        return self.seq, self.stamp_ns
+
 
 def vanishing_point_px(heading: Heading, K: np.ndarray) -> list[float] | None:
     """Where the heading's direction meets the image, px; None when it is invalid or not ahead."""
@@ -110,8 +114,9 @@ class LiveFeed:
         self._positions: dict[str, list[float]] = {}  # the newest VO and true positions, world mm
         self._lock = threading.Lock()
         self._frames: collections.deque[LiveFrame] = collections.deque(maxlen=FRAME_MEMORY)
-        self._lumens: dict[int, list[list[float]]] = {}
-        self._vp: dict[int, list[float] | None] = {}
+        # By (seq, stamp_ns): a restarted source numbers its frames from 0 again.
+        self._lumens: dict[tuple[int, int], list[list[float]]] = {}
+        self._vp: dict[tuple[int, int], list[float] | None] = {}
         self._state: FusedState | None = None
         self._waiters: set[tuple[asyncio.AbstractEventLoop, asyncio.Event]] = set()
         self.closed = False  # the observer is stopping: clients are let go
@@ -152,7 +157,7 @@ class LiveFeed:
     def update_lumens(self, tracks: LumenTracks) -> None:
         boxes = [[*map(float, t.box_xyxy), float(t.track_id)] for t in tracks.tracks]
         with self._lock:
-            _remember(self._lumens, tracks.seq, boxes)
+            _remember(self._lumens, (tracks.seq, tracks.stamp_ns), boxes)
         self._wake()
 
     def close(self) -> None:
@@ -170,7 +175,7 @@ class LiveFeed:
         with self._lock:
             K = K if K is not None else (self._frames[-1].K if self._frames else None)
             if K is not None:
-                _remember(self._vp, heading.seq, vanishing_point_px(heading, K))
+                _remember(self._vp, (heading.seq, heading.stamp_ns), vanishing_point_px(heading, K))
         self._wake()
 
     def update_state(self, state: FusedState) -> None:
@@ -183,8 +188,8 @@ class LiveFeed:
         """The newest recent frame with its lumens and heading, else with its lumens, else any."""
         with self._lock:
             for ready in (
-                lambda f: f.seq in self._lumens and f.seq in self._vp,
-                lambda f: f.seq in self._lumens,
+                lambda f: f.key in self._lumens and f.key in self._vp,
+                lambda f: f.key in self._lumens,
                 lambda f: True,
             ):
                 frames = [f for f in self._frames if ready(f)]
@@ -200,8 +205,8 @@ class LiveFeed:
                 "stamp_ns": frame.stamp_ns,
                 "width": frame.width,
                 "height": frame.height,
-                "lumens": self._lumens.get(frame.seq),  # [x1, y1, x2, y2, track id] each; None: not yet
-                "vanishing_point_px": self._vp.get(frame.seq),
+                "lumens": self._lumens.get(frame.key),  # [x1, y1, x2, y2, track id] each; None: not yet
+                "vanishing_point_px": self._vp.get(frame.key),
                 "state": state_summary(self._state),
                 "vo_position_mm": self._positions.get("vo"),
                 "truth_position_mm": self._positions.get("truth"),
@@ -259,7 +264,7 @@ class LiveFeed:
             self.counters.clients += delta
 
 
-def _remember(store: dict, seq: int, value) -> None:
-    store[seq] = value
-    while len(store) > OVERLAY_MEMORY:
-        del store[min(store)]
+def _remember(store: dict, key: tuple[int, int], value) -> None:
+    store[key] = value
+    while len(store) > OVERLAY_MEMORY:  # the oldest arrival goes (a dict keeps insertion order)
+        del store[next(iter(store))]

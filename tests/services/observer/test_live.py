@@ -186,3 +186,17 @@ def test_a_closed_feed_lets_a_waiting_client_go_at_once():
         return await asyncio.wait_for(waiting, 1.0)
 
     assert asyncio.run(scenario()) is None
+
+
+def test_a_restarted_sources_frame_is_not_drawn_with_the_old_runs_lumens():
+    feed = LiveFeed()
+    feed.update_frame(_frame(4))
+    feed.update_lumens(_lumens(4))
+    image = np.zeros((256, 256, 3), np.uint8)
+    again = Frame.from_image(image, seq=4, stamp_ns=10**18, K=K, encoding=FrameEncoding.JPEG)  # seq 4 again
+    feed.update_frame(again)
+    header, _jpeg = _unpack(feed.packet(feed.newest()))
+    assert header["stamp_ns"] == 4 * 10**8 and header["lumens"] is not None  # the old frame, with its own
+    feed.update_lumens(LumenTracks(4, 10**18, 256, 256, ()))
+    header, _jpeg = _unpack(feed.packet(feed.newest()))
+    assert header["stamp_ns"] == 10**18 and header["lumens"] == []
