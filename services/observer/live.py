@@ -5,7 +5,8 @@ The feed is latest-only. A client is sent the newest frame whenever it is ready 
 client sees fewer frames rather than older ones, and it never holds up the observer: the bus thread
 only replaces a reference and wakes the waiting clients (``LiveCounters.skipped`` counts the frames
 a client never got, and ``/health`` shows it). JPEG frames are passed on as they arrived, so the
-observer decodes no image; a BGR8 frame is encoded once, for every client.
+observer decodes no image; a BGR8 frame is encoded when it is first sent, once for every client, so
+frames nobody is sent (no page open, or a slow one) cost no encoding.
 
 "Newest" is the newest frame whose lumens and heading have come: the detector and the depth
 service are a few tens of ms behind the frame, and boxes drawn on a frame they are not of would
@@ -52,18 +53,26 @@ class LiveCounters:
     sent: int = 0  # frames sent, over all clients
     skipped: int = 0  # frames a client never got because it was still busy with an earlier one
     clients: int = 0  # clients connected now
-    encoded: int = 0  # BGR8 frames JPEG-encoded for the page
+    encoded: int = 0  # BGR8 frames JPEG-encoded for the page (only those sent)
 
 
-@dataclasses.dataclass(frozen=True)
+@dataclasses.dataclass(eq=False)
 class LiveFrame:
     version: int  # increases by one with every frame the feed is given
-    seq: int
-    stamp_ns: int
-    width: int
-    height: int
-    jpeg: bytes
-    K: np.ndarray
+    frame: Frame
+    jpeg: bytes | None = None  # a JPEG frame's own bytes; a BGR8 one's once it is first sent
+
+    @property
+    def seq(self) -> int:
+        return self.frame.seq
+
+    @property
+    def stamp_ns(self) -> int:
+        return self.frame.stamp_ns
+
+    @property
+    def K(self) -> np.ndarray:  # noqa: N802 - the camera matrix's usual name
+        return self.frame.K
 
     @property
     def key(self) -> tuple[int, int]:
@@ -113,6 +122,7 @@ class LiveFeed:
         self.counters = LiveCounters()
         self._positions: dict[str, list[float]] = {}  # the newest VO and true positions, world mm
         self._lock = threading.Lock()
+        self._encode_lock = threading.Lock()
         self._frames: collections.deque[LiveFrame] = collections.deque(maxlen=FRAME_MEMORY)
         # By (seq, stamp_ns): a restarted source numbers its frames from 0 again.
         self._lumens: dict[tuple[int, int], list[list[float]]] = {}
@@ -138,21 +148,24 @@ class LiveFeed:
                 self._positions[key] = [float(x) for x in message.T_world_cam[:3, 3]]
 
     def update_frame(self, frame: Frame) -> None:
-        if frame.encoding is FrameEncoding.JPEG:
-            jpeg = bytes(frame.data)
-        else:
-            ok, buf = cv2.imencode(".jpg", frame.image(), [cv2.IMWRITE_JPEG_QUALITY, JPEG_QUALITY])
-            if not ok:
-                return
-            jpeg = buf.tobytes()
-            self.counters.encoded += 1
+        jpeg = bytes(frame.data) if frame.encoding is FrameEncoding.JPEG else None
         with self._lock:
             version = self._frames[-1].version + 1 if self._frames else 1
-            self._frames.append(
-                LiveFrame(version, frame.seq, frame.stamp_ns, frame.width, frame.height, jpeg, frame.K)
-            )
+            self._frames.append(LiveFrame(version, frame, jpeg))
             self.counters.frames += 1
         self._wake()
+
+    def _jpeg(self, live_frame: LiveFrame) -> bytes | None:
+        """The frame's JPEG, encoded on its first send (one client encodes it, the others wait)."""
+        with self._encode_lock:
+            if live_frame.jpeg is None:
+                image = live_frame.frame.image()
+                ok, buf = cv2.imencode(".jpg", image, [cv2.IMWRITE_JPEG_QUALITY, JPEG_QUALITY])
+                if ok:
+                    live_frame.jpeg = buf.tobytes()
+                    with self._lock:
+                        self.counters.encoded += 1
+            return live_frame.jpeg
 
     def update_lumens(self, tracks: LumenTracks) -> None:
         boxes = [[*map(float, t.box_xyxy), float(t.track_id)] for t in tracks.tracks]
@@ -198,13 +211,14 @@ class LiveFeed:
             return None
 
     def packet(self, frame: LiveFrame) -> bytes:
-        """The frame as one WebSocket message: length, JSON header, JPEG."""
+        """The frame as one WebSocket message: length, JSON header, JPEG (empty if it would not encode)."""
+        jpeg = self._jpeg(frame) or b""
         with self._lock:
             header = {
                 "seq": frame.seq,
                 "stamp_ns": frame.stamp_ns,
-                "width": frame.width,
-                "height": frame.height,
+                "width": frame.frame.width,
+                "height": frame.frame.height,
                 "lumens": self._lumens.get(frame.key),  # [x1, y1, x2, y2, track id] each; None: not yet
                 "vanishing_point_px": self._vp.get(frame.key),
                 "state": state_summary(self._state),
@@ -213,7 +227,7 @@ class LiveFeed:
                 "counters": dataclasses.asdict(self.counters),
             }
         text = json.dumps(header).encode()
-        return struct.pack(">I", len(text)) + text + frame.jpeg
+        return struct.pack(">I", len(text)) + text + jpeg
 
     async def wait_newer(self, version: int, timeout_s: float) -> LiveFrame | None:
         """The newest frame once it is newer than ``version``; None after ``timeout_s`` without one."""

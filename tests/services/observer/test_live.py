@@ -54,11 +54,14 @@ def test_a_packet_holds_the_frames_own_lumens_and_vanishing_point_and_a_jpeg_tha
     assert feed.counters.encoded == 0  # a JPEG frame is passed on as it came
 
 
-def test_a_bgr_frame_is_encoded_once_and_a_heading_behind_the_camera_has_no_point():
+def test_a_bgr_frame_is_encoded_once_when_first_sent_and_a_heading_behind_the_camera_has_no_point():
     feed = LiveFeed()
+    feed.update_frame(_frame(0, FrameEncoding.BGR8))  # never sent: never encoded
     feed.update_frame(_frame(1, FrameEncoding.BGR8))
+    assert feed.counters.encoded == 0
+    feed.packet(feed.newest())
+    header, jpeg = _unpack(feed.packet(feed.newest()))  # a second client: the same JPEG
     assert feed.counters.encoded == 1
-    header, jpeg = _unpack(feed.packet(feed.newest()))
     assert header["lumens"] is None and header["vanishing_point_px"] is None
     assert jpeg[:2] == b"\xff\xd8"
     assert vanishing_point_px(_heading(1, d_cam=(1.0, 0.0, 0.0)), K) is None
