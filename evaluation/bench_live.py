@@ -80,15 +80,15 @@ class LiveClients:
             browser = launch(p)
             page = browser.new_page(viewport={"width": 1100, "height": 800})
             page.goto(f"http://127.0.0.1:{self.port}/live")
-            first = None  # (monotonic s, frames drawn) at the first look with a frame drawn
             while not self._stop.wait(0.5):
                 stats = page.evaluate("window.bronchovoLive ? {shown: window.bronchovoLive.shown, "
-                                      "latencies: window.bronchovoLive.latencies} : null")  # fmt: skip
-                now = time.monotonic()
-                if stats and stats["shown"]:
-                    first = first or (now, stats["shown"])
-                    span_s = now - first[0]
-                    drawn_fps = (stats["shown"] - first[1]) / span_s if span_s > 0 else 0.0
+                                      "latencies: window.bronchovoLive.latencies, "
+                                      "drawn_at: window.bronchovoLive.drawnAt} : null")  # fmt: skip
+                if stats and len(stats["drawn_at"]) > 1:
+                    # From the page's own clock, first frame drawn to last: the run's tail, after the
+                    # source has stopped, is not counted.
+                    span_s = (stats["drawn_at"][-1] - stats["drawn_at"][0]) / 1000
+                    drawn_fps = (len(stats["drawn_at"]) - 1) / span_s if span_s > 0 else 0.0
                     self.browser = {"shown": stats["shown"], "latencies_ms": stats["latencies"],
                                     "drawn_fps": drawn_fps, "seconds": span_s}  # fmt: skip
                 try:

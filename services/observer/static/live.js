@@ -20,7 +20,7 @@ const authHeaders = token ? { Authorization: "Bearer " + token } : {};
 const $ = (id) => document.getElementById(id);
 const video = $("video");
 const ctx = video.getContext("2d");
-const stats = { shown: 0, arrivals: [], latencies: [] };
+const stats = { shown: 0, arrivals: [], latencies: [], drawnAt: [] };
 window.bronchovoLive = stats; // read by the browser tests
 
 // --- the 3D view ------------------------------------------------------------------------------
@@ -196,6 +196,7 @@ async function onFrame(data) {
   stats.shown += 1;
   stats.lastSeq = header.seq;
   stats.latencies.push(now - header.stamp_ns / 1e6);
+  stats.drawnAt.push(now);
   stats.arrivals.push(now);
   while (stats.arrivals.length > 30) stats.arrivals.shift();
   $("frame-seq").textContent = header.seq;
