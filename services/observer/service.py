@@ -76,10 +76,7 @@ def run(
     bus.announce()
 
     def publish(states) -> None:
-        for state in states:
-            trajectory.append(state)
-            bus.publish(Stream.STATE, state)
-            _show(by_stream[Stream.STATE], state)
+        publish_states(bus, trajectory, states, by_stream[Stream.STATE])
 
     while not stop.is_set():
         busy = False
@@ -97,6 +94,14 @@ def run(
             checkpoint.maybe_write(core)
         if not busy:
             bus.wait(POLL_S)
+
+
+def publish_states(bus: Bus, trajectory: TrajectoryLog, states, viewers: list[Viewer] | None = None) -> None:
+    """Each fused state into the trajectory the REST API serves, onto the bus, and to the displays."""
+    for state in states:
+        trajectory.append(state)
+        bus.publish(Stream.STATE, state)
+        _show(viewers or [], state)
 
 
 def _show(viewers: list[Viewer], message: Message) -> None:

@@ -188,18 +188,18 @@ def vo_step(bus: FakeBus, core, stream: Stream, payload: bytes) -> None:
 
 def observer_step(bus: FakeBus, core, trajectory, stream: Stream, payload: bytes, now_s: float) -> None:
     """services/observer/service.py: decode, update (join by seq), publish states; then poll timeouts."""
-    from services.observer.service import _publish
+    from services.observer.service import publish_states
 
     message = bus.decode(stream, received(bus, stream, payload))
     if message is not None:
-        _publish(bus, trajectory, core.update(message, now_s))
-    _publish(bus, trajectory, core.poll(now_s))
+        publish_states(bus, trajectory, core.update(message, now_s))
+    publish_states(bus, trajectory, core.poll(now_s))
 
 
 def observer_poll(bus: FakeBus, core, trajectory, now_s: float) -> None:
-    from services.observer.service import _publish
+    from services.observer.service import publish_states
 
-    _publish(bus, trajectory, core.poll(now_s))
+    publish_states(bus, trajectory, core.poll(now_s))
 
 
 # -- the properties every target checks -------------------------------------------------------------------

@@ -434,7 +434,8 @@ def mutated(draw, stream: Stream, base: st.SearchStrategy[Message] | None = None
         _delete(raw, path)
         must = (_dotted(path),)
     elif kind == "extra":
-        parents = [()] + [p for p, s, v in fields if isinstance(s, codec.Nested)]
+        # A Nested field that is None (an Optional left empty, such as a state's map) has no keys.
+        parents = [()] + [p for p, s, v in fields if isinstance(s, codec.Nested) and isinstance(v, dict)]
         parents += [(*p, i) for p, s, v in fields if isinstance(s, codec.ListOf) for i in range(len(v))]
         parent = draw(st.sampled_from(parents))
         node = raw
