@@ -149,8 +149,9 @@ def read_registration(path: str, airway):
         raise ConfigError(f"--registration {path}: {exc}") from None
 
 
-def build_navigator(args):
-    """A maker of the map-aided estimator from --airway and its companions; None without a map."""
+def build_navigator(args, airway=None):
+    """A maker of the map-aided estimator from --airway and its companions; None without a map.
+    ``airway``: the map already loaded from --airway (the service shares it with its displays)."""
     if args.airway is None:
         for flag in ("target", "registration", "airway_surface"):
             if getattr(args, flag) is not None:
@@ -160,9 +161,8 @@ def build_navigator(args):
         return None
     from services.observer.map_localiser import MapLocaliserConfig
     from services.observer.map_mode import MapNavigator
-    from shared.airway_map import AirwayMap
 
-    airway = AirwayMap.load(args.airway, surface=args.airway_surface)
+    airway = load_airway(args) if airway is None else airway
     target = None if args.target is None else parse_point(args.target, "--target")
     registration = None if args.registration is None else read_registration(args.registration, airway)
     config = MapLocaliserConfig(start_view=args.start_view)
@@ -212,15 +212,16 @@ def check_exposure(host: str, token: str | None, no_auth: bool) -> None:
     log.warning("REST on %s without a token (--http-no-auth): anyone who reaches it can read it", host)
 
 
-def build_core(args, clock=None) -> ObserverCore:
-    """The service's pure core from its flags (the offline pipeline builds it the same way)."""
+def build_core(args, clock=None, airway=None) -> ObserverCore:
+    """The service's pure core from its flags (the offline pipeline builds it the same way);
+    ``airway`` as for :func:`build_navigator`."""
     config = ObserverConfig(
         gains=ObserverGains.preset(args.gains),
         speed_cue=args.speed_cue,
         join_timeout_s=args.join_timeout,
         stale_after_s=args.stale_after,
     )
-    navigator = build_navigator(args)
+    navigator = build_navigator(args, airway)
     if clock is None:
         return ObserverCore(config, navigator=navigator)
     return ObserverCore(config, clock=clock, navigator=navigator)
@@ -231,7 +232,8 @@ def make_run(args):
     if not args.no_http:
         token = api_token(args)
         check_exposure(args.http_host, token, args.http_no_auth)
-    core = build_core(args)
+    airway = load_airway(args)  # once, before anything starts: the estimator and the displays share it
+    core = build_core(args, airway=airway)
     config = core.config
     trajectory = TrajectoryLog()
     checkpoint_file = checkpoint_path(args)
@@ -248,12 +250,12 @@ def make_run(args):
         with contextlib.ExitStack() as servers:
             viewers = []
             if args.foxglove_port is not None:
-                viewers.append(foxglove_live(args))
+                viewers.append(foxglove_live(args, airway))
                 servers.callback(viewers[-1].close)
             if not args.no_http:
                 from services.observer.api import create_app
 
-                live = None if args.no_live else LiveFeed(load_airway(args))
+                live = None if args.no_live else LiveFeed(airway)
                 app = create_app(
                     trajectory,
                     lambda: health_report(bus, core, trajectory, writer),
@@ -274,7 +276,7 @@ def make_run(args):
 
 
 def load_airway(args):
-    """The airway map for the displays (the estimator loads its own); None without --airway."""
+    """The map of --airway (with --airway-surface); None without one."""
     if not args.airway:
         return None
     from shared.airway_map import AirwayMap
@@ -282,11 +284,11 @@ def load_airway(args):
     return AirwayMap.load(args.airway, surface=args.airway_surface)
 
 
-def foxglove_live(args):
+def foxglove_live(args, airway):
     """foxglove-sdk's WebSocket server on --foxglove-host:--foxglove-port, with the map if given."""
     from services.observer.foxglove_live import FoxgloveLive
 
-    server = FoxgloveLive(args.foxglove_host, args.foxglove_port, load_airway(args))
+    server = FoxgloveLive(args.foxglove_host, args.foxglove_port, airway)
     log.info("observer: Foxglove live on ws://%s:%d", args.foxglove_host, server.port)
     return server
 
