@@ -19,18 +19,19 @@ import hmac
 import time
 from collections.abc import Callable
 from pathlib import Path
-from typing import Annotated
+from typing import TYPE_CHECKING, Annotated
 
 from fastapi import Depends, FastAPI, HTTPException, Query, Request, WebSocket, WebSocketDisconnect
 from fastapi.responses import FileResponse, RedirectResponse
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 from fastapi.staticfiles import StaticFiles
 from pydantic import BaseModel, Field
-from scipy.spatial.transform import Rotation
 
 from services.observer.core import TrajectoryLog, live_status
-from services.observer.live import LiveFeed
-from shared.messages import FusedState, MapPose
+from services.observer.pose_json import pose_of
+
+if TYPE_CHECKING:  # the page's feed is built by the service, not here
+    from services.observer.live import LiveFeed
 
 NO_STATE = "no fused state yet: the observer has not received a frame's measurements"
 UNAUTHORIZED = "missing or wrong bearer token"
@@ -96,46 +97,6 @@ class Trajectory(BaseModel):
 class Health(BaseModel):
     observer: dict = Field(description="this process's own counters and join statistics")
     services: dict = Field(description="each service of the scope: alive (liveliness) and its counters")
-
-
-def pose_of(state: FusedState) -> dict:
-    return {
-        "seq": state.seq,
-        "stamp_ns": state.stamp_ns,
-        "status": state.status.value,
-        "position_mm": state.p_hat.tolist(),
-        "direction": state.d_hat.tolist(),
-        "phi": state.phi,
-        "theta": state.theta,
-        "orientation_quat_xyzw": Rotation.from_matrix(state.R_world_cam).as_quat().tolist(),
-        "speed_mm_s": state.v_hat,
-        "kappa": state.kappa_hat,
-        "map": None if state.map is None else map_view(state.map),
-    }
-
-
-def map_view(m: MapPose) -> dict:
-    runner_up = None
-    if m.runner_up_id is not None:
-        runner_up = {
-            "branch_id": m.runner_up_id,
-            "label": m.runner_up_label,
-            "confidence": m.runner_up_confidence,
-        }
-    return {
-        "position_mm": m.T_map_cam[:3, 3].tolist(),
-        "orientation_quat_xyzw": Rotation.from_matrix(m.T_map_cam[:3, :3]).as_quat().tolist(),
-        "branch_id": m.branch_id,
-        "label": m.label,
-        "lobe": m.lobe,
-        "generation": m.generation,
-        "distance_along_branch_mm": m.s_mm,
-        "confidence": m.confidence,
-        "runner_up": runner_up,
-        "status": m.status.value,
-        "target_distance_mm": m.target_distance_mm,
-        "target_path": m.target_path.tolist(),
-    }
 
 
 def _same_token(given: str | None, expected: str) -> bool:

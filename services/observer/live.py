@@ -15,7 +15,7 @@ or depth service running, frames go out with what there is.
 
 Each message to a client is one binary WebSocket message: a 4-byte big-endian length, a JSON header
 of that length (seq, stamp_ns, size, lumen boxes with their SORT ids, the vanishing point in px, the
-newest fused state), then the JPEG bytes.
+newest fused state as ``GET /pose`` gives it), then the JPEG bytes.
 """
 
 from __future__ import annotations
@@ -30,6 +30,7 @@ import threading
 import cv2
 import numpy as np
 
+from services.observer.pose_json import pose_of
 from shared.messages import (
     Frame,
     FrameEncoding,
@@ -88,25 +89,11 @@ def vanishing_point_px(heading: Heading, K: np.ndarray) -> list[float] | None:
     return [float(uvw[0] / uvw[2]), float(uvw[1] / uvw[2])]
 
 
-def state_summary(state: FusedState | None) -> dict | None:
-    if state is None:
-        return None
-    out = {
-        "seq": state.seq,
-        "stamp_ns": state.stamp_ns,
-        "status": state.status.value,
-        "position_mm": [float(x) for x in state.p_hat],
-        "speed_mm_s": float(state.v_hat),
-    }
-    if state.map is not None:
-        m = state.map
-        out["map"] = {
-            "position_mm": [float(x) for x in m.T_map_cam[:3, 3]],
-            "label": m.label,
-            "confidence": float(m.confidence),
-            "target_distance_mm": m.target_distance_mm,
-        }
-    return out
+def _json_scalar(value):
+    """numpy's scalars, which a state built in this process may hold, as JSON numbers."""
+    if isinstance(value, np.generic):
+        return value.item()
+    raise TypeError(f"{type(value).__name__} is not JSON serialisable")
 
 
 class LiveFeed:
@@ -184,10 +171,10 @@ class LiveFeed:
         for loop, event in waiters:
             loop.call_soon_threadsafe(event.set)
 
-    def update_heading(self, heading: Heading, K: np.ndarray | None = None) -> None:
+    def update_heading(self, heading: Heading) -> None:
         with self._lock:
-            K = K if K is not None else (self._frames[-1].K if self._frames else None)
-            if K is not None:
+            if self._frames:  # the newest frame's camera matrix projects it
+                K = self._frames[-1].K
                 _remember(self._vp, (heading.seq, heading.stamp_ns), vanishing_point_px(heading, K))
         self._wake()
 
@@ -221,12 +208,12 @@ class LiveFeed:
                 "height": frame.frame.height,
                 "lumens": self._lumens.get(frame.key),  # [x1, y1, x2, y2, track id] each; None: not yet
                 "vanishing_point_px": self._vp.get(frame.key),
-                "state": state_summary(self._state),
+                "state": None if self._state is None else pose_of(self._state),  # as GET /pose has it
                 "vo_position_mm": self._positions.get("vo"),
                 "truth_position_mm": self._positions.get("truth"),
                 "counters": dataclasses.asdict(self.counters),
             }
-        text = json.dumps(header).encode()
+        text = json.dumps(header, default=_json_scalar).encode()
         return struct.pack(">I", len(text)) + text + jpeg
 
     async def wait_newer(self, version: int, timeout_s: float) -> LiveFrame | None:
