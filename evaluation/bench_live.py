@@ -21,13 +21,16 @@ import tempfile
 import threading
 import time
 from pathlib import Path
+from urllib.parse import quote
 
 import numpy as np
 
 from bronchovo import launcher
-from evaluation.bench_speed import SEED, ProcessSampler, prerender
+from bronchovo.demo import live_url
+from evaluation.bench_speed import SEED, ProcessSampler, poll_health, prerender
 from evaluation.browser import launch, playwright_missing
 from services.recorder.reading import iter_recorded
+from shared.api_token import api_token, auth_headers
 from shared.messages import Stream
 
 TARGETS = {"observer_cpu_delta": 0.05, "frames_shown": 0.95, "latency_p95_ms": 150.0}
@@ -39,7 +42,8 @@ def _wait_for_pose(port: int, timeout_s: float) -> bool:
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
         try:
-            if httpx.get(f"http://127.0.0.1:{port}/pose", timeout=1.0).status_code == 200:
+            reply = httpx.get(f"http://127.0.0.1:{port}/pose", timeout=1.0, headers=auth_headers())
+            if reply.status_code == 200:
                 return True
         except httpx.HTTPError:
             pass
@@ -48,7 +52,8 @@ def _wait_for_pose(port: int, timeout_s: float) -> bool:
 
 
 class LiveClients:
-    """A browser on the page and a slow WebSocket client, each in a thread of its own, for the run."""
+    """A browser on the page, a slow WebSocket client and a ``/health`` poller, each in a thread of
+    its own, for the run; with the API token when the environment names one."""
 
     def __init__(self, port: int, slow_client_ms: float) -> None:
         self.port = port
@@ -60,6 +65,7 @@ class LiveClients:
         self._threads = [
             threading.Thread(target=self._browse, daemon=True),
             threading.Thread(target=lambda: asyncio.run(self._slow_client()), daemon=True),
+            threading.Thread(target=poll_health, args=(port, self._stop, self.health), daemon=True),
         ]
 
     def start(self) -> None:
@@ -79,7 +85,7 @@ class LiveClients:
         with sync_playwright() as p:
             browser = launch(p)
             page = browser.new_page(viewport={"width": 1100, "height": 800})
-            page.goto(f"http://127.0.0.1:{self.port}/live")
+            page.goto(live_url(self.port))
             while not self._stop.wait(0.5):
                 stats = page.evaluate("window.bronchovoLive ? {shown: window.bronchovoLive.shown, "
                                       "latencies: window.bronchovoLive.latencies, "
@@ -91,12 +97,6 @@ class LiveClients:
                     drawn_fps = (len(stats["drawn_at"]) - 1) / span_s if span_s > 0 else 0.0
                     self.browser = {"shown": stats["shown"], "latencies_ms": stats["latencies"],
                                     "drawn_fps": drawn_fps, "seconds": span_s}  # fmt: skip
-                try:
-                    import httpx
-
-                    self.health = httpx.get(f"http://127.0.0.1:{self.port}/health", timeout=2.0).json()
-                except (httpx.HTTPError, ValueError):
-                    pass
             browser.close()
 
     async def _slow_client(self) -> None:
@@ -104,8 +104,10 @@ class LiveClients:
 
         if not await asyncio.to_thread(_wait_for_pose, self.port, 60):
             return
+        token = api_token()
+        query = f"?token={quote(token)}" if token else ""
         try:
-            async with websockets.connect(f"ws://127.0.0.1:{self.port}/live/ws") as ws:
+            async with websockets.connect(f"ws://127.0.0.1:{self.port}/live/ws{query}") as ws:
                 while not self._stop.is_set():
                     await ws.send("next")
                     await asyncio.wait_for(ws.recv(), 10)

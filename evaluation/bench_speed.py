@@ -84,7 +84,7 @@ class ProcessSampler:
         return out
 
 
-def _poll_health(port: int, stop: threading.Event, latest: dict) -> None:
+def poll_health(port: int, stop: threading.Event, latest: dict) -> None:
     import httpx
 
     while not stop.wait(1.0):
@@ -143,7 +143,7 @@ def measure(
     sampler = ProcessSampler()
     health: dict = {}
     stop_polling = threading.Event()
-    poller = threading.Thread(target=_poll_health, args=(http_port, stop_polling, health), daemon=True)
+    poller = threading.Thread(target=poll_health, args=(http_port, stop_polling, health), daemon=True)
     poller.start()
     code = launcher.run(commands, None, str(work_dir / f"logs_{rate_fps:g}"), started=sampler.start)
     stop_polling.set()
