@@ -276,13 +276,13 @@ def fly_through(
 def _flight_key(tree: AirwayTree, seed: int, duration_s: float, fps: float, params: OperatorParams) -> str:
     """The fly-through's inputs and the code that plans it: a change to either is a new key."""
     from sim import tree as tree_module
+    from sim.mesh import tree_key
 
     h = hashlib.sha256()
     h.update(f"{seed}:{duration_s!r}:{fps!r}:{params!r}:{np.__version__}".encode())
-    for b in tree.branches:
-        parent = -1 if b.parent is None else b.parent
-        h.update(np.concatenate([b.start, b.end, [b.radius_start_mm, b.radius_end_mm, parent]]).tobytes())
-        h.update(str(b.lobe).encode())
+    h.update(tree_key(tree, 0.0, 0.0).encode())  # the geometry, as the mesh cache keys it
+    # and what the route planner reads beside it: which branch is whose child, and the lobes.
+    h.update(repr([(b.parent, b.lobe) for b in tree.branches]).encode())
     for module in (sys.modules[__name__], geometry, tree_module):
         h.update(Path(module.__file__).read_bytes())
     return h.hexdigest()[:20]
