@@ -22,7 +22,7 @@ log = logging.getLogger("bronchovo")
 
 
 def _add_up(sub) -> None:
-    from bronchovo.launcher import PIPELINE_ORDER
+    from shared.launcher import PIPELINE_ORDER
 
     p = sub.add_parser(
         "up",
@@ -114,7 +114,7 @@ def _add_up(sub) -> None:
 
 
 def _port_range(base: int | None, only: tuple[str, ...] | None) -> list[int] | None:
-    from bronchovo.launcher import PIPELINE_ORDER
+    from shared.launcher import PIPELINE_ORDER
 
     if base is None:
         return None
@@ -144,7 +144,7 @@ def _airway_for_up(args) -> str | None:
 
 
 def _cmd_up(args) -> int:
-    from bronchovo import launcher
+    from shared import launcher
 
     source_args: list[str] = []
     if args.rate:

@@ -19,10 +19,12 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from bronchovo import launcher
+from services.observer.live import live_url
 from services.recorder.info import format_info, recording_info
-from services.recorder.reading import iter_recorded
+from shared import launcher
 from shared.messages import Frame, FusedState, Heading, LumenTracks, Stream, TruthPose
+from shared.processes import free_ports
+from shared.recording import iter_recorded
 from sim.outputs import draw_box
 
 DEMO_GAINS = "drift"  # the observer preset for live VO (services/observer/estimator.py)
@@ -209,17 +211,6 @@ def score_map(recording: Path, airway_path: Path) -> str:
     )
 
 
-def live_url(http_port: int) -> str:
-    """The live page's address, with the API token when the environment names one (a browser cannot
-    send it as a header when it opens a page)."""
-    from urllib.parse import quote
-
-    from shared.api_token import api_token
-
-    token = api_token()
-    return f"http://127.0.0.1:{http_port}/live" + (f"?token={quote(token)}" if token else "")
-
-
 def run_demo(out: Path, seed: int, duration_s: float, stop: threading.Event) -> int:
     out.mkdir(parents=True, exist_ok=True)
     print("bronchovo demo: a simulated bronchoscopy through the whole pipeline")
@@ -227,7 +218,7 @@ def run_demo(out: Path, seed: int, duration_s: float, stop: threading.Event) -> 
     # An earlier demo's recording: the recorder itself never overwrites one.
     recording.unlink(missing_ok=True)
     services = launcher.PIPELINE_ORDER
-    http_port = launcher.free_ports(1)[0]
+    http_port = free_ports(1)[0]
     print(
         f"\n1. {duration_s:g} s of simulated bronchoscopy (seed {seed}) at 10 fps through "
         f"{', '.join(services)}, each its own process over Zenoh, into {recording}; the observer uses "

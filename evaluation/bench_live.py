@@ -25,13 +25,14 @@ from urllib.parse import quote
 
 import numpy as np
 
-from bronchovo import launcher
-from bronchovo.demo import live_url
 from evaluation.bench_speed import SEED, ProcessSampler, poll_health, prerender
 from evaluation.browser import launch, playwright_missing
-from services.recorder.reading import iter_recorded
+from services.observer.live import live_url
+from shared import launcher
 from shared.api_token import api_token, auth_headers
 from shared.messages import Stream
+from shared.processes import free_ports
+from shared.recording import iter_recorded
 
 TARGETS = {"observer_cpu_delta": 0.05, "frames_shown": 0.95, "latency_p95_ms": 150.0}
 
@@ -120,7 +121,7 @@ class LiveClients:
 def run_once(
     folder: Path, rate: float, duration_s: float, work_dir: Path, page: bool, slow_ms: float
 ) -> dict:
-    port = launcher.free_ports(1)[0]
+    port = free_ports(1)[0]
     recording = work_dir / f"live_{'page' if page else 'none'}.mcap"
     observer_args = ("--http-port", str(port)) + (() if page else ("--no-live",))
     commands = launcher.plan(

@@ -18,13 +18,13 @@ from pathlib import Path
 
 import numpy as np
 
-from bronchovo.launcher import free_ports
 from evaluation.loopback import open_session
 from services.recorder.info import recording_info
 from shared.bus import ZenohBus
 from shared.camera import Intrinsics
 from shared.keys import KeySpace
 from shared.messages import Frame, Looming, Stream, TruthPose, TruthSource
+from shared.processes import free_ports
 
 
 def main(seconds: float, fps: float, width: int, height: int, compression: str, json_path: str | None) -> int:

@@ -22,10 +22,11 @@ from pathlib import Path
 
 import numpy as np
 
-from bronchovo import launcher
-from services.recorder.reading import iter_recorded
+from shared import launcher
 from shared.api_token import auth_headers
 from shared.messages import Stream
+from shared.processes import free_ports
+from shared.recording import iter_recorded
 
 SEED = 300  # an evaluation seed
 STAGES = (Stream.LUMENS, Stream.DEPTH, Stream.HEADING, Stream.VO, Stream.LOOMING, Stream.STATE)
@@ -124,7 +125,7 @@ def measure(
     rate_fps: float, duration_s: float, size: str, seed: int, work_dir: Path, folder: Path | None
 ) -> dict:
     recording = work_dir / f"speed_{rate_fps:g}.mcap"
-    http_port = launcher.free_ports(1)[0]
+    http_port = free_ports(1)[0]
     if folder is None:  # the simulator renders live, in the source process
         source = f"sim:{seed}"
         source_args = ("--sim-duration", f"{duration_s:g}", "--sim-size", size)

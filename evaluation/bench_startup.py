@@ -15,8 +15,9 @@ import threading
 import time
 from pathlib import Path
 
-from bronchovo import launcher
+from shared import launcher
 from shared.api_token import auth_headers
+from shared.processes import free_ports
 
 POLL_S = 0.05
 
@@ -30,7 +31,7 @@ def timeline(seed: int, size: str, rate: float, timeout_s: float, work_dir: Path
     """Seconds from the launch to each service's liveliness, the first frame and the first pose."""
     import httpx
 
-    port = launcher.free_ports(1)[0]
+    port = free_ports(1)[0]
     commands = launcher.plan(
         f"sim:{seed}",
         None,

@@ -31,10 +31,11 @@ from typing import NamedTuple
 
 import numpy as np
 
-from bronchovo import launcher
 from evaluation.probes import PoseProbe, poll_until, steady_ok
-from services.recorder.reading import iter_recorded
+from shared import launcher
 from shared.keys import KeySpace
+from shared.processes import free_ports
+from shared.recording import iter_recorded
 
 log = logging.getLogger(__name__)
 
@@ -127,7 +128,7 @@ def run_drill(
     work_dir = Path(work_dir or tempfile.mkdtemp(prefix="bronchovo-faults-"))
     work_dir.mkdir(parents=True, exist_ok=True)
     recording = work_dir / "faults.mcap"
-    http_port = launcher.free_ports(1)[0]
+    http_port = free_ports(1)[0]
     keys = KeySpace(scope=f"faults{time.time_ns()}")
     commands = launcher.plan(
         f"sim:{seed}",

@@ -5,7 +5,7 @@ from __future__ import annotations
 import contextlib
 from collections.abc import Iterator
 
-from bronchovo.launcher import free_ports
+from shared.processes import free_ports
 from shared.zenoh_config import build_zenoh_config
 
 

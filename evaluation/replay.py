@@ -16,12 +16,12 @@ import json
 from pathlib import Path
 
 from evaluation.offline import OfflinePipeline, PipelineFlags
-from services.recorder.foxglove import FoxgloveView
-from services.recorder.reading import iter_recorded
 from services.recorder.service import package_versions
 from services.recorder.writer import RecordingOptions, RecordingWriter
 from shared.errors import ConfigError
+from shared.foxglove_views import FoxgloveView
 from shared.messages import Stream, decode
+from shared.recording import iter_recorded
 
 PASSED_THROUGH = (Stream.FRAME, Stream.TRUTH)
 

@@ -51,7 +51,7 @@ class Associated:
 
 def trajectories_from_mcap(path: str | Path, estimate: str = "state") -> tuple[dict, dict]:
     """``{seq: (t_s, T)}`` of the estimate stream and of the truth stream of a recording."""
-    from services.recorder.reading import iter_recorded
+    from shared.recording import iter_recorded
 
     if estimate not in ESTIMATES:
         raise EvalError(f"--estimate {estimate!r}: one of {', '.join(ESTIMATES)}")

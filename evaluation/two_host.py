@@ -31,8 +31,8 @@ import time
 from collections.abc import Iterator
 from pathlib import Path
 
-from bronchovo.launcher import stop_process
 from evaluation.probes import Probe, poll_until, read_probe_file, steady_ok
+from shared.processes import stop_process
 
 # As in compose.yaml and deploy/zenoh: the video comes in on the cart (the scope's video tower),
 # perception runs on the GPU box, and the fused pose is served where the bronchoscopist is.
@@ -398,8 +398,8 @@ def run(
 
 def recorded_seqs(recording: Path) -> dict:
     """Per stream in the cart's recording: messages, and the seqs missing between the first and last."""
-    from services.recorder.reading import iter_recorded
     from shared.messages import decode
+    from shared.recording import iter_recorded
 
     seqs: dict[str, set[int]] = {}
     for _key, stream, payload, _log_ns, _publish_ns in iter_recorded(recording):

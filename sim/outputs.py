@@ -15,11 +15,12 @@ import numpy as np
 from tqdm import tqdm
 
 from shared.airway_map import AirwayMap
+from shared.depth_png import DEPTH_PNG_SCALE_MM, depth_to_png
 from shared.errors import ConfigError
 from shared.trajectory import Trajectory, write_tum
 from sim.clinical import ClinicalLayout
 from sim.lumens import LumenBox
-from sim.simulation import DEPTH_PNG_SCALE_MM, SimConfig, SimFrame, Simulation
+from sim.simulation import SimConfig, SimFrame, Simulation
 
 log = logging.getLogger(__name__)
 
@@ -33,14 +34,6 @@ def _prepare(out: str | Path) -> Path:
     except OSError as exc:
         raise ConfigError(f"cannot create output folder {out}: {exc}") from None
     return out
-
-
-def depth_to_png(depth_mm: np.ndarray) -> np.ndarray:
-    return np.clip(np.rint(depth_mm / DEPTH_PNG_SCALE_MM), 0, 65535).astype(np.uint16)
-
-
-def depth_from_png(png: np.ndarray) -> np.ndarray:
-    return png.astype(np.float32) * DEPTH_PNG_SCALE_MM
 
 
 def config_json(config: SimConfig) -> dict:

@@ -18,7 +18,6 @@ from sim.tree import AirwayTree, TreeParams, generate_tree
 
 log = logging.getLogger(__name__)
 
-DEPTH_PNG_SCALE_MM = 0.01  # uint16 depth PNGs hold depth in units of 0.01 mm (up to 655 mm)
 EM_BURST = 4.0  # mean length of an EM dropout, in samples
 
 

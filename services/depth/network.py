@@ -25,6 +25,7 @@ from torch import nn
 from torch.nn import functional as F  # noqa: N812 - the usual name
 
 from services.depth.inference import INPUT_SIZE, to_depth_mm, to_input_array
+from shared.depth_png import depth_from_png
 from shared.errors import ConfigError
 
 log = logging.getLogger(__name__)
@@ -118,8 +119,6 @@ class DepthPairs(torch.utils.data.Dataset):
     """(image, log depth, mask) from a ``sim dataset`` folder's images/<split> and depth/<split>."""
 
     def __init__(self, root: str | Path, split: str, augment: bool = False) -> None:
-        from sim.outputs import depth_from_png
-
         root = Path(root)
         self.images = sorted((root / "images" / split).glob("*.png"))
         if not self.images:
@@ -129,14 +128,13 @@ class DepthPairs(torch.utils.data.Dataset):
         if missing:
             raise ConfigError(f"depth missing for {len(missing)} images, e.g. {missing[0]}")
         self.augment = augment
-        self._depth_from_png = depth_from_png
 
     def __len__(self) -> int:
         return len(self.images)
 
     def __getitem__(self, i: int):
         image = cv2.imread(str(self.images[i]))
-        depth = self._depth_from_png(cv2.imread(str(self.depths[i]), cv2.IMREAD_UNCHANGED))
+        depth = depth_from_png(cv2.imread(str(self.depths[i]), cv2.IMREAD_UNCHANGED))
         depth = cv2.resize(depth, (INPUT_SIZE, INPUT_SIZE), interpolation=cv2.INTER_NEAREST)
         x = to_input(image)
         if self.augment:

@@ -1,4 +1,4 @@
-"""Foxglove live: the recordings' Foxglove views (services/recorder/foxglove.py), served as they
+"""Foxglove live: the recordings' Foxglove views (shared/foxglove_views.py), served as they
 happen by foxglove-sdk's WebSocket server, so that a Foxglove user sees in a running procedure what
 they see in a recording, on the same topics and schemas (docs/foxglove_layout.json lays them out).
 
@@ -16,8 +16,8 @@ import time
 
 import foxglove
 
-from services.recorder.foxglove import FoxgloveMessage, FoxgloveView
 from shared.errors import ConfigError
+from shared.foxglove_views import FoxgloveMessage, FoxgloveView
 from shared.messages import Message, Stream
 
 STREAMS = (Stream.FRAME, Stream.LUMENS, Stream.HEADING, Stream.VO, Stream.STATE, Stream.TRUTH)

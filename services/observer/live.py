@@ -269,3 +269,14 @@ def _remember(store: dict, key: tuple[int, int], value) -> None:
     store[key] = value
     while len(store) > OVERLAY_MEMORY:  # the oldest arrival goes (a dict keeps insertion order)
         del store[next(iter(store))]
+
+
+def live_url(http_port: int) -> str:
+    """The live page's address, with the API token when the environment names one (a browser cannot
+    send it as a header when it opens a page)."""
+    from urllib.parse import quote
+
+    from shared.api_token import api_token
+
+    token = api_token()
+    return f"http://127.0.0.1:{http_port}/live" + (f"?token={quote(token)}" if token else "")

@@ -6,7 +6,7 @@ import dataclasses
 from pathlib import Path
 from typing import Any
 
-from services.recorder.reading import ReadResult, iter_records
+from shared.recording import ReadResult, iter_records
 
 
 @dataclasses.dataclass

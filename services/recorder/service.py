@@ -12,9 +12,9 @@ import threading
 import time
 from pathlib import Path
 
-from services.recorder.foxglove import FoxgloveView
 from services.recorder.writer import RecordingOptions, RecordingWriter
 from shared.bus import Bus
+from shared.foxglove_views import FoxgloveView
 
 log = logging.getLogger(__name__)
 
@@ -37,7 +37,7 @@ class RecorderConfig:
     queue: int = 256  # messages held while the disk is slow; more are counted as dropped
     poll_s: float = 0.05
     settings: dict = dataclasses.field(default_factory=dict)  # recorded as file metadata
-    foxglove: bool = True  # also write the Foxglove views (services/recorder/foxglove.py)
+    foxglove: bool = True  # also write the Foxglove views (shared/foxglove_views.py)
 
 
 def package_versions() -> dict[str, str]:

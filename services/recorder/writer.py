@@ -3,7 +3,7 @@
 A chunk is closed and flushed to the OS at least every ``flush_interval_s``, so
 that a SIGKILL loses at most that much data (the kernel still writes what it
 was given). The summary at the end of a file is written only on a clean close;
-:mod:`services.recorder.reading` reads files without one.
+:mod:`shared.recording` reads files without one.
 """
 
 from __future__ import annotations
@@ -129,7 +129,7 @@ class RecordingWriter:
         return channel
 
     def write_foxglove(self, message, log_time_ns: int, publish_time_ns: int) -> None:
-        """A :class:`services.recorder.foxglove.FoxgloveMessage`, on its own protobuf channel."""
+        """A :class:`shared.foxglove_views.FoxgloveMessage`, on its own protobuf channel."""
         if self._writer is None:
             self._open()
         channel = self._channels.get(message.topic)

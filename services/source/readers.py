@@ -169,7 +169,7 @@ def simulation(
 
 def mcap_recording(path: str | Path, streams: tuple[Stream, ...]) -> Iterator[RecordedMessage]:
     """The recording's messages on ``streams``, in file order, as recorded."""
-    from services.recorder.reading import iter_recorded
+    from shared.recording import iter_recorded
 
     if not Path(path).is_file():
         raise ConfigError(f"recording not found: {path}")

@@ -7,10 +7,10 @@ import pytest
 
 from bronchovo.cli import build_parser
 from bronchovo.health import check
-from bronchovo.launcher import free_ports
 from evaluation.loopback import open_session
 from shared.bus import ZenohBus
 from shared.keys import KeySpace
+from shared.processes import free_ports
 
 TOKEN = "s3cret-token-of-the-deployment"
 

@@ -1,7 +1,7 @@
 import pytest
 
-from bronchovo.launcher import plan
 from shared.errors import ConfigError
+from shared.launcher import plan
 
 
 def test_every_child_listens_on_its_own_port_and_each_pair_has_one_link():

@@ -8,8 +8,8 @@ import time
 
 import pytest
 
-from bronchovo.launcher import NO_RESTART, RestartPolicy, ServiceCommand, run
 from shared.errors import EXIT_CONFIG
+from shared.launcher import NO_RESTART, RestartPolicy, ServiceCommand, run
 
 
 def _command(name: str, code: str) -> ServiceCommand:

@@ -21,7 +21,7 @@ from pathlib import Path
 import pytest
 import yaml
 
-from bronchovo.launcher import PIPELINE_ORDER
+from shared.launcher import PIPELINE_ORDER
 from shared.zenoh_config import ENV as ZENOH_ENV
 from shared.zenoh_config import zenoh_settings
 

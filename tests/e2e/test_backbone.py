@@ -12,13 +12,13 @@ import msgpack
 import numpy as np
 import pytest
 
-from bronchovo.launcher import free_ports
 from evaluation.loopback import open_session
-from services.recorder.reading import iter_recorded
 from shared.bus import ZenohBus
 from shared.errors import EXIT_CONFIG
 from shared.keys import KeySpace
 from shared.messages import SCHEMA_VERSION, Frame, FrameEncoding, Stream
+from shared.processes import free_ports
+from shared.recording import iter_recorded
 from tests.helpers import (
     REPO,
     every_message,

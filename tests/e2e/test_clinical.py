@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 
 from services.detector.core import centres_inside
-from services.recorder.reading import iter_recorded
 from shared.messages import Frame, FusedState, Heading, LumenTracks, Stream, VoPose
+from shared.recording import iter_recorded
 from tests.helpers import run_cli
 
 pytestmark = pytest.mark.e2e

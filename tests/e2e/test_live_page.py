@@ -22,8 +22,8 @@ from pathlib import Path
 import httpx
 import pytest
 
-from bronchovo.launcher import free_ports
 from evaluation.browser import launch, playwright_missing
+from shared.processes import free_ports
 from tests.helpers import REPO, service_env, wait_until
 
 pytestmark = pytest.mark.e2e

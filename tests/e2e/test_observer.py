@@ -7,12 +7,12 @@ import httpx
 import numpy as np
 import pytest
 
-from bronchovo.launcher import free_ports
 from evaluation.loopback import open_session
 from shared.bus import ZenohBus
 from shared.errors import EXIT_CONFIG
 from shared.keys import KeySpace
 from shared.messages import FusedState, Stream
+from shared.processes import free_ports
 from tests.helpers import start_service, wait_alive, wait_until
 from tests.services.observer.test_observer_core import _heading, _looming, _vo
 

@@ -2,8 +2,8 @@
 
 import pytest
 
-from services.recorder.reading import iter_recorded
 from shared.messages import DepthMap, Frame, Heading, LumenTracks, Stream
+from shared.recording import iter_recorded
 from tests.helpers import run_cli
 
 pytestmark = pytest.mark.e2e

@@ -4,9 +4,9 @@ is deterministic."""
 import numpy as np
 import pytest
 
-from services.recorder.reading import iter_recorded
 from shared.errors import EXIT_CONFIG
 from shared.messages import Stream, decode
+from shared.recording import iter_recorded
 from tests.helpers import run_cli
 
 pytestmark = pytest.mark.e2e

@@ -6,7 +6,7 @@ import subprocess
 
 import pytest
 
-from services.recorder.reading import iter_recorded
+from shared.recording import iter_recorded
 from tests.helpers import REPO, run_cli
 
 pytestmark = [

@@ -15,10 +15,10 @@ import threading
 from hypothesis import given
 from hypothesis import strategies as st
 
-from services.recorder.reading import iter_recorded
 from services.recorder.service import RecorderConfig, run
 from shared.fake_bus import FakeBus
 from shared.messages import Stream
+from shared.recording import iter_recorded
 from tests.fuzz import strategies as hs
 from tests.fuzz.harness import LogCapture, bus_logs, counted, expected_logged, fuzz_settings, verdict
 from tests.helpers import wait_until

@@ -21,10 +21,10 @@ from pathlib import Path
 
 import pytest
 
-from bronchovo.launcher import free_ports
 from shared.bus import ZenohBus
 from shared.keys import KeySpace
 from shared.messages import FusedState, Heading, Stream
+from shared.processes import free_ports
 from shared.zenoh_config import build_zenoh_config
 from tests.helpers import REPO, every_message, start_service, wait_alive, wait_until
 from tests.services.observer import test_observer_core as observer_inputs

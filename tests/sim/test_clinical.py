@@ -11,11 +11,11 @@ import numpy as np
 import pytest
 
 from shared.camera import Intrinsics
+from shared.depth_png import depth_from_png
 from shared.geometry import T_world_cam_from_state
 from sim.appearance import ArtefactParams, Artefacts, apply_artefacts, random_artefacts
 from sim.clinical import CLOCK, FRAME_SIZES, ClinicalLayout, interlace
 from sim.mesh import mesh_from_tree
-from sim.outputs import depth_from_png
 from sim.render import Appearance, Renderer, randomized
 from tests.helpers import run_cli
 from tests.sim.conftest import straight_tube

@@ -3,9 +3,9 @@ import json
 import cv2
 import numpy as np
 
+from shared.depth_png import depth_from_png
 from shared.errors import EXIT_CONFIG
 from shared.trajectory import read_tum
-from sim.outputs import depth_from_png
 from tests.helpers import run_cli
 
 

@@ -5,11 +5,11 @@ import contextlib
 import httpx
 import numpy as np
 
-from bronchovo.launcher import free_ports
 from services.observer.api import create_app
 from services.observer.core import ObserverCore, TrajectoryLog
 from services.observer.service import RestServer
 from shared.messages import FusedState
+from shared.processes import free_ports
 from tests.helpers import every_message
 from tests.services.observer.test_observer_core import Clock, _heading, _looming, _vo
 

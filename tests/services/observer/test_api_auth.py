@@ -10,11 +10,11 @@ from pathlib import Path
 import httpx
 import pytest
 
-from bronchovo.launcher import free_ports
 from services.observer.__main__ import TOKEN_ENV, api_token, build_parser, check_exposure, make_run
 from services.observer.core import ObserverCore, TrajectoryLog
 from shared.errors import EXIT_CONFIG, ConfigError
 from shared.fake_bus import FakeBus
+from shared.processes import free_ports
 from tests.helpers import start_service, wait_until
 from tests.services.observer.test_api import _client
 from tests.services.observer.test_observer_core import Clock, _heading, _looming, _vo

@@ -21,10 +21,10 @@ import schemathesis
 from hypothesis import HealthCheck, given, settings
 from schemathesis import GenerationMode
 
-from bronchovo.launcher import free_ports
 from services.observer.api import create_app
 from services.observer.core import TrajectoryLog
 from services.observer.service import RestServer
+from shared.processes import free_ports
 from tests.helpers import every_message
 from tests.services.observer.test_api import fake_health
 

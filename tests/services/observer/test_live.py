@@ -13,12 +13,12 @@ import numpy as np
 import pytest
 import websockets
 
-from bronchovo.launcher import free_ports
 from services.observer.api import create_app
 from services.observer.core import TrajectoryLog
 from services.observer.live import LiveFeed, vanishing_point_px
 from services.observer.service import RestServer
 from shared.messages import Frame, FrameEncoding, LumenTrack, LumenTracks
+from shared.processes import free_ports
 from tests.services.observer.test_api import fake_health
 from tests.services.observer.test_observer_core import _heading
 

@@ -6,11 +6,11 @@ import numpy as np
 from mcap.reader import make_reader
 from mcap_protobuf.decoder import DecoderFactory
 
-from services.recorder.foxglove import FoxgloveView
-from services.recorder.reading import iter_recorded
 from services.recorder.writer import RecordingOptions, RecordingWriter
 from shared.airway_map import AirwayMap
+from shared.foxglove_views import FoxgloveView
 from shared.messages import Frame, FrameEncoding, FusedState, Stream
+from shared.recording import iter_recorded
 from sim.tree import generate_tree
 from tests.helpers import every_message
 

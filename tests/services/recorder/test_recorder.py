@@ -4,13 +4,13 @@ import threading
 import pytest
 
 from services.recorder.info import recording_info
-from services.recorder.reading import RecordingError, iter_recorded
 from services.recorder.service import RecorderConfig, run
 from services.recorder.writer import RecordingOptions, RecordingWriter
 from shared.errors import ConfigError
 from shared.fake_bus import FakeBus
 from shared.keys import KeySpace
 from shared.messages import Stream
+from shared.recording import RecordingError, iter_recorded
 from tests.helpers import every_message
 
 

@@ -23,7 +23,7 @@ class RecordingError(BronchovoError):
 
 def _stream_of(topic: str) -> Stream | None:
     if topic.startswith("/"):
-        return None  # a Foxglove view (services/recorder/foxglove.py), not a bronchovo stream
+        return None  # a Foxglove view (shared/foxglove_views.py), not a bronchovo stream
     try:
         return Stream(topic.rsplit("/", 1)[-1])
     except ValueError:

@@ -16,7 +16,6 @@ import dataclasses
 import logging
 import shlex
 import signal
-import socket
 import subprocess
 import sys
 import tempfile
@@ -26,6 +25,7 @@ from collections.abc import Callable
 from pathlib import Path
 
 from shared.errors import EXIT_CONFIG, ConfigError
+from shared.processes import STOP_TIMEOUT_S, free_ports, stop_process
 
 log = logging.getLogger(__name__)
 
@@ -34,7 +34,6 @@ PIPELINE_ORDER = ("source", "detector", "depth", "vo", "observer", "recorder")
 # Zenoh's retry schedule (default: 1 s, doubling to 4 s). Retrying from 100 ms, capped at 1 s,
 # lets the pipeline resume within about a second of the restarted child being up.
 RECONNECT_CFG = "connect/retry:{period_init_ms:100,period_max_ms:1000,period_increase_factor:2}"
-STOP_TIMEOUT_S = 5.0
 FINISH_GRACE_S = 1.0  # after a finite source ends, for the others to drain
 LOG_TAIL_LINES = 20
 
@@ -47,17 +46,6 @@ class ServiceCommand:
 
     def shell(self) -> str:
         return shlex.join(self.argv)
-
-
-def free_ports(n: int) -> list[int]:
-    socks = [socket.socket() for _ in range(n)]
-    try:
-        for s in socks:
-            s.bind(("127.0.0.1", 0))
-        return [s.getsockname()[1] for s in socks]
-    finally:
-        for s in socks:
-            s.close()
 
 
 def plan(
@@ -160,19 +148,6 @@ class RestartPolicy:
 
 
 NO_RESTART = RestartPolicy(enabled=False)
-
-
-def stop_process(process: subprocess.Popen, name: str, timeout: float = STOP_TIMEOUT_S) -> int:
-    """SIGINT (a service's clean stop), then SIGKILL after ``timeout``; the exit code."""
-    if process.poll() is None:
-        process.send_signal(signal.SIGINT)
-        try:
-            process.wait(timeout)
-        except subprocess.TimeoutExpired:
-            log.warning("%s did not stop in %.0f s; killing it", name, timeout)
-            process.kill()
-            process.wait()
-    return process.returncode
 
 
 class Child:
