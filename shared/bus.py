@@ -7,20 +7,33 @@ this surface only: receive, decode, update, encode, put.
 
 from __future__ import annotations
 
+import abc
 import contextlib
-import dataclasses
 import json
 import logging
 import threading
 import time
-from collections.abc import Callable
-from typing import Protocol
+from collections.abc import Callable, Iterator
+from typing import Literal, overload
 
 from shared.channels import Inbox, Received
 from shared.errors import MessageError
 from shared.keys import KeySpace
-from shared.messages import Message, Stream, decode
+from shared.messages import (
+    DepthMap,
+    Frame,
+    FusedState,
+    Heading,
+    Looming,
+    LumenTracks,
+    Message,
+    Stream,
+    TruthPose,
+    VoPose,
+    decode,
+)
 from shared.stats import ServiceStats
+from shared.streams import QOS
 
 log = logging.getLogger(__name__)
 
@@ -28,37 +41,6 @@ log = logging.getLogger(__name__)
 # reports every LOG_EVERY-th: a hostile publisher must not flood the log.
 LOG_FIRST = 10
 LOG_EVERY = 1000
-
-
-@dataclasses.dataclass(frozen=True)
-class StreamQos:
-    """How a stream is published and how deep a subscriber's inbox is."""
-
-    drop_when_congested: bool
-    priority: str  # name of a zenoh.Priority member
-    express: bool
-    latest_wins: bool
-    inbox: int
-
-
-# Frames and depth are large and only the newest one is worth processing: a
-# publisher drops instead of blocking when the network is congested, and
-# subscribers keep a short ring that overwrites the oldest. The measurement
-# streams are small and every message is joined by seq downstream, so they
-# block briefly rather than drop and queue deeper. State is small and urgent:
-# the highest data priority and express (no batching delay) so the observer's
-# output overtakes bulk traffic on a shared link. Truth only feeds evaluation,
-# so it yields to everything else but is never dropped.
-QOS: dict[Stream, StreamQos] = {
-    Stream.FRAME: StreamQos(True, "DATA", False, True, 2),
-    Stream.DEPTH: StreamQos(True, "DATA", False, True, 2),
-    Stream.LUMENS: StreamQos(False, "DATA_HIGH", True, False, 64),
-    Stream.HEADING: StreamQos(False, "DATA_HIGH", True, False, 64),
-    Stream.VO: StreamQos(False, "DATA_HIGH", True, False, 64),
-    Stream.LOOMING: StreamQos(False, "DATA_HIGH", True, False, 64),
-    Stream.STATE: StreamQos(False, "INTERACTIVE_HIGH", True, False, 64),
-    Stream.TRUTH: StreamQos(False, "DATA_LOW", False, False, 256),
-}
 
 
 def publisher_options(stream: Stream, lossless: bool = False) -> dict:
@@ -72,43 +54,6 @@ def publisher_options(stream: Stream, lossless: bool = False) -> dict:
         "priority": getattr(zenoh.Priority, qos.priority),
         "express": qos.express,
     }
-
-
-class Bus(Protocol):
-    """What a service's adapter may use; ZenohBus and FakeBus both provide it."""
-
-    keys: KeySpace
-    stats: ServiceStats
-
-    def publish(self, stream: Stream, message: Message) -> None: ...
-
-    def publish_bytes(self, stream: Stream, payload: bytes) -> None: ...
-
-    def subscribe_everything(self, capacity: int) -> Inbox: ...
-
-    def decode(self, stream: Stream, item: Received) -> Message | None: ...
-
-    def decode_frame(self, item: Received) -> Message | None: ...
-
-    def sync_dropped(self) -> None: ...
-
-    def guard(self, stream: Stream, seq: int) -> contextlib.AbstractContextManager: ...
-
-    def subscribe(self, stream: Stream, capacity: int | None = None) -> Inbox: ...
-
-    def wait(self, timeout: float) -> bool: ...
-
-    def announce(self) -> None: ...
-
-    def make_lossless(self, stream: Stream) -> None: ...
-
-    def wait_for(self, services: tuple[str, ...], timeout: float, stop: threading.Event) -> list[str]: ...
-
-    def serve_latest(self, stream: Stream, latest: Callable[[], Message | None]) -> None: ...
-
-    def query_latest(self, stream: Stream, timeout: float = 1.0) -> Message | None: ...
-
-    def prepare(self, streams: tuple[Stream, ...]) -> None: ...
 
 
 def alive_services(session, keys: KeySpace, timeout: float = 1.0) -> set[str]:
@@ -131,8 +76,12 @@ def wait_alive(
         stop.wait(0.05)
 
 
-class BusBase:
-    """Decoding and counting shared by the real and the fake bus."""
+class Bus(abc.ABC):
+    """What a service's adapter talks to: :class:`ZenohBus`, or :class:`shared.fake_bus.FakeBus` in
+    unit tests. Decoding, counting and the update guard are shared; transport is each one's own.
+
+    ``decode`` is typed per stream, so a ``bus.decode(Stream.FRAME, item)`` is a ``Frame``.
+    """
 
     def __init__(self, keys: KeySpace, service: str) -> None:
         self.keys = keys
@@ -152,6 +101,24 @@ class BusBase:
         self._wake.clear()
         return woken
 
+    @overload
+    def decode(self, stream: Literal[Stream.FRAME], item: Received) -> Frame | None: ...
+    @overload
+    def decode(self, stream: Literal[Stream.LUMENS], item: Received) -> LumenTracks | None: ...
+    @overload
+    def decode(self, stream: Literal[Stream.DEPTH], item: Received) -> DepthMap | None: ...
+    @overload
+    def decode(self, stream: Literal[Stream.HEADING], item: Received) -> Heading | None: ...
+    @overload
+    def decode(self, stream: Literal[Stream.VO], item: Received) -> VoPose | None: ...
+    @overload
+    def decode(self, stream: Literal[Stream.LOOMING], item: Received) -> Looming | None: ...
+    @overload
+    def decode(self, stream: Literal[Stream.STATE], item: Received) -> FusedState | None: ...
+    @overload
+    def decode(self, stream: Literal[Stream.TRUTH], item: Received) -> TruthPose | None: ...
+    @overload
+    def decode(self, stream: Stream, item: Received) -> Message | None: ...
     def decode(self, stream: Stream, item: Received) -> Message | None:
         """Decode one received payload; a bad one is counted, logged and dropped (None)."""
         message = self._decode(stream, item)
@@ -159,10 +126,10 @@ class BusBase:
             self.stats.received(stream.value, message.stamp_ns, item.recv_ns)
         return message
 
-    def decode_frame(self, item: Received) -> Message | None:
+    def decode_frame(self, item: Received) -> Frame | None:
         """Decode a frame and its image; a JPEG that does not decode counts as a bad message (only)."""
         frame = self._decode(Stream.FRAME, item)
-        if frame is None:
+        if not isinstance(frame, Frame):
             return None
         try:
             frame.image()
@@ -206,14 +173,71 @@ class BusBase:
         self.sync_dropped()
         return self.stats.snapshot()
 
+    def publish(self, stream: Stream, message: Message) -> None:
+        self.publish_bytes(stream, message.to_msgpack())
 
-class ZenohBus(BusBase):
+    @abc.abstractmethod
+    def publish_bytes(self, stream: Stream, payload: bytes) -> None: ...
+
+    @abc.abstractmethod
+    def subscribe(self, stream: Stream, capacity: int | None = None) -> Inbox:
+        """An inbox of the stream's messages, as deep as its QoS says unless ``capacity`` is given."""
+
+    @abc.abstractmethod
+    def subscribe_everything(self, capacity: int) -> Inbox:
+        """Every data key of the scope, in arrival order (the recorder)."""
+
+    @abc.abstractmethod
+    def announce(self) -> None:
+        """Declare this service alive, once its subscribers are declared."""
+
+    @abc.abstractmethod
+    def make_lossless(self, stream: Stream) -> None:
+        """Publish ``stream`` with blocking congestion control, whatever its QoS says."""
+
+    @abc.abstractmethod
+    def prepare(self, streams: tuple[Stream, ...]) -> None:
+        """Declare these streams' publishers now, so routes to subscribers exist by the first put."""
+
+    @abc.abstractmethod
+    def wait_for(self, services: tuple[str, ...], timeout: float, stop: threading.Event) -> list[str]:
+        """Wait until every named service is alive; the ones still missing at the timeout."""
+
+    @abc.abstractmethod
+    def serve_latest(self, stream: Stream, latest: Callable[[], Message | None]) -> None:
+        """Answer queries for the stream's newest message with ``latest()``."""
+
+    @overload
+    def query_latest(self, stream: Literal[Stream.STATE], timeout: float = 1.0) -> FusedState | None: ...
+    @overload
+    def query_latest(self, stream: Stream, timeout: float = 1.0) -> Message | None: ...
+    def query_latest(self, stream: Stream, timeout: float = 1.0) -> Message | None:
+        """Whoever serves the stream's latest message, asked for it; None if nobody has one.
+
+        The answer goes through the wire format, and a bad one is counted and dropped like any.
+        """
+        for key, payload in self._latest_answers(stream, timeout):
+            message = self._decode(stream, Received(key, payload, time.time_ns()))
+            if message is not None:
+                return message
+        return None
+
+    @abc.abstractmethod
+    def _latest_answers(self, stream: Stream, timeout: float) -> Iterator[tuple[str, bytes]]:
+        """(key, payload) of each answer to a latest-message query."""
+
+    @abc.abstractmethod
+    def cluster_health(self, timeout: float = 0.5) -> dict[str, dict]:
+        """Every service of the scope: alive and its counters."""
+
+
+class ZenohBus(Bus):
     """The bus over a zenoh.Session. Declares the service's liveliness token and stats queryable."""
 
     def __init__(self, session, keys: KeySpace, service: str) -> None:
         super().__init__(keys, service)
         self.session = session
-        self._publishers = {}
+        self._publishers: dict[Stream, object] = {}
         self._lossless: set[Stream] = set()
         self._declared = [session.declare_queryable(keys.stats(service), self._on_stats_query)]
 
@@ -245,16 +269,10 @@ class ZenohBus(BusBase):
 
         self._declared.append(self.session.declare_queryable(key, on_query))
 
-    def query_latest(self, stream: Stream, timeout: float = 1.0) -> Message | None:
-        """Ask whoever serves ``keys.latest(stream)`` for its newest message; None if nobody has one."""
+    def _latest_answers(self, stream: Stream, timeout: float) -> Iterator[tuple[str, bytes]]:
         for reply in self.session.get(self.keys.latest(stream), timeout=timeout):
-            if reply.ok is None:
-                continue
-            answer = Received(str(reply.ok.key_expr), reply.ok.payload.to_bytes(), time.time_ns())
-            message = self._decode(stream, answer)  # a bad answer is counted and logged like a bad message
-            if message is not None:
-                return message
-        return None
+            if reply.ok is not None:
+                yield str(reply.ok.key_expr), reply.ok.payload.to_bytes()
 
     def cluster_health(self, timeout: float = 0.5) -> dict[str, dict]:
         """Every service of the scope: alive (its liveliness token) and its counters (its stats query)."""
@@ -298,9 +316,6 @@ class ZenohBus(BusBase):
             publisher = self.session.declare_publisher(self.keys.stream(stream), **options)
             self._publishers[stream] = publisher
         return publisher
-
-    def publish(self, stream: Stream, message: Message) -> None:
-        self.publish_bytes(stream, message.to_msgpack())
 
     def publish_bytes(self, stream: Stream, payload: bytes) -> None:
         self._publisher(stream).put(payload)

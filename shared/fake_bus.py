@@ -8,21 +8,20 @@ from __future__ import annotations
 
 import time
 from collections import defaultdict
+from collections.abc import Iterator
 
-from shared.bus import QOS, BusBase
+from shared.bus import Bus
 from shared.channels import Inbox, Received
 from shared.keys import KeySpace
 from shared.messages import Message, Stream
+from shared.streams import QOS
 
 
-class FakeBus(BusBase):
+class FakeBus(Bus):
     def __init__(self, service: str = "test", keys: KeySpace | None = None) -> None:
         super().__init__(keys or KeySpace(), service)
         self.sent: dict[Stream, list[bytes]] = defaultdict(list)
         self._subscribers: dict[str, list[Inbox]] = defaultdict(list)
-
-    def publish(self, stream: Stream, message: Message) -> None:
-        self.publish_bytes(stream, message.to_msgpack())
 
     def publish_bytes(self, stream: Stream, payload: bytes) -> None:
         self.sent[stream].append(payload)
@@ -64,17 +63,12 @@ class FakeBus(BusBase):
     def serve_latest(self, stream: Stream, latest) -> None:
         self.latest_providers = getattr(self, "latest_providers", {}) | {stream: latest}
 
-    def query_latest(self, stream: Stream, timeout: float = 1.0) -> Message | None:
-        """What a test put in ``latest_providers`` (another service's ``serve_latest``), else None.
-
-        The answer goes over the wire format, as the real one does, and a bad one is counted and
-        dropped like any bad message.
-        """
+    def _latest_answers(self, stream: Stream, timeout: float) -> Iterator[tuple[str, bytes]]:
+        """What a test put in ``latest_providers`` (another service's ``serve_latest``), if anything."""
         provider = getattr(self, "latest_providers", {}).get(stream)
         message = None if provider is None else provider()
-        if message is None:
-            return None
-        return self._decode(stream, Received(self.keys.latest(stream), message.to_msgpack(), time.time_ns()))
+        if message is not None:
+            yield self.keys.latest(stream), message.to_msgpack()
 
     def sent_messages(self, stream: Stream) -> list[Message]:
         from shared.messages import decode

@@ -26,10 +26,11 @@ from pathlib import Path
 
 from shared.errors import EXIT_CONFIG, ConfigError
 from shared.processes import STOP_TIMEOUT_S, free_ports, stop_process
+from shared.streams import start_order
 
 log = logging.getLogger(__name__)
 
-PIPELINE_ORDER = ("source", "detector", "depth", "vo", "observer", "recorder")
+PIPELINE_ORDER = start_order()  # each service after the producers of what it consumes
 # A restarted child listens on its old port, and the children that dialled it dial again on
 # Zenoh's retry schedule (default: 1 s, doubling to 4 s). Retrying from 100 ms, capped at 1 s,
 # lets the pipeline resume within about a second of the restarted child being up.

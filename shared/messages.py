@@ -112,6 +112,9 @@ class Message:
     """Base of every message: versioned msgpack in, validated dataclass out."""
 
     STREAM: ClassVar[Stream]
+    # Every message's first two fields (each subclass declares them as dataclass fields).
+    seq: int
+    stamp_ns: int
 
     def to_msgpack(self) -> bytes:
         body = codec.encode_fields(self)

@@ -12,10 +12,11 @@ from services.observer.core import ObserverCore, TrajectoryLog, live_status
 from shared.bus import Bus
 from shared.errors import ConfigError
 from shared.messages import Message, Stream
+from shared.streams import displays_of, inputs_of
 
 log = logging.getLogger(__name__)
 
-INPUT_STREAMS = (Stream.VO, Stream.HEADING, Stream.LOOMING)
+INPUT_STREAMS = inputs_of("observer")
 POLL_S = 0.02  # how often join timeouts are checked when nothing arrives
 REST_START_TIMEOUT_S = 10.0
 
@@ -63,8 +64,12 @@ def run(
     checkpoint: CheckpointWriter | None = None,
     viewers: tuple[Viewer, ...] = (),
 ) -> None:
-    inboxes = {stream: bus.subscribe(stream) for stream in INPUT_STREAMS}
     wanted = {stream for viewer in viewers for stream in viewer.STREAMS}
+    if not wanted <= set(displays_of("observer")):
+        raise ValueError(
+            f"the stream table gives the observer no {sorted(wanted - set(displays_of('observer')))}"
+        )
+    inboxes = {stream: bus.subscribe(stream) for stream in INPUT_STREAMS}
     # The observer's own output reaches the viewers as it is published, not over the bus.
     extra = sorted(wanted - set(inboxes) - {Stream.STATE}, key=lambda s: s.value)
     inboxes |= {stream: bus.subscribe(stream) for stream in extra}

@@ -18,7 +18,8 @@ from typing import BinaryIO
 from mcap.writer import CompressionType, Writer
 
 from shared.errors import ConfigError
-from shared.messages import MESSAGE_TYPES, SCHEMA_VERSION, Stream, field_docs
+from shared.messages import SCHEMA_VERSION, Stream, field_docs
+from shared.streams import STREAMS
 
 log = logging.getLogger(__name__)
 
@@ -27,7 +28,7 @@ MESSAGE_ENCODING = "msgpack"
 
 def schema_for(stream: Stream) -> tuple[str, bytes]:
     """A JSON Schema that documents a stream's msgpack map (a reader's guide, not a decoder)."""
-    cls = MESSAGE_TYPES[stream]
+    cls = STREAMS[stream].message
     schema = {
         "title": f"bronchovo.{cls.__name__}",
         "description": (cls.__doc__ or "").strip(),
