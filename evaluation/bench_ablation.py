@@ -1,16 +1,6 @@
 """``bronchovo bench ablation``: which input limits the fused estimate? Swap one for the truth at a time.
 
-A diagnosis, not a result: the rows marked "true ..." feed the observer an
-oracle input built from the simulator's truth (benchmarks may read it,
-estimators never do), so the gap between a row and "ours" is what that
-stage's error costs:
-
-- true heading: d_cam = R_world_cam(VO)^T z_true, so d_world is the true
-  camera axis, which the paper's model takes as the direction of travel;
-- true speed: the looming cue's speed_mm_s replaced by the true forward speed.
-
-It runs the same offline pipeline as ``bench accuracy`` (flow VO, the drift
-gains) on fly-throughs of its own seeds.
+A diagnosis, not a result: the oracle rows are described at :func:`run`.
 """
 
 from __future__ import annotations
@@ -35,6 +25,19 @@ ORACLES = {
 
 
 def run(seed: int, duration_s: float, gains: str = "drift") -> dict:
+    """One fly-through, every row of :data:`ORACLES`; the scores per row.
+
+    The rows marked "true ..." feed the observer an oracle input built from the simulator's truth
+    (benchmarks may read it, estimators never do), so the gap between a row and "ours" is what that
+    stage's error costs:
+
+    - true heading: d_cam = R_world_cam(VO)^T z_true, so d_world is the true
+      camera axis, which the paper's model takes as the direction of travel;
+    - true speed: the looming cue's speed_mm_s replaced by the true forward speed.
+
+    It runs the same offline pipeline as ``bench accuracy`` (flow VO, the drift
+    gains) on fly-throughs of its own seeds.
+    """
     from sim.simulation import SimConfig, Simulation
 
     sim = Simulation(SimConfig(seed=seed, duration_s=duration_s, fps=10.0, randomize=True))

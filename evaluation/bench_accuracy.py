@@ -1,24 +1,7 @@
 """``bronchovo bench accuracy``: the paper's Table I on simulated airways.
 
-K simulated fly-throughs (evaluation seeds, never trained on; randomised
-appearance; the operator visits leaves of several lobes, with pauses,
-retractions, tremor and wall approaches) go through the pipeline offline: the
-services' own pure cores, built from their default flags (see
-``evaluation/offline.py``), fed in the order a live run produces. Rows: each
-VO backend alone (default parameters; its own reset on a loss, as the paper
-gives its baselines), and ours: the observer on the flow VO with the heading
-and the looming cue, with the paper's gains, the observer study's tuned preset
-and the drift preset (tuned on seeds 100 and 101, which are not used here).
-Two more rows close loops on revisits (the VO's ``--loops``,
-``services/vo/loops.py``): the flow VO alone with its pose-graph correction,
-and ours (drift gains) on top of it. Each accepted closure is checked against
-the truth here, and only here: it is *false* when the two views' true camera
-centres lie more than ``FALSE_CLOSURE_MM`` apart. A place the loop closer
-made is a *revisit* when an older place (at least the closer's ``min_age_s``
-before) truly lies within ``REVISIT_MM`` and looks the same way within
-``REVISIT_DEG``; the share of revisits closed counts those that got a closure.
-Scores: ATE after Sim(3) (mm) and RPE over 10 frames (deg), per sequence and
-on average. The truth is read only to score.
+K simulated fly-throughs go through the pipeline offline and each row is scored against the
+truth; :func:`main` lists the rows and the scores, :func:`check_closures` the loop-closure checks.
 """
 
 from __future__ import annotations
@@ -115,7 +98,14 @@ def run_sequence(seed: int, duration_s: float, rows: dict = ROWS) -> SequenceRun
 
 
 def check_closures(closer, truth: dict[int, tuple[float, np.ndarray]]) -> dict:
-    """The loop closer's places and closures against the truth: false closures, revisits closed."""
+    """The loop closer's places and closures against the truth: false closures, revisits closed.
+
+    Each accepted closure is checked against the truth here, and only here: it is *false* when the
+    two views' true camera centres lie more than ``FALSE_CLOSURE_MM`` apart. A place the loop closer
+    made is a *revisit* when an older place (at least the closer's ``min_age_s`` before) truly lies
+    within ``REVISIT_MM`` and looks the same way within ``REVISIT_DEG``; the share of revisits closed
+    counts those that got a closure.
+    """
     T = {seq: T_true for seq, (_, T_true) in truth.items()}
     errors, false = [], 0
     for c in closer.closures:
@@ -169,6 +159,23 @@ def _table(per_sequence: list[dict], names: list[str]) -> str:
 
 
 def main(seeds: list[int], durations: list[float], out_dir: str, json_path: str | None) -> int:
+    """The table: every row of :data:`ROWS` on each seed, per sequence and on average.
+
+    K simulated fly-throughs (evaluation seeds, never trained on; randomised
+    appearance; the operator visits leaves of several lobes, with pauses,
+    retractions, tremor and wall approaches) go through the pipeline offline: the
+    services' own pure cores, built from their default flags (see
+    ``evaluation/offline.py``), fed in the order a live run produces. Rows: each
+    VO backend alone (default parameters; its own reset on a loss, as the paper
+    gives its baselines), and ours: the observer on the flow VO with the heading
+    and the looming cue, with the paper's gains, the observer study's tuned preset
+    and the drift preset (tuned on seeds 100 and 101, which are not used here).
+    Two more rows close loops on revisits (the VO's ``--loops``,
+    ``services/vo/loops.py``): the flow VO alone with its pose-graph correction,
+    and ours (drift gains) on top of it (:func:`check_closures` checks each accepted closure).
+    Scores: ATE after Sim(3) (mm) and RPE over 10 frames (deg), per sequence and
+    on average. The truth is read only to score.
+    """
     if len(durations) == 1:
         durations = durations * len(seeds)
     if len(durations) != len(seeds):

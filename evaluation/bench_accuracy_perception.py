@@ -1,28 +1,7 @@
 """Accuracy of the perception stages on simulator seeds nothing was trained on.
 
-``bronchovo bench depth``: the depth U-Net against the photometric fallback on
-test seeds, AbsRel, RMSE and delta < 1.25, metric and median-scaled.
-
-``bronchovo bench heading``: the vanishing-point heading's angle to the true
-airway direction (the axis of the branch the tip is in, in the camera frame),
-over fly-throughs on evaluation seeds, for these pipelines: ours (detector,
-SORT, depth U-Net), with photometric depth instead, and an oracle that feeds
-the paper's heading the simulator's own lumen boxes and depth, which isolates
-the error of the method from that of perception. The optical axis itself,
-taken as the heading, is the baseline every pipeline must beat.
-
-Each error is also reported by situation (:func:`heading_situation`: straight, approaching a
-carina, at the carina, just into the child, near the wall) and against a second truth, the
-*path* direction: within one radius of a branch's end the tip's branch is still the parent,
-but the scope is already turning into the child it enters next, which is the direction a
-heading there should give (the issue: "the motion goes into one child"); a frame near the wall
-there counts as at the carina for this truth too, because the view is already the child's. Both
-truths are printed; the overall figures keep the branch axis, as before.
-
-Three more rows study the lead lumen (:func:`services.depth.heading.lead_lumen`): ours with the
-lead's weight tripled, and the same with the lead the truth would pick (the ray nearest the path's
-direction), a ceiling for any rule; and the share of frames with two or more lumens where the
-lead is that ray, by situation.
+``bronchovo bench depth`` (:func:`bench_depth`) and ``bronchovo bench heading``
+(:func:`bench_heading`); each function says what it compares and how it scores.
 """
 
 from __future__ import annotations
@@ -55,6 +34,9 @@ def _summary(values: list[float]) -> dict[str, float]:
 
 
 def bench_depth(seeds: list[int], duration_s: float, every: int, json_path: str | None) -> int:
+    """``bronchovo bench depth``: the depth U-Net against the photometric fallback on
+    test seeds, AbsRel, RMSE and delta < 1.25, metric and median-scaled.
+    """
     estimate_depth = load_depth_estimator(default_weights("depth"), threads=2)
     rows: dict[str, list[dict]] = {
         "network_metric": [],
@@ -147,6 +129,27 @@ LEAD_BOOST = 3.0  # the lead-weighted variant: the lead lumen's weight tripled
 
 
 def bench_heading(seeds: list[int], duration_s: float, json_path: str | None) -> int:
+    """``bronchovo bench heading``: the vanishing-point heading's angle to the true
+    airway direction (the axis of the branch the tip is in, in the camera frame),
+    over fly-throughs on evaluation seeds, for these pipelines: ours (detector,
+    SORT, depth U-Net), with photometric depth instead, and an oracle that feeds
+    the paper's heading the simulator's own lumen boxes and depth, which isolates
+    the error of the method from that of perception. The optical axis itself,
+    taken as the heading, is the baseline every pipeline must beat.
+
+    Each error is also reported by situation (:func:`heading_situation`: straight, approaching a
+    carina, at the carina, just into the child, near the wall) and against a second truth, the
+    *path* direction (:func:`path_branches`): within one radius of a branch's end the tip's branch is
+    still the parent, but the scope is already turning into the child it enters next, which is the
+    direction a heading there should give (the issue: "the motion goes into one child"); a frame near
+    the wall there counts as at the carina for this truth too, because the view is already the
+    child's. Both truths are printed; the overall figures keep the branch axis, as before.
+
+    Three more rows study the lead lumen (:func:`services.depth.heading.lead_lumen`): ours with the
+    lead's weight tripled, and the same with the lead the truth would pick (the ray nearest the path's
+    direction), a ceiling for any rule; and the share of frames with two or more lumens where the
+    lead is that ray, by situation.
+    """
     detector = LumenDetector(default_weights("detector"), params=DetectorParams(threads=2))
     estimate_depth = load_depth_estimator(default_weights("depth"), threads=2)
     names = ("ours", "ours_lead_x3", "lead_by_truth_x3", "photometric_depth", "oracle", "optical_axis")

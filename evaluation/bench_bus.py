@@ -1,19 +1,7 @@
 """``bronchovo bench bus``: publish-to-receive latency and throughput, our bus against raw Zenoh.
 
-Both run in the same process over the same two sessions joined on loopback,
-with the same QoS (the frame stream's), interleaved message by message so that
-machine load affects both alike. Three paths carry the same bytes:
-
-- raw: ``put`` on a zenoh publisher, a callback into a queue;
-- bus: our layer alone, ``publish_bytes`` with the stream's QoS and counters,
-  the callback copy into an inbox, the service-side wait and the counters; this
-  is what the 10% target is about;
-- full: what a service really pays per message, the bus plus building and
-  msgpack-encoding a Frame and decoding it with full validation.
-
-The frames are raw BGR8 of random pixels, about 4:3, sized to the payload. Frames are
-published to drop under congestion, so a round trip whose message never comes is counted as
-lost, not timed.
+Both run in the same process over the same two sessions joined on loopback, interleaved message
+by message so that machine load affects both alike; :func:`measure` says what is timed.
 """
 
 from __future__ import annotations
@@ -92,6 +80,23 @@ def _percentiles(values_ns: list[int | None]) -> dict[str, float]:
 
 
 def measure(size: int, n: int, burst: int, a, b) -> dict:
+    """Round trips and a burst of one payload size over sessions ``a`` and ``b``, on each path.
+
+    Both run in the same process over the same two sessions joined on loopback,
+    with the same QoS (the frame stream's), interleaved message by message so that
+    machine load affects both alike. Three paths carry the same bytes:
+
+    - raw: ``put`` on a zenoh publisher, a callback into a queue;
+    - bus: our layer alone, ``publish_bytes`` with the stream's QoS and counters,
+      the callback copy into an inbox, the service-side wait and the counters; this
+      is what the 10% target is about;
+    - full: what a service really pays per message, the bus plus building and
+      msgpack-encoding a Frame and decoding it with full validation.
+
+    The frames are raw BGR8 of random pixels, about 4:3, sized to the payload. Frames are
+    published to drop under congestion, so a round trip whose message never comes is counted as
+    lost, not timed.
+    """
     keys = KeySpace(scope=f"bench{os.getpid()}")
     raw_key = f"{keys.base}/raw"
     raw_pub = a.declare_publisher(raw_key, **publisher_options(Stream.FRAME))

@@ -1,30 +1,8 @@
 """``bronchovo bench clinical``: the same fly-throughs as plain frames and through a video processor.
 
-Each held-out simulated fly-through runs twice through the whole pipeline (the services' own
-cores, :mod:`evaluation.offline`):
-
-- **plain**: the simulator's square frames with its exact intrinsics, as every figure so far;
-- **clinical**: the same frames composed into a processor's frame (:mod:`sim.clinical`: 720x576,
-  720x480 or 1920x1080, a circle or an octagon on black, often off-centre, burnt-in text with a
-  running clock, sometimes interlaced), then through the source's own preparation as a user's
-  capture goes (``--fov auto``, ``--deinterlace auto``, overlays; :class:`FrameSource`), with the
-  layout's intrinsics standing in for the user's calibration of the processor frame.
-
-The layouts are drawn per seed (the ``sim sequence --clinical`` draw), never seen in training. Scored
-against the simulator's truth, which the pipeline never reads:
-
-- the detector's recall and precision (its raw boxes on the published frame, less those off the
-  valid pixels, as the detector service keeps them), IoU >= 0.5 against the simulator's lumen
-  boxes mapped into the same frame; a lumen centred off the layout's view (a circle hides the
-  square image's corners) is not in the clinical frame to be found, and is left out
-  (``hidden_lumens`` says how many);
-- VO ATE after Sim(3) alignment (the VO has no metric scale);
-- the heading's angle to the true airway direction (the axis of the branch the tip is in);
-- the stages' frames per second on this machine (detector, depth, VO, observer in one process),
-  and the source's preparation per frame (``source_prep_ms``: its own process in a live run).
-
-The targets (issue 13): recall and precision within 3 points of plain, VO ATE within 10 %, the
-heading's median within 1 degree, fps unchanged.
+Each held-out simulated fly-through runs twice through the whole pipeline (:func:`run_seed`), and
+both runs are scored against the simulator's truth (:func:`_score`); :func:`main` prints them
+against the issue's targets.
 """
 
 from __future__ import annotations
@@ -124,6 +102,18 @@ def _truth_boxes(f, layout, frame: Frame) -> np.ndarray:
 
 
 def _score(sim: Simulation, sim_frames: list, frames: list[Frame], layout, extra_s: float) -> dict:
+    """One run scored against the simulator's truth, which the pipeline never reads:
+
+    - the detector's recall and precision (its raw boxes on the published frame, less those off the
+      valid pixels, as the detector service keeps them), IoU >= 0.5 against the simulator's lumen
+      boxes mapped into the same frame; a lumen centred off the layout's view (a circle hides the
+      square image's corners) is not in the clinical frame to be found, and is left out
+      (``hidden_lumens`` says how many);
+    - VO ATE after Sim(3) alignment (the VO has no metric scale);
+    - the heading's angle to the true airway direction (the axis of the branch the tip is in);
+    - the stages' frames per second on this machine (detector, depth, VO, observer in one process),
+      and the source's preparation per frame (``source_prep_ms``: its own process in a live run).
+    """
     pipeline = OfflinePipeline()
     detector = pipeline.perception.detector.detector
     tp = n_pred = n_truth = hidden = 0
@@ -168,6 +158,18 @@ def _score(sim: Simulation, sim_frames: list, frames: list[Frame], layout, extra
 
 
 def run_seed(seed: int, duration_s: float, fps: float, tmp: Path) -> dict:
+    """One held-out fly-through, twice through the whole pipeline (the services' own
+    cores, :mod:`evaluation.offline`), each run scored by :func:`_score`:
+
+    - **plain**: the simulator's square frames with its exact intrinsics, as every figure so far;
+    - **clinical**: the same frames composed into a processor's frame (:mod:`sim.clinical`: 720x576,
+      720x480 or 1920x1080, a circle or an octagon on black, often off-centre, burnt-in text with a
+      running clock, sometimes interlaced), then through the source's own preparation as a user's
+      capture goes (``--fov auto``, ``--deinterlace auto``, overlays; :class:`FrameSource`), with the
+      layout's intrinsics standing in for the user's calibration of the processor frame.
+
+    The layouts are drawn per seed (the ``sim sequence --clinical`` draw), never seen in training.
+    """
     config = SimConfig(seed=seed, duration_s=duration_s, fps=fps)
     sim = Simulation(config)
     sim_frames = list(sim.frames())
@@ -194,6 +196,11 @@ def _mean(rows: list[dict], name: str) -> dict:
 
 
 def main(seeds: list[int], duration_s: float, fps: float, json_path: str | None) -> int:
+    """Every seed plain and clinical, the means, and clinical against plain.
+
+    The targets (issue 13): recall and precision within 3 points of plain, VO ATE within 10 %, the
+    heading's median within 1 degree, fps unchanged.
+    """
     import tempfile
 
     with tempfile.TemporaryDirectory() as tmp:

@@ -1,16 +1,7 @@
 """``bronchovo bench live``: what the live page costs and delivers, on the live pipeline.
 
-Two runs of the same pre-rendered fly-through at the camera rate, every service its own process:
-
-1. the observer with ``--no-live``: its CPU without the page;
-2. the observer with the page, one headless Chromium (Playwright) showing it for the whole run,
-   and one slow WebSocket client that asks for a frame only every ``--slow-client-ms``.
-
-It prints the observer's CPU in both (the page's cost, target at most 5 % of a core at 10 fps),
-the frames the browser drew against the camera's (target at least 95 %), the latency from each
-frame's capture stamp to its drawing, measured in the browser (target p95 at most 150 ms), and
-what the slow client did to the pipeline: the frames it skipped, counted in ``/health``, and the
-fused rate, which must not fall.
+Two runs of the same pre-rendered fly-through, without the page and with it; :func:`main` says
+what is measured and the targets (:data:`TARGETS`).
 """
 
 from __future__ import annotations
@@ -170,6 +161,18 @@ def run_once(
 
 
 def main(rate: float, duration_s: float, slow_client_ms: float, json_path: str | None) -> int:
+    """Two runs of the same pre-rendered fly-through at the camera rate, every service its own process:
+
+    1. the observer with ``--no-live``: its CPU without the page;
+    2. the observer with the page, one headless Chromium (Playwright) showing it for the whole run,
+       and one slow WebSocket client that asks for a frame only every ``--slow-client-ms``.
+
+    It prints the observer's CPU in both (the page's cost, target at most 5 % of a core at 10 fps),
+    the frames the browser drew against the camera's (target at least 95 %), the latency from each
+    frame's capture stamp to its drawing, measured in the browser (target p95 at most 150 ms), and
+    what the slow client did to the pipeline: the frames it skipped, counted in ``/health``, and the
+    fused rate, which must not fall.
+    """
     missing = playwright_missing()
     if missing:
         print(f"bench live: {missing}")

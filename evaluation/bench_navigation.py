@@ -1,42 +1,7 @@
 """``bronchovo bench navigation``: the tip's place in the pre-operative airway map, scored without alignment.
 
-Procedures: simulated fly-throughs (evaluation seeds, randomised appearance,
-breathing on) whose operator visits leaves of every lobe across the set, plus
-one fly-through in an external surface with a centreline (a sim tree written to
-STL and to the centreline JSON that ``sim --mesh --centreline`` reads), so the
-external path is exercised. Each goes through the real perception (the
-detector, the depth service and the flow VO, built from their services' default
-flags as ``evaluation/offline.py`` builds them); what they publish is cached on
-disk (``~/.cache/bronchovo/nav/``, or ``$BRONCHOVO_CACHE/nav``) so re-runs cost
-only the estimators.
-
-Rows:
-
-- ``vo``: the VO's pose alone, its world put into the map with the default
-  registration (trachea entry, x down the trachea; see
-  ``services/observer/map_localiser.Registration``);
-- ``observer``: the paper's observer as the observer service builds it from its
-  default flags, its world put into the map the same way;
-- ``map``: the map-aided localiser (``services/observer/map_localiser.py``), from the default
-  start: in the trachea, in the standard view from the patient's head (the simulator's operator
-  starts so), the roll held to within 20 degrees;
-- ``map_unknown_roll``: the same with the start view unknown (``--start-view unknown``): the roll
-  about the trachea found at the first carina.
-
-Scores, per frame, in the map frame with no alignment: against
-``SimFrame.T_airway_cam`` (the tip in the airway's own static frame, breathing
-taken out: the map's frame). The world-frame figure, against ``T_world_cam``
-(breathing included), is reported beside it. Branch accuracy per frame: top-1
-and top-3 (the VO and observer rows have one answer, the branch of the nearest
-centreline point). Relocalisation: a second run of each estimator in which no
-measurement reaches it for ``BLACKOUT_S`` in the middle of the run; the time
-from the blackout's end until the estimate is within 10 mm of the truth and on
-the right branch (for the ``vo`` row the VO's cached pose carries on unseeing,
-so it has no figure). fps: one core, the estimator's own update alone
-(perception is not counted): the map navigator's ``step`` (the localiser's update), the observer core's
-``update`` calls, the VO core's ``update_frame``.
-
-The truth (``T_airway_cam``, ``T_world_cam``, branch) is read only to score.
+Simulated procedures go through the real perception once (:func:`record`, cached); each row's
+estimator then runs on what perception published and is scored in the map frame (:func:`evaluate`).
 """
 
 from __future__ import annotations
@@ -176,7 +141,13 @@ def _perception_files() -> list[Path]:
 def record(
     seed: int, duration_s: float, external: bool = False, width: int = 256, generations: int = 7
 ) -> Recorded:
-    """Render a procedure, run the perception and the VO on it, and cache what they published."""
+    """Render a procedure, run the perception and the VO on it, and cache what they published.
+
+    The perception is the real one (the detector, the depth service and the flow VO, built from
+    their services' default flags as ``evaluation/offline.py`` builds them); what they publish is
+    cached on disk (``~/.cache/bronchovo/nav/``, or ``$BRONCHOVO_CACHE/nav``) so re-runs cost only
+    the estimators.
+    """
     from sim.mesh import cache_dir
 
     key = _cache_key(seed, duration_s, external, width, generations)
@@ -431,11 +402,40 @@ def _truth_branches_in_map(rec: Recorded, airway) -> np.ndarray:
 def evaluate(rec: Recorded, config=None, filter_seeds: int = 1) -> dict:
     """Every row's scores on one recorded procedure.
 
+    Rows:
+
+    - ``vo``: the VO's pose alone, its world put into the map with the default
+      registration (trachea entry, x down the trachea; see
+      ``services/observer/map_localiser.Registration``);
+    - ``observer``: the paper's observer as the observer service builds it from its
+      default flags, its world put into the map the same way;
+    - ``map``: the map-aided localiser (``services/observer/map_localiser.py``), from the default
+      start: in the trachea, in the standard view from the patient's head (the simulator's operator
+      starts so), the roll held to within 20 degrees;
+    - ``map_unknown_roll``: the same with the start view unknown (``--start-view unknown``): the roll
+      about the trachea found at the first carina.
+
+    Scores, per frame, in the map frame with no alignment: against
+    ``SimFrame.T_airway_cam`` (the tip in the airway's own static frame, breathing
+    taken out: the map's frame). The world-frame figure, against ``T_world_cam``
+    (breathing included), is reported beside it. Branch accuracy per frame: top-1
+    and top-3 (the VO and observer rows have one answer, the branch of the nearest
+    centreline point). Relocalisation: a second run of each estimator in which no
+    measurement reaches it for ``BLACKOUT_S`` in the middle of the run; the time
+    from the blackout's end until the estimate is within 10 mm of the truth and on
+    the right branch (for the ``vo`` row the VO's cached pose carries on unseeing,
+    so it has no figure). fps: one core, the estimator's own update alone
+    (perception is not counted): the map navigator's ``step`` (the localiser's update), the observer core's
+    ``update`` calls, the VO core's ``update_frame``.
+
+    The truth (``T_airway_cam``, ``T_world_cam``, branch) is read only to score.
+
     The map rows are a particle filter, whose figures on one procedure depend on its random draws
     (seen: procedure 307 at 3.1, 12.9 or 13.6 mm ATE by the filter seed alone); with
     ``filter_seeds`` > 1 each map row runs that many times (filter seeds ``rec.seed + 1000 k``) and
     reports the mean of every figure, the worst relocalisation, and each run's ATE in
-    ``ate_mm_runs``."""
+    ``ate_mm_runs``.
+    """
     from services.observer.map_localiser import Registration
 
     airway = airway_of(rec)
@@ -572,7 +572,14 @@ def main(
     generations: int = 7,
     filter_seeds: int = 1,
 ) -> int:
-    """Run the benchmark; print the per-procedure table (markdown) and write the JSON (``mean`` per row)."""
+    """Run the benchmark; print the per-procedure table (markdown) and write the JSON (``mean`` per row).
+
+    Procedures: simulated fly-throughs (evaluation seeds, randomised appearance,
+    breathing on) whose operator visits leaves of every lobe across the set, plus
+    one fly-through in an external surface with a centreline (a sim tree written to
+    STL and to the centreline JSON that ``sim --mesh --centreline`` reads), so the
+    external path is exercised. Each goes through the real perception once (:func:`record`).
+    """
     seeds = list(DEFAULT_SEEDS) if seeds is None else list(seeds)
     durations = [DEFAULT_DURATION_S] if not durations else list(durations)
     if len(durations) == 1:

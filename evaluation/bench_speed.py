@@ -1,15 +1,7 @@
 """``bronchovo bench speed``: the live pipeline on this machine, every service its own process over Zenoh.
 
-The source replays simulator frames rendered once beforehand (so it costs what
-reading a camera would); ``--live-sim`` renders them live in the source
-process instead, which costs about a core here. For each rate it measures the sustained
-fused-state rate; the latency from the frame's capture stamp to each stage's
-output as the recorder received it (lumens, depth, heading, vo, looming, and
-state, which is end to end); each process's CPU (cores, averaged) and peak
-memory; and the messages each service dropped or could not decode (from the
-observer's ``/health``, which gathers every service's counters). A rate
-holds when the fused state keeps at least 95 % of it with p95 within the
-target; the sweep stops at the first rate that does not.
+A sweep of frame rates (:func:`main`), each run and measured by :func:`measure`; why the source
+replays pre-rendered frames: docs/decisions.md, "bench speed replays pre-rendered frames".
 """
 
 from __future__ import annotations
@@ -124,6 +116,16 @@ def prerender(seed: int, duration_s: float, fps: float, size: str, work_dir: Pat
 def measure(
     rate_fps: float, duration_s: float, size: str, seed: int, work_dir: Path, folder: Path | None
 ) -> dict:
+    """One rate: the live pipeline run for ``duration_s`` and what it sustained.
+
+    The source replays simulator frames rendered once beforehand (``folder``, so it costs what
+    reading a camera would), or, with no folder, renders them live in the source process. It
+    measures the sustained fused-state rate; the latency from the frame's capture stamp to each
+    stage's output as the recorder received it (lumens, depth, heading, vo, looming, and state,
+    which is end to end); each process's CPU (cores, averaged) and peak memory; and the messages
+    each service dropped or could not decode (from the observer's ``/health``, which gathers every
+    service's counters).
+    """
     recording = work_dir / f"speed_{rate_fps:g}.mcap"
     http_port = free_ports(1)[0]
     if folder is None:  # the simulator renders live, in the source process
@@ -190,6 +192,14 @@ def main(
     live_sim: bool,
     json_path: str | None,
 ) -> int:
+    """The sweep: :func:`measure` at each rate, stopping at the first rate that does not hold.
+
+    The source replays simulator frames rendered once beforehand (so it costs what
+    reading a camera would); ``--live-sim`` renders them live in the source
+    process instead, which costs about a core here. A rate
+    holds when the fused state keeps at least 95 % of it with p95 within the
+    target; the sweep stops at the first rate that does not.
+    """
     results = []
     with tempfile.TemporaryDirectory(prefix="bronchovo-speed-") as tmp:
         folder = None if live_sim else prerender(SEED, duration_s, max(rates), size, Path(tmp))

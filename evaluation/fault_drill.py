@@ -1,20 +1,8 @@
 """A fault drill: the live pipeline under the launcher's supervision, each service killed with SIGKILL
 in turn, and how the rest of the pipeline and the REST answer behave until it is back.
 
-The drill runs ``bronchovo up``'s launcher in a thread (restarts on), and watches two things that
-an operator would: the observer's ``GET /pose`` every 50 ms, and every service's liveliness token
-(a Zenoh liveliness subscriber, so a restart is seen the moment the new process announces itself).
-For each victim it measures, from the kill:
-
-- ``noticed_s``: until ``/pose`` says ``degraded`` or ``lost`` (or stops answering, for the observer
-  itself); the observer must keep serving its last pose meanwhile;
-- ``respawned_s``: until the launcher started the new process (its backoff);
-- ``alive_s``: until the new process announced itself (start-up: imports, models, session);
-- ``resumed_after_alive_s``: from that announcement until ``/pose`` is ``ok`` again on frames newer
-  than the last one before the kill (the "pipeline resumes within 2 s" figure);
-- for the recorder, ``lost_s``: how much older the last message in the killed file is than the kill.
-
-Estimation is never touched: this only kills processes and reads what they publish.
+:func:`run_drill` runs it, :func:`kill_and_watch` measures one victim. Estimation is never
+touched: this only kills processes and reads what they publish.
 """
 
 from __future__ import annotations
@@ -75,6 +63,15 @@ def kill_and_watch(
     spawned: dict[str, list[float]],
     timeout_s: float,
 ) -> dict:
+    """Kill ``victim`` with SIGKILL and measure, from the kill:
+
+    - ``noticed_s``: until ``/pose`` says ``degraded`` or ``lost`` (or stops answering, for the observer
+      itself); the observer must keep serving its last pose meanwhile;
+    - ``respawned_s``: until the launcher started the new process (its backoff);
+    - ``alive_s``: until the new process announced itself (start-up: imports, models, session);
+    - ``resumed_after_alive_s``: from that announcement until ``/pose`` is ``ok`` again on frames newer
+      than the last one before the kill (the "pipeline resumes within 2 s" figure).
+    """
     before = [p for p in probe.probes if p.code == 200]
     last_seq = before[-1].seq if before else None
     t_kill = time.monotonic()
@@ -122,7 +119,14 @@ def run_drill(
     timeout_s: float = 30.0,
     work_dir: Path | None = None,
 ) -> dict:
-    """Start the pipeline, kill each victim in turn, return every figure (and the recordings)."""
+    """Start the pipeline, kill each victim in turn, return every figure (and the recordings).
+
+    The drill runs ``bronchovo up``'s launcher in a thread (restarts on), and watches two things that
+    an operator would: the observer's ``GET /pose`` every 50 ms, and every service's liveliness token
+    (a Zenoh liveliness subscriber, so a restart is seen the moment the new process announces itself).
+    Each victim is measured by :func:`kill_and_watch`; for the recorder, also ``lost_s``
+    (:func:`recorder_loss`): how much older the last message in the killed file is than the kill.
+    """
     from evaluation.loopback import open_session
 
     work_dir = Path(work_dir or tempfile.mkdtemp(prefix="bronchovo-faults-"))

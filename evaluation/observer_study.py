@@ -1,25 +1,7 @@
 """The paper's simulation study of the observer (its Fig. "observer triad"), as a benchmark.
 
-Ten trajectories, each a straight segment from the origin followed by a
-tangent circular arc of radius 10-20 mm, sampled at dt = 50 ms at constant
-speed; the observer sees an i.i.d. Gaussian position trace (sigma_p = 20 mm),
-a corrupted heading and a noisy scaled speed cue with an unknown kappa. The
-paper leaves several things open. Every choice is a field of
-:class:`StudyConfig`, so the study is one config:
-
-- ``sigma_p`` is per axis (so the 3D noise has an RMS of sqrt(3) * 20 mm);
-  ``sigma_p_axis="norm"`` reads it as the RMS of the 3D noise instead.
-- "random heading rotations (typ. 10-50 deg)" has two readings. ``heading_model
-  = "rotation"`` (default): each heading sample is the true direction rotated
-  by an angle drawn uniformly from 10-50 deg about a random axis perpendicular
-  to it, i.i.d. per sample; the arc then bends by 45-90 deg. ``"path"``: the
-  arc itself turns the heading by 10-50 deg and the heading samples carry a
-  small Gaussian error (``heading_sigma_deg``). The study reports both.
-- speed 10 mm/s, straight part 30-50 mm, speed cue ``v_tilde = kappa v +
-  N(0, sigma_v)`` with kappa drawn from 0.5-2.
-- The observer starts at the origin (the paths' common start, the paper's
-  entry point), takes its angles from the first heading sample, with
-  v_hat = 0 and kappa_hat = 1; it never sees the truth.
+The paper leaves several things open; every choice is a field of :class:`StudyConfig`, so the
+study is one config (docs/decisions.md, "Observer study: the paper's open points as config fields").
 """
 
 from __future__ import annotations
@@ -43,6 +25,27 @@ TUNING_SEED = 7
 
 @dataclasses.dataclass(frozen=True)
 class StudyConfig:
+    """The whole study as one config: the trajectories, the measurements and every open point.
+
+    Ten trajectories, each a straight segment from the origin followed by a
+    tangent circular arc of radius 10-20 mm, sampled at dt = 50 ms at constant
+    speed; the observer sees an i.i.d. Gaussian position trace (sigma_p = 20 mm),
+    a corrupted heading and a noisy scaled speed cue with an unknown kappa. The
+    paper leaves several things open; each choice is a field here:
+
+    - ``sigma_p`` is per axis (so the 3D noise has an RMS of sqrt(3) * 20 mm);
+      ``sigma_p_axis="norm"`` reads it as the RMS of the 3D noise instead.
+    - "random heading rotations (typ. 10-50 deg)" has two readings. ``heading_model
+      = "rotation"`` (default): each heading sample is the true direction rotated
+      by an angle drawn uniformly from 10-50 deg about a random axis perpendicular
+      to it, i.i.d. per sample; the arc then bends by 45-90 deg. ``"path"``: the
+      arc itself turns the heading by 10-50 deg and the heading samples carry a
+      small Gaussian error (``heading_sigma_deg``). The study reports both.
+    - speed 10 mm/s, straight part 30-50 mm, speed cue ``v_tilde = kappa v +
+      N(0, sigma_v)`` with kappa drawn from 0.5-2.
+    - How the observer starts: :func:`run_observer`.
+    """
+
     n_trajectories: int = 10
     dt_s: float = 0.05
     speed_mm_s: float = 10.0
@@ -141,6 +144,12 @@ def settling_time(t_s: np.ndarray, error_mm: np.ndarray, threshold_mm: float, wi
 
 
 def run_observer(traj: StudyTrajectory, gains: ObserverGains, config: StudyConfig) -> RunResult:
+    """One observer run on one study trajectory, its errors against the truth.
+
+    The observer starts at the origin (the paths' common start, the paper's
+    entry point), takes its angles from the first heading sample, with
+    v_hat = 0 and kappa_hat = 1; it never sees the truth.
+    """
     obs = HighGainObserver(gains=gains, dt=config.dt_s)
     n = len(traj.t_s)
     p_hat, d_hat, kappa_hat = np.empty((n, 3)), np.empty((n, 3)), np.empty(n)

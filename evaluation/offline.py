@@ -2,12 +2,7 @@
 
 Each core is built by its service's ``build_core`` from that service's
 default flags (plus any overrides), so offline runs the same code, with the
-same settings, as the live services. The order of events is the one a live
-run at a rate the machine keeps up with produces: the detector and the depth
-service see frame i, the VO sees frame i with the depth map of frame i - 1
-(depth arrives about a frame late), and the observer steps on the complete
-join of frame i. No wall clock is read, so the same frames always give the
-same messages (``bronchovo replay`` relies on it).
+same settings, as the live services. :class:`OfflinePipeline` says in which order.
 """
 
 from __future__ import annotations
@@ -86,7 +81,14 @@ class Branch:
 
 
 class OfflinePipeline:
-    """``process(frame) -> [messages]`` in publication order: lumens, depth, heading, vo, looming, state."""
+    """``process(frame) -> [messages]`` in publication order: lumens, depth, heading, vo, looming, state.
+
+    The order of events is the one a live run at a rate the machine keeps up with produces: the
+    detector and the depth service see frame i, the VO sees frame i with the depth map of frame
+    i - 1 (depth arrives about a frame late), and the observer steps on the complete join of frame
+    i. No wall clock is read, so the same frames always give the same messages (``bronchovo replay``
+    relies on it).
+    """
 
     def __init__(self, flags: PipelineFlags = PipelineFlags()) -> None:
         self.perception = Perception(flags)

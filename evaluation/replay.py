@@ -1,12 +1,6 @@
 """``bronchovo replay FILE.mcap --out NEW.mcap``: re-run perception, VO and the observer on a recording.
 
-The recorded frames (and truth) go through the offline pipeline
-(``evaluation/offline.py``: the services' own cores, in live order) and
-everything lands in a new recording: the frames and truth byte for byte,
-freshly computed lumens, depth, heading, vo, looming and state, and their
-Foxglove views. Log and
-publish times are the frames' own stamps and no wall clock is read, so
-replaying the same file twice gives identical fused trajectories.
+The recorded frames (and truth) go through the offline pipeline into a new recording; :func:`replay`.
 """
 
 from __future__ import annotations
@@ -27,7 +21,15 @@ PASSED_THROUGH = (Stream.FRAME, Stream.TRUTH)
 
 
 def replay(source: str | Path, out: str | Path, flags: PipelineFlags | None = None) -> dict:
-    """Replay ``source`` into ``out``; the counts of what was written, by stream."""
+    """Replay ``source`` into ``out``; the counts of what was written, by stream.
+
+    The recorded frames (and truth) go through the offline pipeline
+    (``evaluation/offline.py``: the services' own cores, in live order) and
+    everything lands in a new recording: the frames and truth byte for byte,
+    freshly computed lumens, depth, heading, vo, looming and state, and their
+    Foxglove views. Log and publish times are the frames' own stamps and no wall clock is read, so
+    replaying the same file twice gives identical fused trajectories.
+    """
     flags = flags or PipelineFlags()
     source, out = Path(source), Path(out)
     if source.resolve() == out.resolve():

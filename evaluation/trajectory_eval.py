@@ -1,22 +1,8 @@
 """``bronchovo eval``: score an estimated trajectory against a reference, as the paper does.
 
-Inputs are two TUM files (associated by timestamp within a tolerance), or an
-MCAP recording, where the estimate is the `state` (fused) or `vo` stream and
-the reference the `truth` stream (associated exactly, by frame seq).
-
-ATE: positions after the Sim(3) Umeyama alignment, RMSE/mean/median/max in mm.
-RPE: over a delta in frames (default 10, the paper's table) or in seconds, on
-consecutive non-overlapping pairs (as evo does); rotation error in degrees,
-translation error in mm after scaling the estimate by the alignment's scale.
-
-Orientation of a fused state: the observer's forward axis has no roll (the
-paper's psi = 0), so the state carries ``R_world_cam``: the VO's orientation
-while it tracks, and its last one while it does not, as the VO holds it
-(``services/observer/core.py``). RPE rotation scores that, so the fused RPE
-is the VO's own. The roll-free model's orientation,
-``R_world_body(phi, theta) R_BODY_CAM``, would make RPE mostly a measure of phi
-near theta = 0, where the forward axis hardly depends on it (58 deg RPE
-against 1.7 deg for VO on the demo run).
+The inputs are read and associated by :func:`load`, the figures are :func:`score`'s. Why a fused
+state is scored with the VO's orientation: docs/decisions.md, "The fused state carries the VO's
+orientation".
 """
 
 from __future__ import annotations
@@ -50,7 +36,14 @@ class Associated:
 
 
 def trajectories_from_mcap(path: str | Path, estimate: str = "state") -> tuple[dict, dict]:
-    """``{seq: (t_s, T)}`` of the estimate stream and of the truth stream of a recording."""
+    """``{seq: (t_s, T)}`` of the estimate stream and of the truth stream of a recording.
+
+    Orientation of a fused state: the observer's forward axis has no roll (the
+    paper's psi = 0), so the state carries ``R_world_cam``: the VO's orientation
+    while it tracks, and its last one while it does not, as the VO holds it
+    (``services/observer/core.py``). RPE rotation scores that, so the fused RPE
+    is the VO's own.
+    """
     from shared.recording import iter_recorded
 
     if estimate not in ESTIMATES:
@@ -100,6 +93,12 @@ def load(
     estimate: str = "state",
     max_diff_s: float = 0.02,
 ) -> Associated:
+    """The estimate and the reference, associated.
+
+    Inputs are two TUM files (associated by timestamp within a tolerance), or an
+    MCAP recording, where the estimate is the `state` (fused) or `vo` stream and
+    the reference the `truth` stream (associated exactly, by frame seq).
+    """
     if mcap is not None:
         if est or ref:
             raise EvalError("give either --mcap or --est and --ref, not both")
@@ -110,7 +109,13 @@ def load(
 
 
 def score(a: Associated, delta_frames: int | None = 10, delta_s: float | None = None) -> dict:
-    """Every figure of one estimate against its reference (JSON-ready)."""
+    """Every figure of one estimate against its reference (JSON-ready).
+
+    ATE: positions after the Sim(3) Umeyama alignment, RMSE/mean/median/max in mm.
+    RPE: over a delta in frames (default 10, the paper's table) or in seconds, on
+    consecutive non-overlapping pairs (as evo does); rotation error in degrees,
+    translation error in mm after scaling the estimate by the alignment's scale.
+    """
     result = ate(a.T_est[:, :3, 3], a.T_ref[:, :3, 3])
     pairs = time_pairs(a.t_s, delta_s) if delta_s is not None else frame_pairs(len(a.t_s), delta_frames)
     relative = rpe(a.T_est, a.T_ref, pairs, scale=result.scale)

@@ -1,36 +1,36 @@
-"""The two-host deployment on one machine: a perception host and a cart host in their own network
-namespaces, joined by a veth pair, each running its half of the pipeline from this checkout.
+"""The two-host drill: the pipeline split between a perception host and a cart host on one machine,
+then the link between them abused; :func:`run` says what it does and measures.
 
-The perception host (detector, depth, vo) and the cart host (source, observer, recorder) each run
-``bronchovo up --only ...`` on their own veth address with fixed ports; every cart service also dials
-the perception endpoints (``--peer``). The REST API is on the cart host's 127.0.0.1, so the pose is
-watched by ``python -m evaluation.probes`` started inside the cart namespace. Then the link is
-abused, in phases: clean; delay and loss on both directions (``tc netem`` where the kernel has it,
-else :mod:`evaluation.delay_relay` and an nftables loss rule); the link down for a few seconds and
-up again. Per phase: the fused-state rate and the age of the pose at the REST answer, the messages
-each service dropped (from ``/health``), and the packets the impairment dropped.
-
-Needs root (``ip netns``); :func:`namespaces_permitted` tells. Only the two namespaces it makes are
-touched: the veth pair lives inside them and goes with them, and the root namespace keeps its
-addresses and routes.
+The hosts are two network namespaces joined by a veth pair (:mod:`evaluation.netns`), each running
+its half of the pipeline from this checkout. Needs root; :func:`namespaces_permitted` tells. How
+the link is impaired: docs/decisions.md, "Two-host drill: loss below TCP, delay by netem or by a relay".
 """
 
 from __future__ import annotations
 
-import contextlib
-import dataclasses
 import json
 import os
-import re
 import shutil
 import signal
 import subprocess
 import sys
 import tempfile
 import time
-from collections.abc import Iterator
 from pathlib import Path
 
+from evaluation.netns import (
+    Hosts,
+    impair_loss,
+    in_ns,
+    link,
+    link_counts,
+    namespaces_permitted,
+    netem_available,
+    netem_counts,
+    netem_off,
+    netem_on,
+    two_hosts,
+)
 from evaluation.probes import Probe, poll_until, read_probe_file, steady_ok
 from shared.processes import stop_process
 
@@ -40,147 +40,6 @@ PERCEPTION = ("detector", "depth", "vo")
 CART = ("source", "observer", "recorder")
 PORT_BASE = 7447
 HTTP_PORT = 8080
-
-
-@dataclasses.dataclass(frozen=True)
-class Hosts:
-    """Names and addresses of one run's two namespaces (unique per process, so runs never clash)."""
-
-    tag: str
-    subnet: int  # the third octet of 10.231.<subnet>.0/30
-
-    @property
-    def perception(self) -> str:
-        return f"bvo-p-{self.tag}"
-
-    @property
-    def cart(self) -> str:
-        return f"bvo-c-{self.tag}"
-
-    @property
-    def perception_dev(self) -> str:
-        return f"bvp{self.tag}"[:15]
-
-    @property
-    def cart_dev(self) -> str:
-        return f"bvc{self.tag}"[:15]
-
-    @property
-    def perception_ip(self) -> str:
-        return f"10.231.{self.subnet}.1"
-
-    @property
-    def cart_ip(self) -> str:
-        return f"10.231.{self.subnet}.2"
-
-
-def _ip(*args: str, check: bool = True) -> subprocess.CompletedProcess:
-    return subprocess.run(["ip", *args], capture_output=True, text=True, check=check, timeout=10)
-
-
-def in_ns(ns: str, *argv: str) -> list[str]:
-    return ["ip", "netns", "exec", ns, *argv]
-
-
-def namespaces_permitted() -> str | None:
-    """None if this process may make network namespaces and veth pairs; else why not."""
-    if sys.platform != "linux":
-        return "network namespaces are Linux only"
-    if os.geteuid() != 0:
-        return "ip netns needs root"
-    probe = f"bvo-probe-{os.getpid()}"
-    try:
-        made = _ip("netns", "add", probe, check=False)
-    except (OSError, subprocess.TimeoutExpired) as exc:
-        return f"ip netns: {exc}"
-    if made.returncode != 0:
-        return f"ip netns add: {made.stderr.strip()}"
-    _ip("netns", "del", probe, check=False)
-    return None
-
-
-@contextlib.contextmanager
-def two_hosts() -> Iterator[Hosts]:
-    """The two namespaces joined by a veth pair, torn down afterwards whatever happened."""
-    hosts = Hosts(tag=f"{os.getpid() % 100000}", subnet=os.getpid() % 250 + 1)
-    try:
-        _ip("netns", "add", hosts.perception)
-        _ip("netns", "add", hosts.cart)
-        _ip("link", "add", hosts.perception_dev, "netns", hosts.perception, "type", "veth", "peer", "name",
-            hosts.cart_dev, "netns", hosts.cart)  # fmt: skip
-        for ns, dev, ip in (
-            (hosts.perception, hosts.perception_dev, hosts.perception_ip),
-            (hosts.cart, hosts.cart_dev, hosts.cart_ip),
-        ):
-            _ip("-n", ns, "link", "set", "lo", "up")
-            _ip("-n", ns, "addr", "add", f"{ip}/30", "dev", dev)
-            _ip("-n", ns, "link", "set", dev, "up")
-        yield hosts
-    finally:
-        _ip("netns", "del", hosts.perception, check=False)  # takes its veth end, and so the pair
-        _ip("netns", "del", hosts.cart, check=False)
-
-
-def _nft(ns: str, *args: str) -> subprocess.CompletedProcess:
-    return subprocess.run(in_ns(ns, "nft", *args), capture_output=True, text=True, timeout=10)
-
-
-def impair_loss(hosts: Hosts, percent: int | None) -> None:
-    """Drop ``percent`` % of the packets leaving each veth end, at random (None removes the rule).
-
-    nftables, not netem: this kernel has no sch_netem. The rule counts what it drops.
-    """
-    for ns, dev in ((hosts.perception, hosts.perception_dev), (hosts.cart, hosts.cart_dev)):
-        _nft(ns, "delete", "table", "inet", "bvo_loss")
-        if percent is None:
-            continue
-        for rule in (
-            ("add", "table", "inet", "bvo_loss"),
-            ("add", "chain", "inet", "bvo_loss", "out", "{ type filter hook output priority 0 ; }"),
-            (
-                "add",
-                "rule",
-                "inet",
-                "bvo_loss",
-                "out",
-                "oifname",
-                dev,
-                "numgen",
-                "random",
-                "mod",
-                "100",
-                "<",
-                str(percent),
-                "counter",
-                "drop",
-            ),  # fmt: skip
-        ):
-            done = _nft(ns, *rule)
-            if done.returncode != 0:
-                raise RuntimeError(f"nft {' '.join(rule)}: {done.stderr.strip()}")
-
-
-def link_counts(hosts: Hosts) -> dict[str, dict[str, int]]:
-    """Packets each veth end sent, and the packets the loss rule dropped there."""
-    counts = {}
-    for name, ns, dev in (
-        ("perception", hosts.perception, hosts.perception_dev),
-        ("cart", hosts.cart, hosts.cart_dev),
-    ):
-        stats = json.loads(_ip("-n", ns, "-s", "-j", "link", "show", "dev", dev).stdout)[0]["stats64"]
-        rules = _nft(ns, "list", "table", "inet", "bvo_loss").stdout if shutil.which("nft") else ""
-        match = re.search(r"counter packets (\d+)", rules)
-        counts[name] = {"sent": stats["tx"]["packets"], "dropped": int(match[1]) if match else 0}
-    return counts
-
-
-def netem_available(hosts: Hosts) -> bool:
-    """Whether this kernel has sch_netem (many VM kernels do not)."""
-    ns, dev = hosts.perception, hosts.perception_dev
-    added = subprocess.run(in_ns(ns, "tc", "qdisc", "add", "dev", dev, "root", "netem", "delay", "1ms"),
-                           capture_output=True, timeout=10)  # fmt: skip
-    subprocess.run(in_ns(ns, "tc", "qdisc", "del", "dev", dev, "root"), capture_output=True, timeout=10)
-    return added.returncode == 0
 
 
 class Impairment:
@@ -200,15 +59,9 @@ class Impairment:
             loss_percent = 0
         self.loss_percent = loss_percent
 
-    def _ends(self):
-        return ((self.hosts.perception, self.hosts.perception_dev), (self.hosts.cart, self.hosts.cart_dev))
-
     def on(self) -> None:
         if self.netem:
-            for ns, dev in self._ends():
-                subprocess.run(in_ns(ns, "tc", "qdisc", "replace", "dev", dev, "root", "netem", "delay",
-                               f"{self.delay_ms:g}ms", "loss", f"{self.loss_percent}%"), check=True,
-                               capture_output=True, timeout=10)  # fmt: skip
+            netem_on(self.hosts, self.delay_ms, self.loss_percent)
         else:
             self.relay.send_signal(signal.SIGUSR1)
             if self.loss_percent:
@@ -216,29 +69,14 @@ class Impairment:
 
     def off(self) -> None:
         if self.netem:
-            for ns, dev in self._ends():
-                subprocess.run(
-                    in_ns(ns, "tc", "qdisc", "del", "dev", dev, "root"), capture_output=True, timeout=10
-                )
+            netem_off(self.hosts)
         else:
             self.relay.send_signal(signal.SIGUSR2)
             if self.loss_percent:
                 impair_loss(self.hosts, None)
 
     def counts(self) -> dict[str, dict[str, int]]:
-        if not self.netem:
-            return link_counts(self.hosts)
-        counts = {}
-        for name, (ns, dev) in zip(("perception", "cart"), self._ends(), strict=True):
-            out = subprocess.run(in_ns(ns, "tc", "-s", "qdisc", "show", "dev", dev), capture_output=True,
-                                 text=True, timeout=10).stdout  # fmt: skip
-            match = re.search(r"Sent \d+ bytes (\d+) pkt \(dropped (\d+)", out)
-            counts[name] = {"sent": int(match[1]), "dropped": int(match[2])} if match else {}
-        return counts
-
-
-def link(hosts: Hosts, up: bool) -> None:
-    _ip("-n", hosts.perception, "link", "set", hosts.perception_dev, "up" if up else "down")
+        return netem_counts(self.hosts) if self.netem else link_counts(self.hosts)
 
 
 RELAY_PORT_BASE = 9447
@@ -330,7 +168,18 @@ def run(
     after_s: float = 10.0,
     work_dir: Path | None = None,
 ) -> dict:
-    """Every phase in one run; the figures as a dict (see the module docstring)."""
+    """Every phase in one run; the figures as a dict.
+
+    The perception host (detector, depth, vo) and the cart host (source, observer, recorder) each run
+    ``bronchovo up --only ...`` on their own veth address with fixed ports; every cart service also
+    dials the perception endpoints (``--peer``). The REST API is on the cart host's 127.0.0.1, so the
+    pose is watched by ``python -m evaluation.probes`` started inside the cart namespace. Then the
+    link is abused, in phases: clean; delay and loss on both directions (``tc netem`` where the
+    kernel has it, else :mod:`evaluation.delay_relay` and an nftables loss rule); the link down for
+    a few seconds and up again. Per phase: the fused-state rate and the age of the pose at the REST
+    answer, the messages each service dropped (from ``/health``), and the packets the impairment
+    dropped.
+    """
     work = Path(work_dir or tempfile.mkdtemp(prefix="bronchovo-two-host-"))
     work.mkdir(parents=True, exist_ok=True)
     scope = f"twohost{time.time_ns()}"

@@ -5,16 +5,7 @@ also has soft focus, motion smear, a colour cast and low contrast from the
 processor's settings, specular flecks on wet walls, bubbles and mucus strands
 on the lens or in the lumen, a fluid pool at the bottom, sensor noise and
 compression. :func:`random_artefacts` draws which of these a sequence shows
-(each with a probability) and how strong; :class:`Artefacts` precomputes what
-stays fixed for the sequence (the contamination's layout, the defocus disc,
-the noise texture, the colour table) and :meth:`Artefacts.apply` adds them to
-one frame, drawing the per-frame details (fleck positions, shake, noise
-offset) from the frame's seeded generator.
-
-Sizes are given for a 256-px-wide image and scale with the width. Order of
-application follows the light path: scene contamination, flecks, optics
-(defocus and motion blur in one kernel), sensor noise, the processor's colour
-curve, then compression.
+and how strong; :class:`Artefacts` adds them to frames.
 """
 
 from __future__ import annotations
@@ -32,7 +23,10 @@ FLECK_CELL_PX = 8  # flecks are placed on a grid of cells this big, weighted by 
 
 @dataclasses.dataclass(frozen=True)
 class ArtefactParams:
-    """Which artefacts one sequence shows and how strong; zero or one means off."""
+    """Which artefacts one sequence shows and how strong; zero or one means off.
+
+    Sizes are given for a 256-px-wide image and scale with the width.
+    """
 
     seed: int = 0  # the layout of bubbles, mucus and fluid, and the noise texture
     defocus_px: float = 0.0  # radius of the defocus disc
@@ -58,8 +52,10 @@ class ArtefactParams:
 
 
 def random_artefacts(rng: np.random.Generator) -> ArtefactParams:
-    """Draw a sequence's artefacts. Every value is drawn whether its effect is on or not, so that
-    changing one probability leaves the others' draws, and so the other effects, as they were."""
+    """Draw a sequence's artefacts (each with a probability) and how strong. Every value is drawn
+    whether its effect is on or not, so that changing one probability leaves the others' draws, and
+    so the other effects, as they were.
+    """
 
     def chance(p: float) -> bool:
         return bool(rng.random() < p)
@@ -240,7 +236,11 @@ def contamination(params: ArtefactParams, width: int, height: int) -> tuple[np.n
 
 
 class Artefacts:
-    """One sequence's artefacts at one image size: :meth:`apply` adds them to a frame."""
+    """One sequence's artefacts at one image size: :meth:`apply` adds them to a frame.
+
+    It precomputes what stays fixed for the sequence (the contamination's layout, the defocus disc,
+    the noise texture, the colour table).
+    """
 
     def __init__(self, params: ArtefactParams, width: int, height: int) -> None:
         self.params = params
@@ -261,7 +261,13 @@ class Artefacts:
     def apply(
         self, image_bgr: np.ndarray, rng: np.random.Generator, motion_px: np.ndarray | None = None
     ) -> np.ndarray:
-        """The frame with this sequence's artefacts; ``motion_px`` is :func:`image_motion_px`'s flow."""
+        """The frame with this sequence's artefacts; ``motion_px`` is :func:`image_motion_px`'s flow.
+
+        The per-frame details (fleck positions, shake, noise offset) are drawn from the frame's seeded
+        generator ``rng``. Order of application follows the light path: scene contamination, flecks,
+        optics (defocus and motion blur in one kernel), sensor noise, the processor's colour curve, then
+        compression.
+        """
         p = self.params
         if image_bgr.shape[:2] != (self.height, self.width):
             raise ValueError(f"image {image_bgr.shape[:2]} is not {(self.height, self.width)}")

@@ -4,16 +4,7 @@ Real bronchoscope video reaches the PC through a video processor: a 720x576
 (PAL), 720x480 (NTSC) or 1920x1080 frame with the endoscope's image inside a
 circular or octagonal field of view on black, often off-centre to leave room
 for burnt-in text (patient ID, date, a clock, settings), and sometimes
-interlaced. :class:`ClinicalLayout` is one such processor layout: where the
-field of view lies, how the sim image maps into it (boxes, points and
-intrinsics transform with it), and how a frame is drawn. Interlacing needs the
-previous frame, so the stateful part lives in :class:`ClinicalProcessor`.
-
-Coordinates: ``centre_xy`` and ``radius_px`` are in pixel-edge units (pixel i
-covers [i, i + 1)), so the field of view's bounding square is exactly the
-pixels [cx - r, cx + r) x [cy - r, cy + r). Points and intrinsics use OpenCV's
-pixel-centre convention; boxes are (x1, y1, x2, y2) pixel edges with x2, y2
-exclusive, as sim.lumens writes them.
+interlaced. :class:`ClinicalLayout` is one such layout; :class:`ClinicalProcessor` composes frames in one.
 """
 
 from __future__ import annotations
@@ -38,7 +29,18 @@ TEXT_GAP_PX = 3  # and this far from the field of view and from other text
 
 @dataclasses.dataclass(frozen=True)
 class ClinicalLayout:
-    """One processor layout: the frame, the field of view inside it, the burnt-in text, the black."""
+    """One processor layout: the frame, the field of view inside it, the burnt-in text, the black.
+
+    Where the field of view lies, how the sim image maps into it (boxes, points and intrinsics
+    transform with it), and how a frame is drawn. Interlacing needs the previous frame, so the
+    stateful part lives in :class:`ClinicalProcessor`.
+
+    Coordinates: ``centre_xy`` and ``radius_px`` are in pixel-edge units (pixel i
+    covers [i, i + 1)), so the field of view's bounding square is exactly the
+    pixels [cx - r, cx + r) x [cy - r, cy + r). Points and intrinsics use OpenCV's
+    pixel-centre convention; boxes are (x1, y1, x2, y2) pixel edges with x2, y2
+    exclusive, as sim.lumens writes them.
+    """
 
     frame_size: tuple[int, int]  # (width, height) of the processor frame, px
     shape: str  # "circle" or "octagon"

@@ -1,22 +1,6 @@
 """Ground-truth lumen boxes: the image regions that look into distal airway openings.
 
-Definition (the detector is trained on it and the tests check it):
-
-1. A pixel *looks deep* when its ray travels more than ``far_radii`` times the
-   local lumen radius before it meets the wall: it is looking down an airway,
-   not at the wall beside the camera.
-2. Each deep pixel is attributed to an *entrance*: with the camera in branch
-   c, a pixel that sees a wall of child k of c, or of anything beyond k, belongs
-   to k's entrance; one that sees c's own distal wall belongs to c.
-3. If any child entrance covers at least ``min_area`` of the image, each such
-   child is a lumen, with its branch id: the openings past a bifurcation.
-   Otherwise the current branch's far lumen is one lumen, with c's id.
-4. A lumen's box is the bounding box of the largest connected part of its
-   region (x1, y1 inclusive; x2, y2 exclusive, in pixels).
-
-Without a centreline (an external mesh alone), every deep pixel belongs to
-one far lumen and each connected region large enough becomes a box with
-branch id -1.
+:func:`lumen_boxes` holds the definition; the detector is trained on it and the tests check it.
 """
 
 from __future__ import annotations
@@ -103,6 +87,25 @@ def lumen_boxes(
     local_radius_mm: float,
     params: LumenLabelParams = LumenLabelParams(),
 ) -> list[LumenBox]:
+    """The lumen boxes of one rendered frame, by this definition (the detector is trained on it and the
+    tests check it):
+
+    1. A pixel *looks deep* when its ray travels more than ``far_radii`` times the
+       local lumen radius before it meets the wall: it is looking down an airway,
+       not at the wall beside the camera.
+    2. Each deep pixel is attributed to an *entrance*: with the camera in branch
+       c, a pixel that sees a wall of child k of c, or of anything beyond k, belongs
+       to k's entrance; one that sees c's own distal wall belongs to c.
+    3. If any child entrance covers at least ``min_area`` of the image, each such
+       child is a lumen, with its branch id: the openings past a bifurcation.
+       Otherwise the current branch's far lumen is one lumen, with c's id.
+    4. A lumen's box is the bounding box of the largest connected part of its
+       region (x1, y1 inclusive; x2, y2 exclusive, in pixels).
+
+    Without a centreline (an external mesh alone), every deep pixel belongs to
+    one far lumen and each connected region large enough becomes a box with
+    branch id -1.
+    """
     ray = render.ray_mm
     deep = np.isfinite(ray) & (ray > params.far_radii * local_radius_mm)
     min_px = params.min_area * ray.size

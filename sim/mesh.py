@@ -1,18 +1,7 @@
 """The airway as one watertight lumen wall: a triangle mesh with per-vertex airway coordinates.
 
-A procedural tree becomes a mesh through a signed distance field: each branch
-is a tapered tube (a round cone), the tubes are joined by a smooth minimum so
-that the carina is a rounded ridge and no wall stands where tubes meet, and
-marching cubes (scikit-image) meshes the zero level, block by block so that
-only the voxels near the tree are ever evaluated. An external surface (STL,
-OBJ, PLY, OFF, VTK) goes through the same type, so real CT- or phantom-derived
-airways render the same way; legacy VTK POLYDATA (what 3D Slicer writes for
-models) is read by ``shared.vtk_legacy``, other VTK files by meshio.
-
-Every vertex carries where it is in the airway: its branch, the distance
-along the branch axis (s, mm), the angle around it (theta) and the local
-radius. The renderer maps cartilage rings and vessel texture with them, and
-the labeller tells lumens apart with the branch id.
+A procedural tree becomes an :class:`AirwayMesh` through :func:`mesh_from_tree`; an external
+surface through :func:`load_surface`, so real CT- or phantom-derived airways render the same way.
 """
 
 from __future__ import annotations
@@ -43,6 +32,14 @@ class MeshError(BronchovoError):
 
 @dataclasses.dataclass(frozen=True, eq=False)
 class AirwayMesh:
+    """The lumen wall as a triangle mesh, with per-vertex airway coordinates.
+
+    Every vertex carries where it is in the airway: its branch, the distance
+    along the branch axis (s, mm), the angle around it (theta) and the local
+    radius. The renderer maps cartilage rings and vessel texture with them, and
+    the labeller tells lumens apart with the branch id.
+    """
+
     vertices: np.ndarray  # (V, 3) mm, world
     faces: np.ndarray  # (F, 3) int32
     normals: np.ndarray  # (V, 3) unit, pointing into the lumen (toward the camera)
@@ -101,7 +98,13 @@ def _branch_box(b: Branch, pad: float) -> tuple[np.ndarray, np.ndarray]:
 
 
 def mesh_from_tree(tree: AirwayTree, voxel_mm: float = 0.5, blend_mm: float = 1.5) -> AirwayMesh:
-    """March the tree's SDF into a watertight mesh, evaluating only blocks near branches."""
+    """March the tree's SDF into a watertight mesh, evaluating only blocks near branches.
+
+    A signed distance field: each branch is a tapered tube (a round cone), the tubes are joined by
+    a smooth minimum so that the carina is a rounded ridge and no wall stands where tubes meet, and
+    marching cubes (scikit-image) meshes the zero level, block by block so that only the voxels near
+    the tree are ever evaluated.
+    """
     from skimage.measure import marching_cubes
 
     pad = blend_mm + 3 * voxel_mm
@@ -303,7 +306,12 @@ MESH_SUFFIXES = {".stl", ".obj", ".ply", ".off", ".glb", ".vtk", ".vtp", ".vtu"}
 
 
 def load_surface(path: str | Path, centreline: str | Path | None = None) -> AirwayMesh:
-    """An external airway surface, with an optional centreline (see :func:`load_centreline`)."""
+    """An external airway surface, with an optional centreline (see :func:`load_centreline`).
+
+    STL, OBJ, PLY, OFF, VTK go through the same type as a procedural tree, so real CT- or
+    phantom-derived airways render the same way; legacy VTK POLYDATA (what 3D Slicer writes for
+    models) is read by ``shared.vtk_legacy``, other VTK files by meshio.
+    """
     path = Path(path)
     if not path.is_file():
         raise ConfigError(f"mesh file not found: {path}")

@@ -1,21 +1,7 @@
 """The endoscopic renderer: a ray-cast pinhole camera with its light at the lens.
 
-Per pixel: a ray through the (optionally distorted) pinhole, its hit on the
-airway mesh (Embree), and shading with a point light co-located with the
-camera: inverse-square falloff, Lambertian mucosa with a wet Blinn-Phong
-specular lobe, a little ambient, and the LED's angular falloff. The surface's
-albedo comes from its airway coordinates: pale cartilage rings (C-shaped in
-the trachea) that also bump the normal, a tileable vessel and mottle texture
-mapped along and around each branch, and per-branch colour variation. The
-camera adds auto-exposure, vignetting, motion blur, sensor noise and an sRGB
-curve. Ground truth comes from the same rays: depth along the optical axis and
-the branch each pixel sees.
-
-Every appearance setting lives in :class:`Appearance`; :func:`randomized`
-draws one for domain randomisation, including the clinical artefacts of
-:mod:`sim.appearance` (soft focus, smear, colour cast, flecks, bubbles, mucus,
-fluid, noise, compression) that are added after rendering. The default
-appearance has none of them.
+:class:`Renderer` renders frames and their ground truth; every appearance setting lives in
+:class:`Appearance`, and :func:`randomized` draws one for domain randomisation.
 """
 
 from __future__ import annotations
@@ -38,7 +24,10 @@ MEAN_EXPOSURE = 0.45  # the auto-exposure's ceiling on mean linear brightness
 
 @dataclasses.dataclass(frozen=True)
 class Appearance:
-    """The look of mucosa, light and camera. Defaults match ex-vivo bronchoscopy frames."""
+    """The look of mucosa, light and camera. Defaults match ex-vivo bronchoscopy frames.
+
+    The default appearance has none of the clinical artefacts of :mod:`sim.appearance`.
+    """
 
     mucosa_rgb: tuple[float, float, float] = (0.78, 0.26, 0.20)  # linear RGB: pink to orange-red
     colour_jitter: float = 0.08  # per-branch albedo variation
@@ -65,7 +54,12 @@ class Appearance:
 
 
 def randomized(rng: np.random.Generator, artefacts: bool = False) -> Appearance:
-    """Domain randomisation for training: colour, texture, light and camera effects."""
+    """Domain randomisation for training: colour, texture, light and camera effects.
+
+    With ``artefacts``, it includes the clinical artefacts of :mod:`sim.appearance` (soft focus,
+    smear, colour cast, flecks, bubbles, mucus, fluid, noise, compression) that are added after
+    rendering.
+    """
     # Pink to orange-red: green a quarter to a half of red, blue 0.6 to 1.0 of green.
     red = rng.uniform(0.62, 0.92)
     green = red * rng.uniform(0.25, 0.5)
@@ -199,7 +193,19 @@ def branch_tint(mesh: AirwayMesh, appearance: Appearance, seed: int) -> np.ndarr
 
 
 class Renderer:
-    """Renders frames of one airway mesh with one camera and appearance."""
+    """Renders frames of one airway mesh with one camera and appearance.
+
+    Per pixel: a ray through the (optionally distorted) pinhole, its hit on the
+    airway mesh (Embree), and shading with a point light co-located with the
+    camera: inverse-square falloff, Lambertian mucosa with a wet Blinn-Phong
+    specular lobe, a little ambient, and the LED's angular falloff. The surface's
+    albedo comes from its airway coordinates: pale cartilage rings (C-shaped in
+    the trachea) that also bump the normal, a tileable vessel and mottle texture
+    mapped along and around each branch, and per-branch colour variation. The
+    camera adds auto-exposure, vignetting, motion blur, sensor noise and an sRGB
+    curve. Ground truth comes from the same rays: depth along the optical axis and
+    the branch each pixel sees.
+    """
 
     def __init__(
         self,

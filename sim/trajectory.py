@@ -5,14 +5,7 @@ v, twist rate omega and bending rate gamma (the paper's eq. for q-dot):
 
     p-dot = v d(phi, theta),   phi-dot = omega,   theta-dot = gamma.
 
-A centreline-following controller steers toward a look-ahead point on the
-route from the trachea to a target leaf, with damped least squares through
-the forward axis' Jacobian (it stays well-behaved at theta = 0, where phi
-is undefined). The operator on top of it varies the insertion speed, pauses,
-retracts briefly, wobbles the tip, drifts toward the wall and back, and, once
-a leaf is reached, pulls back to a branch point and goes on to the next
-target, so a sequence of any length visits several lobes. A containment step
-keeps the tip inside the lumen; the tests check it never leaves.
+:func:`fly_through` says how the operator drives it.
 """
 
 from __future__ import annotations
@@ -189,7 +182,17 @@ def fly_through(
     substeps: int = 5,
     targets: list[int] | None = None,
 ) -> FlyThrough:
-    """Simulate an operator for ``duration_s`` and sample the tip at ``fps``."""
+    """Simulate an operator for ``duration_s`` and sample the tip at ``fps``.
+
+    A centreline-following controller steers toward a look-ahead point on the
+    route from the trachea to a target leaf, with damped least squares through
+    the forward axis' Jacobian (it stays well-behaved at theta = 0, where phi
+    is undefined). The operator on top of it (:class:`_Operator`) varies the insertion speed, pauses,
+    retracts briefly, wobbles the tip, drifts toward the wall and back, and, once
+    a leaf is reached, pulls back to a branch point and goes on to the next
+    target, so a sequence of any length visits several lobes. A containment step
+    keeps the tip inside the lumen; the tests check it never leaves.
+    """
     rng = np.random.default_rng(seed)
     n_frames = int(round(duration_s * fps))
     targets = list(targets) if targets else _pick_targets(tree, rng, 64)

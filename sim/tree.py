@@ -1,21 +1,7 @@
 """A procedural bronchial tree from airway morphometry (Weibel / Horsfield-style rules), in mm.
 
-Rules, each with its source range:
-
-- trachea 16-20 mm across (adult), along +x from the origin: the paper's
-  inertial frame O sits at the entry of the trachea with x along the scope;
-- every branch splits into a major and a minor child (asymmetric dichotomy,
-  Horsfield): diameter ratios about 0.80-0.86 and 0.68-0.78 (Weibel's mean
-  is 2^(-1/3) = 0.79); branching angles about 22-35 and 40-60 degrees;
-- branch length about 3 diameters (Weibel's L/D of about 3; the trachea is
-  longer, 4-5 diameters);
-- the bifurcation plane turns about 90 degrees each generation (Weibel's
-  rotation), with jitter;
-- the right main bronchus is the wider and steeper of the two.
-
-A child that would cut into an existing branch (other than its parent and
-sibling) is re-planned with another plane rotation, then shortened, then
-dropped, so the tree never intersects itself.
+:class:`TreeParams` holds the rules with their source ranges; :func:`generate_tree` grows a tree
+from them that never intersects itself.
 """
 
 from __future__ import annotations
@@ -32,6 +18,20 @@ MIN_RADIUS_MM = 0.8
 
 @dataclasses.dataclass(frozen=True)
 class TreeParams:
+    """The morphometry rules, each with its source range:
+
+    - trachea 16-20 mm across (adult), along +x from the origin: the paper's
+      inertial frame O sits at the entry of the trachea with x along the scope;
+    - every branch splits into a major and a minor child (asymmetric dichotomy,
+      Horsfield): diameter ratios about 0.80-0.86 and 0.68-0.78 (Weibel's mean
+      is 2^(-1/3) = 0.79); branching angles about 22-35 and 40-60 degrees;
+    - branch length about 3 diameters (Weibel's L/D of about 3; the trachea is
+      longer, 4-5 diameters);
+    - the bifurcation plane turns about 90 degrees each generation (Weibel's
+      rotation), with jitter;
+    - the right main bronchus is the wider and steeper of the two.
+    """
+
     generations: int = 7  # generation 0 is the trachea; 7 gives generations 0..6
     trachea_diameter_mm: tuple[float, float] = (16.0, 20.0)
     trachea_length_diameters: tuple[float, float] = (4.0, 5.0)
@@ -202,6 +202,12 @@ def _child_lobe(parent: Branch, major: bool) -> str:
 
 
 def generate_tree(seed: int, params: TreeParams = TreeParams()) -> AirwayTree:
+    """The tree of ``seed`` under ``params``' rules (:class:`TreeParams`).
+
+    A child that would cut into an existing branch (other than its parent and
+    sibling) is re-planned with another plane rotation, then shortened, then
+    dropped, so the tree never intersects itself.
+    """
     rng = np.random.default_rng(seed)
     u = lambda lo_hi: float(rng.uniform(*lo_hi))  # noqa: E731 - a local shorthand
 
