@@ -20,9 +20,11 @@ from pathlib import Path
 import numpy as np
 
 from services.observer import checkpoint
-from services.observer.core import ObserverConfig, ObserverCore, SpeedCue, TrajectoryLog
+from services.observer.api import TrajectoryLog
+from services.observer.core import ObserverConfig, ObserverCore
 from services.observer.estimator import PRESETS, ObserverGains
 from services.observer.live import LiveFeed
+from services.observer.measurements import SpeedCue
 from services.observer.service import RestServer, health_report, run
 from shared.api_token import TOKEN_ENV
 from shared.api_token import api_token as read_api_token

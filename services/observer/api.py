@@ -1,7 +1,7 @@
 """The observer's REST API: the live fused pose, the trajectory so far, and the pipeline's health.
 
 ``create_app`` knows nothing of Zenoh: it reads the fused states from a
-:class:`~services.observer.core.TrajectoryLog` and the pipeline's health from
+:class:`TrajectoryLog` and the pipeline's health from
 a callable, so tests can serve it from memory and the service from the bus.
 
 With a ``token``, every data endpoint (/pose, /trajectory, /health) answers 401 unless the
@@ -15,7 +15,9 @@ while it tracks, and its last one while it does not (see
 
 from __future__ import annotations
 
+import collections
 import hmac
+import threading
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -27,8 +29,8 @@ from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 from fastapi.staticfiles import StaticFiles
 from pydantic import BaseModel, Field
 
-from services.observer.core import TrajectoryLog, live_status
 from services.observer.pose_json import pose_of
+from shared.messages import FusedState, ObserverStatus
 
 if TYPE_CHECKING:  # the page's feed is built by the service, not here
     from services.observer.live import LiveFeed
@@ -38,6 +40,54 @@ UNAUTHORIZED = "missing or wrong bearer token"
 NO_MAP = "no airway map: the observer runs without --airway"
 INT64_MAX = 2**63 - 1  # stamps are int64 nanoseconds
 STATIC = Path(__file__).resolve().parent / "static"  # the live page and its vendored three.js
+
+
+def live_status(status: ObserverStatus, seconds_since_update: float | None, stale_s: float, lost_s: float):
+    """The stepped status, downgraded when the observer has stopped stepping for a while (wall time).
+
+    The stepped status judges the inputs the observer got; this judges the ones it stopped getting.
+    """
+    quiet = seconds_since_update or 0.0
+    if quiet > lost_s:
+        return ObserverStatus.LOST
+    if quiet > stale_s and status is ObserverStatus.OK:
+        return ObserverStatus.DEGRADED
+    return status
+
+
+class TrajectoryLog:
+    """The fused states so far (bounded), written by the service loop, read by the REST threads."""
+
+    def __init__(self, maxlen: int = 200_000, clock=time.monotonic) -> None:
+        self._states: collections.deque[FusedState] = collections.deque(maxlen=maxlen)
+        self._lock = threading.Lock()
+        self._clock = clock
+        self._appended_s: float | None = None
+
+    def append(self, state: FusedState) -> None:
+        with self._lock:
+            self._states.append(state)
+            self._appended_s = self._clock()
+
+    def seconds_since_update(self) -> float | None:
+        """Wall time since the observer last stepped; None before the first step."""
+        with self._lock:
+            return None if self._appended_s is None else self._clock() - self._appended_s
+
+    def latest(self) -> FusedState | None:
+        with self._lock:
+            return self._states[-1] if self._states else None
+
+    def since(self, stamp_ns: int, limit: int) -> list[FusedState]:
+        with self._lock:
+            snapshot = list(self._states)
+        return [s for s in snapshot if s.stamp_ns > stamp_ns][:limit]
+
+    def __len__(self) -> int:
+        with self._lock:
+            return len(self._states)
+
+
 WAIT_FRAME_S = 1.0  # a live client waiting this long for a frame waits again (and notices a close)
 # Module level, so the dependency's (postponed) annotation below can name it.
 BEARER = HTTPBearer(auto_error=False, description="the observer's API token (--http-token-file)")

@@ -7,8 +7,9 @@ import threading
 import time
 from typing import Protocol
 
+from services.observer.api import TrajectoryLog, live_status
 from services.observer.checkpoint import CheckpointWriter
-from services.observer.core import ObserverCore, TrajectoryLog, live_status
+from services.observer.core import ObserverCore
 from shared.bus import Bus
 from shared.errors import ConfigError
 from shared.messages import Message, Stream

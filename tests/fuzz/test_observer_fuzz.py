@@ -12,10 +12,12 @@ import numpy as np
 from hypothesis import given
 from hypothesis import strategies as st
 
-from services.observer.core import ObserverConfig, ObserverCore, TrajectoryLog
+from services.observer.api import TrajectoryLog
+from services.observer.core import ObserverConfig, ObserverCore
 from shared.fake_bus import FakeBus
-from shared.messages import Heading, Looming, ObserverStatus, Stream, TrackingState, VoPose
+from shared.messages import ObserverStatus, Stream
 from tests.fuzz import strategies as hs
+from tests.fuzz.clean_inputs import CLEAN_SEQ, OBSERVER_SPEED_MM_S, observer_clean_messages
 from tests.fuzz.harness import (
     bus_logs,
     check_counted_and_logged,
@@ -27,34 +29,16 @@ from tests.fuzz.harness import (
 )
 
 INPUTS = (Stream.VO, Stream.HEADING, Stream.LOOMING)
-CLEAN_SEQ = 10**13  # a clean run after the garbage: far from (and between) the seqs the fuzzer uses
-CLEAN_T0_NS = 10**18
-CLEAN_DT_NS = 1_000_000_000  # 1 s apart: each step integrates 20 of the observer's dt
-SPEED_MM_S = 10.0
 
 events = st.lists(
     st.tuples(st.sampled_from(INPUTS).flatmap(hs.hostile), st.floats(0.0, 0.5)), min_size=1, max_size=12
 )
 
 
-def clean_messages(k: int):
-    """Frame k of a straight insertion along the world x axis (the camera's z), VO tracking."""
-    seq, stamp = CLEAN_SEQ + k, CLEAN_T0_NS + k * CLEAN_DT_NS
-    T = np.eye(4)
-    T[:3, :3] = hs.R_BODY_CAM
-    T[:3, 3] = [SPEED_MM_S * k, 0.0, 0.0]
-    empty = (np.zeros((0, 3)), np.zeros(0), np.zeros(0, np.int64))
-    return [
-        VoPose(seq, stamp, T, TrackingState.TRACKING, 100, "flow"),
-        Heading(seq, stamp, True, np.array([0.0, 0.0, 1.0]), None, 0.0, 0.0, *empty),
-        Looming(seq, stamp, 20.0, 0.2, SPEED_MM_S, 100, True),
-    ]
-
-
 def run_clean(bus, core, trajectory, now_s: float, n: int = 40) -> float:
     for k in range(n):
         now_s += 0.05
-        for message in clean_messages(k):
+        for message in observer_clean_messages(k):
             observer_step(bus, core, trajectory, message.STREAM, message.to_msgpack(), now_s)
     observer_poll(bus, core, trajectory, now_s + 10.0)
     return now_s
@@ -67,7 +51,7 @@ def assert_sane_after_clean_run(states, n: int = 40) -> None:
     assert seqs[-10:] == list(range(n - 10, n)), f"the clean run was not stepped: {seqs[-12:]}"
     last = clean[-1]
     assert last.status is ObserverStatus.OK
-    p_vo = SPEED_MM_S * (n - 1)
+    p_vo = OBSERVER_SPEED_MM_S * (n - 1)
     assert np.linalg.norm(last.p_hat - [p_vo, 0, 0]) < 10.0, last.p_hat
     assert last.d_hat @ [1.0, 0.0, 0.0] > np.cos(np.radians(5)), last.d_hat
 

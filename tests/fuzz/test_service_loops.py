@@ -18,6 +18,18 @@ from hypothesis import strategies as st
 from shared.fake_bus import FakeBus
 from shared.messages import Stream
 from tests.fuzz import strategies as hs
+from tests.fuzz.clean_inputs import (
+    CLEAN_SEQ,
+    DEPTH_BOX,
+    DEPTH_IMAGE,
+    DEPTH_K,
+    DEPTH_SIZE,
+    DETECTOR_FRAMES,
+    VO_IMAGES,
+    VO_K,
+    lumen_detector,
+    observer_clean_messages,
+)
 from tests.fuzz.harness import bus_logs, counted, expected_logged, fuzz_settings, verdict
 from tests.helpers import wait_until
 
@@ -25,14 +37,13 @@ from tests.helpers import wait_until
 def _detector():
     from services.detector.core import DetectorCore
     from services.detector.service import run
-    from tests.fuzz.test_detector_fuzz import CLEAN_FRAMES, detector
 
     def valid(bus):
-        for frame in CLEAN_FRAMES[:2]:
+        for frame in DETECTOR_FRAMES[:2]:
             bus.inject(bus.keys.stream(Stream.FRAME), frame.to_msgpack())
         return lambda: len(bus.sent[Stream.LUMENS]) >= 1
 
-    return (lambda bus, stop: run(bus, DetectorCore(detector()), stop)), (Stream.FRAME,), valid
+    return (lambda bus, stop: run(bus, DetectorCore(lumen_detector()), stop)), (Stream.FRAME,), valid
 
 
 def _depth():
@@ -40,13 +51,12 @@ def _depth():
     from services.depth.photometric import photometric_depth_mm
     from services.depth.service import run
     from shared.messages import Frame, LumenTrack, LumenTracks
-    from tests.fuzz.test_depth_fuzz import BOX, CLEAN_IMAGE, CLEAN_SEQ, K_CLEAN, SIZE
 
     def valid(bus):
         before = len(bus.sent[Stream.HEADING])
-        frame = Frame.from_image(CLEAN_IMAGE, seq=CLEAN_SEQ, stamp_ns=7, K=K_CLEAN)
+        frame = Frame.from_image(DEPTH_IMAGE, seq=CLEAN_SEQ, stamp_ns=7, K=DEPTH_K)
         bus.inject(bus.keys.stream(Stream.FRAME), frame.to_msgpack())
-        tracks = LumenTracks(CLEAN_SEQ, 7, SIZE, SIZE, (LumenTrack(1, BOX, 0.9, 0),))
+        tracks = LumenTracks(CLEAN_SEQ, 7, DEPTH_SIZE, DEPTH_SIZE, (LumenTrack(1, DEPTH_BOX, 0.9, 0),))
         bus.inject(bus.keys.stream(Stream.LUMENS), tracks.to_msgpack())
         return lambda: len(bus.sent[Stream.HEADING]) > before and bus.sent_messages(Stream.HEADING)[-1].valid
 
@@ -58,12 +68,11 @@ def _vo():
     from services.vo.core import VoCore
     from services.vo.service import run
     from shared.messages import Frame
-    from tests.fuzz.test_vo_fuzz import CLEAN_IMAGES, CLEAN_SEQ, K_CLEAN
 
     def valid(bus):
         before = len(bus.sent[Stream.VO])
-        for k, image in enumerate(CLEAN_IMAGES[:3]):
-            frame = Frame.from_image(image, seq=CLEAN_SEQ + k, stamp_ns=10**18 + k * 10**8, K=K_CLEAN)
+        for k, image in enumerate(VO_IMAGES[:3]):
+            frame = Frame.from_image(image, seq=CLEAN_SEQ + k, stamp_ns=10**18 + k * 10**8, K=VO_K)
             bus.inject(bus.keys.stream(Stream.FRAME), frame.to_msgpack())
             assert wait_until(lambda k=k: len(bus.sent[Stream.VO]) >= before + k + 1)
         return lambda: len(bus.sent[Stream.LOOMING]) >= 1
@@ -72,14 +81,14 @@ def _vo():
 
 
 def _observer():
-    from services.observer.core import ObserverCore, TrajectoryLog
+    from services.observer.api import TrajectoryLog
+    from services.observer.core import ObserverCore
     from services.observer.service import run
-    from tests.fuzz.test_observer_fuzz import clean_messages
 
     def valid(bus):
         before = len(bus.sent[Stream.STATE])
         for k in range(3):
-            for message in clean_messages(k):
+            for message in observer_clean_messages(k):
                 bus.inject(bus.keys.stream(message.STREAM), message.to_msgpack())
         return lambda: (
             len(bus.sent[Stream.STATE]) >= before + 1

@@ -1,45 +1,25 @@
 """The REST app served by real uvicorn on 127.0.0.1, queried over real HTTP (httpx)."""
 
-import contextlib
-
-import httpx
 import numpy as np
 
-from services.observer.api import create_app
-from services.observer.core import ObserverCore, TrajectoryLog
-from services.observer.service import RestServer
+from services.observer.api import TrajectoryLog
+from services.observer.core import ObserverCore
 from shared.messages import FusedState
-from shared.processes import free_ports
-from tests.helpers import every_message
-from tests.services.observer.test_observer_core import Clock, _heading, _looming, _vo
-
-
-def fake_health() -> dict:
-    return {"observer": {"status": "ok"}, "services": {"vo": {"alive": True, "stats": None}}}
-
-
-@contextlib.contextmanager
-def _client(trajectory, now_ns=0, token=None):
-    """A client of the app on real uvicorn; with ``token``, the app requires it."""
-    app = create_app(trajectory, fake_health, clock_ns=lambda: now_ns, token=token)
-    with (
-        RestServer(app, "127.0.0.1", free_ports(1)[0]) as server,
-        httpx.Client(base_url=server.address) as client,
-    ):
-        yield client
+from tests.helpers import ManualClock, example, heading_input, looming_input, vo_input
+from tests.services.observer.api_helpers import api_client
 
 
 def test_pose_is_503_before_the_first_state_then_the_latest_with_its_age():
     trajectory = TrajectoryLog()
-    with _client(trajectory, now_ns=250_000_000) as client:
+    with api_client(trajectory, now_ns=250_000_000) as client:
         _pose_and_trajectory(client, trajectory)
 
 
 def _pose_and_trajectory(client, trajectory):
     assert client.get("/pose").status_code == 503
-    core = ObserverCore(clock=Clock())
+    core = ObserverCore(clock=ManualClock())
     for seq in range(3):
-        for m in (_vo(seq, p=(seq * 1.0, 0, 0)), _heading(seq), _looming(seq)):
+        for m in (vo_input(seq, p=(seq * 1.0, 0, 0)), heading_input(seq), looming_input(seq)):
             for s in core.update(m):
                 trajectory.append(s)
     body = client.get("/pose").json()
@@ -59,13 +39,13 @@ def _pose_and_trajectory(client, trajectory):
 
 
 def test_pose_status_turns_degraded_then_lost_when_the_observer_stops_stepping():
-    clock = Clock()
+    clock = ManualClock()
     trajectory = TrajectoryLog(clock=clock)
-    core = ObserverCore(clock=Clock())
-    for m in (_vo(0), _heading(0), _looming(0)):
+    core = ObserverCore(clock=ManualClock())
+    for m in (vo_input(0), heading_input(0), looming_input(0)):
         for s in core.update(m):
             trajectory.append(s)
-    with _client(trajectory) as client:
+    with api_client(trajectory) as client:
         assert client.get("/pose").json()["status"] == "ok"
         clock.now = 1.0
         body = client.get("/pose").json()
@@ -75,7 +55,7 @@ def test_pose_status_turns_degraded_then_lost_when_the_observer_stops_stepping()
 
 
 def test_health_and_openapi():
-    with _client(TrajectoryLog()) as client:
+    with api_client(TrajectoryLog()) as client:
         _health_and_openapi(client)
 
 
@@ -86,10 +66,10 @@ def _health_and_openapi(client):
 
 
 def test_with_a_map_the_pose_says_which_airway_the_tip_is_in_and_how_far_the_target_is():
-    with_map = next(m for m in every_message() if isinstance(m, FusedState) and m.map is not None)
+    with_map = example(FusedState)  # the one with a map
     trajectory = TrajectoryLog()
     trajectory.append(with_map)
-    with _client(trajectory, now_ns=with_map.stamp_ns) as client:
+    with api_client(trajectory, now_ns=with_map.stamp_ns) as client:
         body = client.get("/pose").json()
         schema = client.get("/openapi.json").json()["components"]["schemas"]
     view = body["map"]

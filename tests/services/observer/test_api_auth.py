@@ -11,13 +11,13 @@ import httpx
 import pytest
 
 from services.observer.__main__ import TOKEN_ENV, api_token, build_parser, check_exposure, make_run
-from services.observer.core import ObserverCore, TrajectoryLog
+from services.observer.api import TrajectoryLog
+from services.observer.core import ObserverCore
 from shared.errors import EXIT_CONFIG, ConfigError
 from shared.fake_bus import FakeBus
 from shared.processes import free_ports
-from tests.helpers import start_service, wait_until
-from tests.services.observer.test_api import _client
-from tests.services.observer.test_observer_core import Clock, _heading, _looming, _vo
+from tests.helpers import ManualClock, heading_input, looming_input, start_service, vo_input, wait_until
+from tests.services.observer.api_helpers import api_client
 
 TOKEN = "c2VjcmV0LXRva2VuLWZvci10ZXN0cw"  # 30 characters of a b64token
 ENDPOINTS = ("/pose", "/trajectory", "/health")
@@ -25,16 +25,16 @@ ENDPOINTS = ("/pose", "/trajectory", "/health")
 
 def _filled() -> TrajectoryLog:
     trajectory = TrajectoryLog()
-    core = ObserverCore(clock=Clock())
+    core = ObserverCore(clock=ManualClock())
     for seq in range(3):
-        for m in (_vo(seq, p=(seq * 1.0, 0, 0)), _heading(seq), _looming(seq)):
+        for m in (vo_input(seq, p=(seq * 1.0, 0, 0)), heading_input(seq), looming_input(seq)):
             for s in core.update(m):
                 trajectory.append(s)
     return trajectory
 
 
 def test_with_a_token_every_data_endpoint_needs_it_and_the_schema_stays_open():
-    with _client(_filled(), token=TOKEN) as client:
+    with api_client(_filled(), token=TOKEN) as client:
         for path in ENDPOINTS:
             for headers in (
                 {},
@@ -68,7 +68,7 @@ def test_with_a_token_every_data_endpoint_needs_it_and_the_schema_stays_open():
 
 
 def test_without_a_token_the_api_is_open_and_declares_no_scheme():
-    with _client(_filled()) as client:
+    with api_client(_filled()) as client:
         for path in ENDPOINTS:
             assert client.get(path).status_code == 200
             assert (

@@ -21,12 +21,12 @@ import schemathesis
 from hypothesis import HealthCheck, given, settings
 from schemathesis import GenerationMode
 
-from services.observer.api import create_app
-from services.observer.core import TrajectoryLog
+from services.observer.api import TrajectoryLog, create_app
 from services.observer.service import RestServer
+from shared.messages import FusedState
 from shared.processes import free_ports
-from tests.helpers import every_message
-from tests.services.observer.test_api import fake_health
+from tests.helpers import example
+from tests.services.observer.api_helpers import fake_health
 
 TOKEN = "c2NoZW1hdGhlc2lzLXRva2VuLWZvci10ZXN0cw"
 MAX_EXAMPLES = 50
@@ -39,7 +39,7 @@ FUZZ = settings(
 
 def _trajectory() -> TrajectoryLog:
     trajectory = TrajectoryLog()
-    state = every_message()[9]  # a FusedState
+    state = example(FusedState)
     for seq in range(5):
         trajectory.append(dataclasses.replace(state, seq=seq, stamp_ns=1_000_000_000 + seq * 50_000_000))
     return trajectory

@@ -13,14 +13,13 @@ import numpy as np
 import pytest
 import websockets
 
-from services.observer.api import create_app
-from services.observer.core import TrajectoryLog
+from services.observer.api import TrajectoryLog, create_app
 from services.observer.live import LiveFeed, vanishing_point_px
 from services.observer.service import RestServer
 from shared.messages import Frame, FrameEncoding, LumenTrack, LumenTracks
 from shared.processes import free_ports
-from tests.services.observer.test_api import fake_health
-from tests.services.observer.test_observer_core import _heading
+from tests.helpers import heading_input, vo_input
+from tests.services.observer.api_helpers import fake_health
 
 TOKEN = "s3cret-token"
 K = np.array([[200.0, 0.0, 128.0], [0.0, 200.0, 128.0], [0.0, 0.0, 1.0]])
@@ -45,7 +44,7 @@ def test_a_packet_holds_the_frames_own_lumens_and_vanishing_point_and_a_jpeg_tha
     feed = LiveFeed()
     feed.update_frame(_frame(3))
     feed.update_lumens(_lumens(3))
-    feed.update_heading(_heading(3, d_cam=(0.1, 0.0, 1.0)))
+    feed.update_heading(heading_input(3, d_cam=(0.1, 0.0, 1.0)))
     header, jpeg = _unpack(feed.packet(feed.newest()))
     assert header["seq"] == 3 and (header["width"], header["height"]) == (256, 256)
     assert header["lumens"] == [[10.0, 20.0, 60.0, 80.0, 7.0]]
@@ -64,8 +63,8 @@ def test_a_bgr_frame_is_encoded_once_when_first_sent_and_a_heading_behind_the_ca
     assert feed.counters.encoded == 1
     assert header["lumens"] is None and header["vanishing_point_px"] is None
     assert jpeg[:2] == b"\xff\xd8"
-    assert vanishing_point_px(_heading(1, d_cam=(1.0, 0.0, 0.0)), K) is None
-    assert vanishing_point_px(_heading(1, valid=False), K) is None
+    assert vanishing_point_px(heading_input(1, d_cam=(1.0, 0.0, 0.0)), K) is None
+    assert vanishing_point_px(heading_input(1, valid=False), K) is None
 
 
 def test_a_client_waiting_is_woken_by_the_next_frame_and_one_that_is_slow_skips_to_the_newest():
@@ -155,18 +154,17 @@ def test_the_frame_sent_is_the_newest_with_its_lumens_and_a_bare_one_when_no_det
     assert feed.newest().seq == 1  # frame 2's lumens are still on their way
     feed.update_lumens(_lumens(2))
     assert feed.newest().seq == 2
-    feed.update_heading(_heading(1))
+    feed.update_heading(heading_input(1))
     assert feed.newest().seq == 1  # the newest with its vanishing point too
 
 
 def test_the_header_has_the_vo_and_true_positions_and_the_map_is_served_to_the_page():
     from shared.airway_map import AirwayMap
     from sim.tree import TreeParams, generate_tree
-    from tests.services.observer.test_observer_core import _vo
 
     feed = LiveFeed(AirwayMap.from_tree(generate_tree(3, TreeParams(generations=3))))
     feed.update(_frame(0))
-    feed.update(_vo(0))
+    feed.update(vo_input(0))
     header, _jpeg = _unpack(feed.packet(feed.newest()))
     assert header["vo_position_mm"] is not None and header["truth_position_mm"] is None
     lines = feed.airway_lines()
