@@ -201,8 +201,10 @@ class AirwayMap:
     def ancestors(self, branch_id: int) -> list[int]:
         """Branch ids from the root down to ``branch_id`` (root first, the branch itself last)."""
         out = [int(branch_id)]
-        while self.branches[out[-1]].parent is not None:
-            out.append(self.branches[out[-1]].parent)
+        parent = self.branches[out[-1]].parent
+        while parent is not None:
+            out.append(parent)
+            parent = self.branches[parent].parent
         return out[::-1]
 
     def path(self, from_id: int, to_id: int) -> list[int]:
@@ -409,12 +411,12 @@ class AirwayMap:
         in LPS since 4.11). ``merge_tol_mm``: how close two paths' points must
         be to count as one branch (polylines only).
         """
-        if isinstance(path, (list, tuple)):
+        if isinstance(path, (str, Path)):
+            paths = [Path(path)]
+        else:
             paths = [Path(p) for p in path]
             if not paths:
                 raise MapError("airway map: no files given")
-        else:
-            paths = [Path(path)]
         for p in paths:
             if not p.is_file():
                 raise MapError(f"airway map file not found: {p}")
@@ -477,13 +479,15 @@ def _depths(parents: list[int | None], where: str) -> list[int]:
     n = len(parents)
     depth: list[int | None] = [None] * n
     for i in range(n):
-        chain, j = [], i
+        chain: list[int] = []
+        j: int | None = i
         while j is not None and depth[j] is None:
             chain.append(j)
             if len(chain) > n:
                 raise MapError(f"airway map {where}: the parents of branch {i} form a cycle")
             j = parents[j]
         base = -1 if j is None else depth[j]
+        assert base is not None  # the walk stopped at the root or at a node whose depth is known
         for k in reversed(chain):
             base += 1
             depth[k] = base
@@ -946,8 +950,9 @@ def load_surface_arrays(
         elif suffix in (".stl", ".obj", ".ply", ".off"):
             import trimesh
 
-            m = trimesh.load(path, force="mesh", process=True)
-            vertices, faces = np.asarray(m.vertices), np.asarray(m.faces)
+            # force="mesh" always returns a Trimesh; the stubs say Geometry, which has no vertices/faces.
+            mesh: trimesh.Trimesh = trimesh.load(path, force="mesh", process=True)  # type: ignore[assignment]
+            vertices, faces = np.asarray(mesh.vertices), np.asarray(mesh.faces)
         else:
             raise MapError(f"airway surface {path}: unsupported format {suffix}")
     except MapError:
@@ -1321,10 +1326,10 @@ def branches_from_paths(
     items = []
     for k, pts in enumerate(paths):
         pts = np.asarray(pts, dtype=np.float64)
-        r = None if radii is None else np.asarray(radii[k], dtype=np.float64)
+        pts_r = None if radii is None else np.asarray(radii[k], dtype=np.float64)
         if len(pts) < 2 or not np.isfinite(pts).all():
             raise MapError(f"airway map {where}: path {k} has {len(pts)} points or non-finite coordinates")
-        dense, dense_r = _densify(pts, r, step)
+        dense, dense_r = _densify(pts, pts_r, step)
         if len(dense) < 2:
             raise MapError(f"airway map {where}: path {k} has zero length")
         items.append(_Path(dense, dense_r))

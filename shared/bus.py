@@ -13,8 +13,8 @@ import json
 import logging
 import threading
 import time
-from collections.abc import Callable, Iterator
-from typing import Literal, overload
+from collections.abc import Callable, Iterable, Iterator
+from typing import TYPE_CHECKING, Literal, overload
 
 from shared.channels import Inbox, Received
 from shared.errors import MessageError
@@ -34,6 +34,9 @@ from shared.messages import (
 )
 from shared.stats import ServiceStats
 from shared.streams import QOS
+
+if TYPE_CHECKING:  # zenoh is imported where a session is made, not by every bus user
+    import zenoh
 
 log = logging.getLogger(__name__)
 
@@ -56,14 +59,18 @@ def publisher_options(stream: Stream, lossless: bool = False) -> dict:
     }
 
 
-def alive_services(session, keys: KeySpace, timeout: float = 1.0) -> set[str]:
+def alive_services(session: zenoh.Session, keys: KeySpace, timeout: float = 1.0) -> set[str]:
     """The services of a scope whose liveliness token a zenoh session sees."""
     replies = session.liveliness().get(keys.alive_all(), timeout=timeout)
     return {str(r.ok.key_expr).rsplit("/", 1)[-1] for r in replies if r.ok is not None}
 
 
 def wait_alive(
-    session, keys: KeySpace, services, timeout: float, stop: threading.Event | None = None
+    session: zenoh.Session,
+    keys: KeySpace,
+    services: Iterable[str],
+    timeout: float,
+    stop: threading.Event | None = None,
 ) -> list[str]:
     """Wait until every named service is alive; the ones still missing at the timeout (or the stop)."""
     stop = stop or threading.Event()
@@ -153,7 +160,7 @@ class Bus(abc.ABC):
             log.warning("%s: dropped bad message #%d on %s: %s", self.service, n, item.key, exc)
 
     @contextlib.contextmanager
-    def guard(self, stream: Stream, seq: int):
+    def guard(self, stream: Stream, seq: int) -> Iterator[None]:
         """Run a core's update on one decoded message; if it raises, count it (``update_errors``),
         log it (rate-limited, with the trace the first time) and go on: the fuzzer's fixes keep the
         cores from raising, and this keeps a service up for what no fuzzer found."""
@@ -234,12 +241,14 @@ class Bus(abc.ABC):
 class ZenohBus(Bus):
     """The bus over a zenoh.Session. Declares the service's liveliness token and stats queryable."""
 
-    def __init__(self, session, keys: KeySpace, service: str) -> None:
+    def __init__(self, session: zenoh.Session, keys: KeySpace, service: str) -> None:
         super().__init__(keys, service)
         self.session = session
-        self._publishers: dict[Stream, object] = {}
+        self._publishers: dict[Stream, zenoh.Publisher] = {}
         self._lossless: set[Stream] = set()
-        self._declared = [session.declare_queryable(keys.stats(service), self._on_stats_query)]
+        self._declared: list[zenoh.Queryable | zenoh.Subscriber | zenoh.LivelinessToken] = [
+            session.declare_queryable(keys.stats(service), self._on_stats_query)
+        ]
 
     def announce(self) -> None:
         """Declare this service alive. Call it once its subscribers are declared, so that
@@ -260,7 +269,7 @@ class ZenohBus(Bus):
         """
         key = self.keys.latest(stream)
 
-        def on_query(query) -> None:
+        def on_query(query: zenoh.Query) -> None:
             message = latest()
             if message is None:
                 query.reply_err(f"no {stream.value} yet".encode())
@@ -290,7 +299,7 @@ class ZenohBus(Bus):
             name: {"alive": name in alive, "stats": stats.get(name)} for name in sorted(alive | set(stats))
         }
 
-    def _on_stats_query(self, query) -> None:
+    def _on_stats_query(self, query: zenoh.Query) -> None:
         query.reply(self.keys.stats(self.service), json.dumps(self.snapshot()).encode())
 
     def make_lossless(self, stream: Stream) -> None:
@@ -309,7 +318,7 @@ class ZenohBus(Bus):
         for stream in streams:
             self._publisher(stream)
 
-    def _publisher(self, stream: Stream):
+    def _publisher(self, stream: Stream) -> zenoh.Publisher:
         publisher = self._publishers.get(stream)
         if publisher is None:
             options = publisher_options(stream, lossless=stream in self._lossless)
@@ -322,7 +331,7 @@ class ZenohBus(Bus):
         self.stats.published(stream.value)
 
     def _subscribe_key(self, key: str, inbox: Inbox) -> None:
-        def on_sample(sample) -> None:
+        def on_sample(sample: zenoh.Sample) -> None:
             # Runs on a zenoh thread: copy out and hand over, never block here.
             inbox.push(Received(str(sample.key_expr), sample.payload.to_bytes(), time.time_ns()))
 

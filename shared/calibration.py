@@ -113,6 +113,8 @@ def _aruco_dictionary(name: str):
 
 def charuco_board(board: Board):
     """The ``cv2.aruco.CharucoBoard`` of a ChArUco Board (for detection and for printing one)."""
+    if board.marker_mm is None:
+        raise ConfigError("--marker-mm: a ChArUco board needs a marker size")
     return cv2.aruco.CharucoBoard(
         (board.cols + 1, board.rows + 1),
         board.square_mm,
@@ -218,6 +220,7 @@ class BoardDetector:
         return corners.reshape(-1, 2).astype(np.float32), self.board.object_points()
 
     def _detect_charuco(self, gray: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+        assert self._charuco is not None  # detect() calls this only for a ChArUco board
         corners, ids, markers, _ = self._charuco.detectBoard(gray)
         if ids is None or len(ids) < MIN_CHARUCO_CORNERS:
             return None
@@ -405,7 +408,8 @@ def _fit(views: list[View], model: str) -> _Fit:
         image_points = [v.image_points.reshape(-1, 1, 2).astype(np.float64) for v in views]
         flags = cv2.fisheye.CALIB_RECOMPUTE_EXTRINSIC | cv2.fisheye.CALIB_FIX_SKEW
         try:
-            rms, K, D, rvecs, tvecs = cv2.fisheye.calibrate(
+            # K and D None: OpenCV allocates them; its stubs do not allow None there.
+            rms, K, D, rvecs, tvecs = cv2.fisheye.calibrate(  # type: ignore[call-overload]
                 object_points, image_points, (width, height), None, None, flags=flags, criteria=_TERMINATION
             )
         except cv2.error as exc:
@@ -471,7 +475,8 @@ def undistort_normalised(pixels: np.ndarray, intrinsics: Intrinsics) -> np.ndarr
         out = cv2.fisheye.undistortPoints(pts, K, D, criteria=_TERMINATION)
     else:
         # undistortPoints' default 5 iterations leave tenths of a pixel at a strong lens's edge.
-        out = cv2.undistortPointsIter(pts, K, D, None, None, _TERMINATION)
+        # R and P None (identity, normalised output) are valid in OpenCV; its stubs do not allow None.
+        out = cv2.undistortPointsIter(pts, K, D, None, None, _TERMINATION)  # type: ignore[call-overload]
     return out.reshape(-1, 2)
 
 

@@ -158,6 +158,8 @@ class Array(Spec):
     shape: tuple[int | None, ...]
     finite: bool = True
     max_bytes: int = MAX_ARRAY_BYTES
+    # Derived from dtypes in __post_init__: the accepted wire dtype strings, little-endian.
+    _wire_dtypes: frozenset[str] = dataclasses.field(init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         wire = frozenset(np.dtype(d).newbyteorder("<").str for d in self.dtypes)
@@ -254,7 +256,7 @@ class InvalidField(ValueError):
         super().__init__(f"{field}: {reason}")
 
 
-def check(condition: bool, field: str, reason: str) -> None:
+def check(condition: bool | np.bool_, field: str, reason: str) -> None:
     if not condition:
         raise InvalidField(field, reason)
 
@@ -281,7 +283,8 @@ def _absent_allowed(cls: type) -> frozenset[str]:
 
 
 def encode_fields(obj: Any) -> dict[str, Any]:
-    return {name: s.encode(getattr(obj, name)) for name, s in _specs(type(obj))}
+    cls: type = type(obj)
+    return {name: s.encode(getattr(obj, name)) for name, s in _specs(cls)}
 
 
 def decode_fields(cls: type, raw: Any) -> Any:

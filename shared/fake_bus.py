@@ -6,9 +6,10 @@ exercises the same wire format as production; nothing leaves the process.
 
 from __future__ import annotations
 
+import threading
 import time
 from collections import defaultdict
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 
 from shared.bus import Bus
 from shared.channels import Inbox, Received
@@ -51,16 +52,16 @@ class FakeBus(Bus):
     def make_lossless(self, stream: Stream) -> None:
         self.lossless = getattr(self, "lossless", set()) | {stream}
 
-    def wait_for(self, services, timeout, stop) -> list[str]:
+    def wait_for(self, services: tuple[str, ...], timeout: float, stop: threading.Event) -> list[str]:
         return []
 
-    def prepare(self, streams) -> None:
+    def prepare(self, streams: tuple[Stream, ...]) -> None:
         pass
 
     def cluster_health(self, timeout: float = 0.5) -> dict[str, dict]:
         return {self.service: {"alive": True, "stats": self.snapshot()}}
 
-    def serve_latest(self, stream: Stream, latest) -> None:
+    def serve_latest(self, stream: Stream, latest: Callable[[], Message | None]) -> None:
         self.latest_providers = getattr(self, "latest_providers", {}) | {stream: latest}
 
     def _latest_answers(self, stream: Stream, timeout: float) -> Iterator[tuple[str, bytes]]:

@@ -278,6 +278,8 @@ class OverlayFinder:
             self._brightest = gray.copy()
             self._pairs = 0
             return None
+        # set together with _prev on the first frame (and cleared together by reset)
+        assert self._changed is not None and self._brightest is not None
         changed = cv2.absdiff(gray, prev) > c.changed_above
         inside = fov_mask > 0
         if not inside.any() or changed[inside].mean() < c.moving_share:
@@ -290,7 +292,7 @@ class OverlayFinder:
         black = black_level(gray)
         static = (self._changed < c.static_below * self._pairs) & inside
         static &= self._brightest > black + c.bright_above
-        overlay = static.astype(np.uint8)
+        overlay: np.ndarray = static.astype(np.uint8)
         n, labels, stats, _ = cv2.connectedComponentsWithStats(overlay, connectivity=8)
         keep = np.flatnonzero(stats[:, cv2.CC_STAT_AREA] >= c.min_area_px)
         keep = keep[keep > 0]

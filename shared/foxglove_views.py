@@ -33,6 +33,7 @@ from __future__ import annotations
 import dataclasses
 
 import cv2
+import foxglove
 import numpy as np
 from foxglove import messages as fg
 from scipy.spatial.transform import Rotation
@@ -43,6 +44,7 @@ from shared.messages import (
     FusedState,
     Heading,
     LumenTracks,
+    MapPose,
     Message,
     TruthPose,
     VoPose,
@@ -61,7 +63,7 @@ AIRWAY = fg.Color(r=0.8, g=0.8, b=0.9, a=1.0)
 @dataclasses.dataclass(frozen=True)
 class FoxgloveMessage:
     topic: str
-    schema: object  # foxglove.Schema: name, encoding ("protobuf"), data (a FileDescriptorSet)
+    schema: foxglove.Schema  # name, encoding ("protobuf"), data (a FileDescriptorSet)
     payload: bytes
 
 
@@ -124,7 +126,7 @@ class FoxgloveView:
         if isinstance(message, FusedState):
             views = self._pose("fused", message.stamp_ns, message.T_world_cam())
             if message.map is not None:
-                views += self._map_pose(message)
+                views += self._map_pose(message.stamp_ns, message.map)
             return views
         if isinstance(message, VoPose):
             return self._pose("vo", message.stamp_ns, message.T_world_cam)
@@ -191,12 +193,12 @@ class FoxgloveView:
             )
         return _encode("heading", fg.ImageAnnotations(timestamp=stamp, circles=circles))
 
-    def _map_pose(self, state: FusedState) -> list[FoxgloveMessage]:
-        views = self._pose("map", state.stamp_ns, state.map.T_map_cam, MAP_FRAME)
-        label = f"{state.map.label} ({state.map.confidence:.0%})"
+    def _map_pose(self, stamp_ns: int, map_pose: MapPose) -> list[FoxgloveMessage]:
+        views = self._pose("map", stamp_ns, map_pose.T_map_cam, MAP_FRAME)
+        label = f"{map_pose.label} ({map_pose.confidence:.0%})"
         if label != self._label:  # a label per branch change (and per percent), not per frame
             self._label = label
-            x, y, z = _metres(state.map.T_map_cam[:3, 3])
+            x, y, z = _metres(map_pose.T_map_cam[:3, 3])
             text = fg.TextPrimitive(
                 pose=fg.Pose(
                     position=fg.Vector3(x=x, y=y, z=z), orientation=fg.Quaternion(x=0, y=0, z=0, w=1)
@@ -208,7 +210,7 @@ class FoxgloveView:
                 text=label,
             )
             entity = fg.SceneEntity(
-                timestamp=_stamp(state.stamp_ns), frame_id=MAP_FRAME, id="tip_label", texts=[text]
+                timestamp=_stamp(stamp_ns), frame_id=MAP_FRAME, id="tip_label", texts=[text]
             )
             views.append(_encode("airway", fg.SceneUpdate(entities=[entity])))
         return views

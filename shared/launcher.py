@@ -115,11 +115,13 @@ def plan(
                 raise ConfigError(f"no Zenoh config for {name}: {config} (deploy/zenoh/README.md makes them)")
             argv += ["--config", str(config)]
         if name == "source":
+            assert source is not None  # checked above: the source needs --source
             argv += ["--source", source, *source_args]
             others = [n for n in names if n != "source"]
             if others:
                 argv += ["--wait-for", ",".join(others)]
         elif name == "recorder":
+            assert record is not None  # checked above: the recorder needs --record
             argv += ["--out", record]
         argv += (service_args or {}).get(name, ())
         commands.append(ServiceCommand(name, tuple(argv), endpoints[name]))

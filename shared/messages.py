@@ -288,6 +288,7 @@ class Frame(Message):
         if self.valid_mask_png is not None:
             size = png_size(self.valid_mask_png)
             check(size is not None, "valid_mask_png", "not a PNG")
+            assert size is not None  # check() raised otherwise
             check(
                 size == (self.width, self.height),
                 "valid_mask_png",
@@ -307,6 +308,7 @@ class Frame(Message):
         else:
             size = jpeg_size(self.data)
             check(size is not None, "data", "not a JPEG with a frame header")
+            assert size is not None  # check() raised otherwise
             # Transposed is allowed: the decoder turns an image by its EXIF orientation. Either way
             # the decoder allocates no more than the frame says, and image() checks what it got.
             check(
@@ -362,6 +364,7 @@ class Frame(Message):
         cached = self.__dict__.get("_image")
         if cached is not None:
             return cached
+        image: np.ndarray | None
         if self.encoding is FrameEncoding.BGR8:
             image = np.frombuffer(self.data, np.uint8).reshape(self.height, self.width, 3)
         else:

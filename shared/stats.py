@@ -124,6 +124,6 @@ class ServiceStats:
 
 
 def _plain(counters: Any) -> dict:
-    if dataclasses.is_dataclass(counters):
+    if dataclasses.is_dataclass(counters) and not isinstance(counters, type):  # an instance, not the class
         return dataclasses.asdict(counters)
     return dict(counters() if callable(counters) else counters)

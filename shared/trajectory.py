@@ -88,7 +88,7 @@ def read_tum(path: str | Path) -> Trajectory:
         text = path.read_text()
     except FileNotFoundError:
         raise ConfigError(f"trajectory file not found: {path}") from None
-    rows = []
+    rows: list[list[float]] = []
     for number, line in enumerate(text.splitlines(), 1):
         line = line.strip()
         if not line or line.startswith("#"):

@@ -68,7 +68,8 @@ class PolyData:
 
 def _header(data: bytes, path: Path) -> tuple[str, bool, str, int]:
     """(title, binary, dataset type, offset after the DATASET line)."""
-    lines, pos = [], 0
+    lines: list[str] = []
+    pos = 0
     while len(lines) < 4 and pos < len(data):
         end = data.find(b"\n", pos)
         end = len(data) if end < 0 else end
@@ -135,7 +136,7 @@ class _Cursor:
                 nbytes = (count + 7) // 8
                 raw = self._bytes(nbytes, what)
                 return np.unpackbits(np.frombuffer(raw, np.uint8))[:count].astype(np.uint8)
-            return self._ascii(count, np.uint8, what)
+            return self._ascii(count, np.dtype(np.uint8), what)
         if t not in DTYPES:
             raise self.error(f"{what}: unknown data type {type_name!r}")
         dtype = np.dtype(">" + DTYPES[t])
@@ -291,8 +292,8 @@ def _attribute(cursor: _Cursor, words: list[str], n: int, store: dict[str, np.nd
         values = cursor.values(n * ncomp, type_name, f"SCALARS {name}")
         store[name] = values.reshape(n, ncomp) if ncomp > 1 else values
     elif kind == "COLOR_SCALARS":
-        name, ncomp = _words(" ".join(words), 3, cursor)[1:3]
-        ncomp_i = _int(ncomp, cursor, f"COLOR_SCALARS {name}")
+        name, ncomp_s = _words(" ".join(words), 3, cursor)[1:3]
+        ncomp_i = _int(ncomp_s, cursor, f"COLOR_SCALARS {name}")
         cursor.values(n * ncomp_i, "unsigned_char" if cursor.binary else "float", f"COLOR_SCALARS {name}")
     elif kind == "LOOKUP_TABLE":
         name, size = _words(" ".join(words), 3, cursor)[1:3]

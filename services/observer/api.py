@@ -21,7 +21,7 @@ import threading
 import time
 from collections.abc import Callable
 from pathlib import Path
-from typing import TYPE_CHECKING, Annotated
+from typing import TYPE_CHECKING, Annotated, Any
 
 from fastapi import Depends, FastAPI, HTTPException, Query, Request, WebSocket, WebSocketDisconnect
 from fastapi.responses import FileResponse, RedirectResponse
@@ -149,6 +149,10 @@ class Health(BaseModel):
     services: dict = Field(description="each service of the scope: alive (liveliness) and its counters")
 
 
+def _bearer(credentials: HTTPAuthorizationCredentials | None) -> str | None:
+    return None if credentials is None else credentials.credentials
+
+
 def _same_token(given: str | None, expected: str) -> bool:
     # Compared as bytes: compare_digest takes str only when it is ASCII.
     return given is not None and hmac.compare_digest(given.encode(), expected.encode())
@@ -158,7 +162,7 @@ def bearer_guard(token: str) -> Callable:
     """A FastAPI dependency that lets a request through only with ``Authorization: Bearer <token>``."""
 
     def require_token(credentials: Annotated[HTTPAuthorizationCredentials | None, Depends(BEARER)]) -> None:
-        if not _same_token(credentials and credentials.credentials, token):
+        if not _same_token(_bearer(credentials), token):
             raise HTTPException(status_code=401, detail=UNAUTHORIZED, headers={"WWW-Authenticate": "Bearer"})
 
     return require_token
@@ -181,7 +185,7 @@ def create_app(
         description="The fused bronchoscope tip pose from the high-gain observer.",
     )
     deps = [Depends(bearer_guard(token))] if token else []
-    refused = {401: {"description": UNAUTHORIZED}} if token else {}
+    refused: dict[int | str, dict[str, Any]] = {401: {"description": UNAUTHORIZED}} if token else {}
 
     @app.get(
         "/pose",
@@ -245,9 +249,7 @@ def _add_live_page(app: FastAPI, live: LiveFeed, token: str | None, deps: list, 
         query_token: str | None = Query(None, alias="token", description="the API token, for a browser"),
     ) -> FileResponse:
         """The operator's live view: video with lumens and heading, trajectory, status, speed."""
-        if token and not (
-            _same_token(query_token, token) or _same_token(credentials and credentials.credentials, token)
-        ):
+        if token and not (_same_token(query_token, token) or _same_token(_bearer(credentials), token)):
             raise HTTPException(status_code=401, detail=UNAUTHORIZED, headers={"WWW-Authenticate": "Bearer"})
         return FileResponse(STATIC / "live.html", media_type="text/html")
 

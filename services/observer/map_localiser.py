@@ -327,6 +327,7 @@ class Registration:
             return cls(T, roll_known=False, source="default (roll unknown)")
         # Image right = the patient's right, image down = posterior (= tangent x right, the trachea
         # running inferior), then turned by the view's roll about the trachea.
+        assert roll is not None  # a right direction is only looked up for a view with a roll
         e1, e2 = right, np.cross(tangent, right)
         c, s = math.cos(roll), math.sin(roll)
         T[:3, :3] = np.column_stack([tangent, c * e1 + s * e2, -s * e1 + c * e2])
@@ -395,8 +396,8 @@ class _Geometry:
         self.pts = np.concatenate(pts)
         self.arc = np.concatenate(arc)
         self.rad = np.concatenate(rad)
-        owner = np.concatenate(owner)
-        self.key = owner * self.big + self.arc
+        owners = np.concatenate(owner)
+        self.key = owners * self.big + self.arc
         seg = np.diff(self.pts, axis=0)
         seg = np.vstack([seg, seg[-1:]])
         # The last point of each branch takes the tangent of the segment before it.
@@ -718,7 +719,7 @@ class MapLocaliser:
         step_world = None
         vo_ok = T_vo is not None
         turn_sigma, hold = 0.0, False
-        if vo_ok:
+        if T_vo is not None:
             if self.R_world_cam_vo is not None:
                 dR = self.R_world_cam_vo.T @ T_vo[:3, :3]
                 turn = rotation_angle(dR)
@@ -842,7 +843,7 @@ class MapLocaliser:
         R_vo = self.R_world_cam_vo if self.R_world_cam_vo is not None else self._R_vo_start()
         return self.R @ R_vo
 
-    def _predicted(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    def _predicted(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """Each particle's predicted lumens in the map: (positions (N,3), rays (N, K+1, 3), mask, p_visible,
         distances (N, K+1) mm).
 

@@ -36,7 +36,10 @@ class Target:
 
 def attach_s_mm(airway: AirwayMap, child_id: int) -> float:
     """Where a child branch leaves its parent: the arc length on the parent nearest the child's start."""
-    parent = airway[airway[child_id].parent]
+    parent_id = airway[child_id].parent
+    if parent_id is None:
+        raise ValueError(f"branch {child_id} is the root: it leaves no parent")
+    parent = airway[parent_id]
     points = parent.points_mm
     start = airway[child_id].points_mm[0]
     seg = np.diff(points, axis=0)
@@ -90,23 +93,22 @@ class MapNavigator:
         speed_cue: str = "speed_mm_s",
     ) -> MapPose:
         """The joined inputs of one frame; each may be None (missing), and unusable ones count as missing."""
-        tracked = vo is not None and vo.state is TrackingState.TRACKING
-        T_vo = vo.T_world_cam if tracked else None
-        usable = heading is not None and heading.valid
+        tracked = vo if vo is not None and vo.state is TrackingState.TRACKING else None
+        T_vo = None if tracked is None else tracked.T_world_cam
+        d_cam = heading.d_cam if heading is not None and heading.valid else None
         rays = heading.rays_cam if heading is not None else np.zeros((0, 3))
         ids = heading.track_ids if heading is not None else np.zeros(0, dtype=np.int64)
         weights = heading.weights if heading is not None else np.zeros(0)
         speed = getattr(looming, speed_cue) if looming is not None and looming.valid else None
-        inliers = vo.n_inliers if tracked else None
-        estimate = self.localiser.update(
-            t_s, T_vo, heading.d_cam if usable else None, rays, ids, weights, speed, inliers
-        )
+        inliers = None if tracked is None else tracked.n_inliers
+        estimate = self.localiser.update(t_s, T_vo, d_cam, rays, ids, weights, speed, inliers)
         return self.map_pose(estimate)
 
     def map_pose(self, e: MapEstimate) -> MapPose:
         runner_up = e.runner_up_id if e.runner_up_id is not None and e.runner_up_confidence > 0 else None
         runner_up_p = 0.0 if runner_up is None else float(np.clip(e.runner_up_confidence, 0.0, 1.0))
-        path, distance = ([], None)
+        path: list[int] = []
+        distance: float | None = None
         if self.target is not None:
             path, distance = route(self.airway, e.branch_id, e.s_mm, self.target)
         return MapPose(

@@ -128,7 +128,7 @@ class RestServer:
         # A live page's WebSocket stays open while the page does: past this, uvicorn's shutdown
         # closes what is still open instead of waiting for it (the launcher kills at 5 s).
         config = uvicorn.Config(
-            app, host=host, port=port, log_level="warning", access_log=False, timeout_graceful_shutdown=1.0
+            app, host=host, port=port, log_level="warning", access_log=False, timeout_graceful_shutdown=1
         )
         self.server = uvicorn.Server(config)
         self.address = f"http://{host}:{port}"

@@ -29,8 +29,9 @@ MESSAGE_ENCODING = "msgpack"
 def schema_for(stream: Stream) -> tuple[str, bytes]:
     """A JSON Schema that documents a stream's msgpack map (a reader's guide, not a decoder)."""
     cls = STREAMS[stream].message
+    title = f"bronchovo.{cls.__name__}"
     schema = {
-        "title": f"bronchovo.{cls.__name__}",
+        "title": title,
         "description": (cls.__doc__ or "").strip(),
         "type": "object",
         "x-bronchovo-schema-version": SCHEMA_VERSION,
@@ -40,7 +41,7 @@ def schema_for(stream: Stream) -> tuple[str, bytes]:
             **{name: {"description": doc} for name, doc in field_docs(cls).items()},
         },
     }
-    return schema["title"], json.dumps(schema).encode()
+    return title, json.dumps(schema).encode()
 
 
 @dataclasses.dataclass(frozen=True)
@@ -103,63 +104,64 @@ class RecordingWriter:
             log.warning("%s exists and is kept; recording to %s", path, free)
         return free
 
-    def _open(self) -> None:
+    def _writing(self) -> Writer:
+        """The open file's writer, opening the next file first if none is."""
+        return self._writer if self._writer is not None else self._open()
+
+    def _open(self) -> Writer:
         path = self._next_path()
         try:
             self._file = open(path, "wb")  # noqa: SIM115 - lives until rotation or close
         except OSError as exc:
             raise ConfigError(f"cannot write recording {path}: {exc}") from None
-        self._writer = Writer(self._file, chunk_size=self.options.chunk_bytes, compression=self._compression)
-        self._writer.start(profile="", library="bronchovo")
-        self._writer.add_metadata("bronchovo", self.metadata)
+        writer = self._writer = Writer(
+            self._file, chunk_size=self.options.chunk_bytes, compression=self._compression
+        )
+        writer.start(profile="", library="bronchovo")
+        writer.add_metadata("bronchovo", self.metadata)
         self._channels = {}
         self._schemas: dict[str, int] = {}
         self.files.append(path)
         self._opened_at = self._flushed_at = self.clock()
         log.info("recording to %s", path)
+        return writer
 
-    def _channel(self, key: str, stream: Stream | None) -> int:
+    def _channel(self, writer: Writer, key: str, stream: Stream | None) -> int:
         channel = self._channels.get(key)
         if channel is None:
             schema_id = 0
             if stream is not None:
                 name, data = schema_for(stream)
-                schema_id = self._writer.register_schema(name, "jsonschema", data)
-            channel = self._writer.register_channel(key, MESSAGE_ENCODING, schema_id)
+                schema_id = writer.register_schema(name, "jsonschema", data)
+            channel = writer.register_channel(key, MESSAGE_ENCODING, schema_id)
             self._channels[key] = channel
         return channel
 
     def write_foxglove(self, message, log_time_ns: int, publish_time_ns: int) -> None:
         """A :class:`shared.foxglove_views.FoxgloveMessage`, on its own protobuf channel."""
-        if self._writer is None:
-            self._open()
+        writer = self._writing()
         channel = self._channels.get(message.topic)
         if channel is None:
             schema = message.schema
             if schema.name not in self._schemas:
-                self._schemas[schema.name] = self._writer.register_schema(
-                    schema.name, schema.encoding, schema.data
-                )
-            channel = self._writer.register_channel(
-                message.topic, schema.encoding, self._schemas[schema.name]
-            )
+                self._schemas[schema.name] = writer.register_schema(schema.name, schema.encoding, schema.data)
+            channel = writer.register_channel(message.topic, schema.encoding, self._schemas[schema.name])
             self._channels[message.topic] = channel
-        self._writer.add_message(channel, log_time_ns, message.payload, publish_time_ns)
+        writer.add_message(channel, log_time_ns, message.payload, publish_time_ns)
         self.messages_written += 1
         self.tick()
 
     def write(
         self, key: str, stream: Stream | None, payload: bytes, log_time_ns: int, publish_time_ns: int
     ) -> None:
-        if self._writer is None:
-            self._open()
-        self._writer.add_message(self._channel(key, stream), log_time_ns, payload, publish_time_ns)
+        writer = self._writing()
+        writer.add_message(self._channel(writer, key, stream), log_time_ns, payload, publish_time_ns)
         self.messages_written += 1
         self.tick()
 
     def tick(self) -> None:
         """Flush or rotate when due; call it regularly, also when nothing arrives."""
-        if self._writer is None:
+        if self._writer is None or self._file is None:
             return
         now = self.clock()
         opts = self.options
@@ -172,7 +174,7 @@ class RecordingWriter:
             self._flushed_at = now
 
     def _finish(self) -> None:
-        if self._writer is not None:
+        if self._writer is not None and self._file is not None:
             self._writer.finish()
             self._file.close()
             self._writer = self._file = None
