@@ -100,6 +100,7 @@ def lead_lumen(rays: tuple[LumenRay, ...]) -> LumenRay | None:
 def weighted_direction(rays: tuple[LumenRay, ...], lead: LumenRay | None, lead_boost: float) -> np.ndarray:
     """The unit mean of non-empty ``rays`` by their weights, ``lead``'s (one of them) times ``lead_boost``."""
     total = sum(r.weight * (lead_boost if r is lead else 1.0) * r.ray_cam for r in rays)
+    assert isinstance(total, np.ndarray)  # rays is not empty, so not sum's start (0)
     return total / np.linalg.norm(total)
 
 
@@ -124,6 +125,7 @@ def vanishing_heading(
     if not rays:
         return HeadingEstimate(False, np.zeros(3), 0.0, 0.0, ())
     lead = lead_lumen(rays)
+    assert lead is not None  # rays is not empty
     d = weighted_direction(rays, lead, lead_boost)
     theta, phi = float(np.arctan2(d[0], d[2])), float(np.arctan2(d[1], d[2]))
     return HeadingEstimate(True, d, theta, phi, rays, lead.track_id)

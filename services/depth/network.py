@@ -48,6 +48,9 @@ def _block(c_in: int, c_out: int, stride: int = 1) -> nn.Sequential:
 class DepthNet(nn.Module):
     """Image (B, 3, H, W) in [0, 1] -> log depth in mm (B, 1, H, W)."""
 
+    mean: torch.Tensor  # buffers, registered in __init__
+    std: torch.Tensor
+
     def __init__(self, widths: tuple[int, ...] = (16, 32, 64, 96)) -> None:
         super().__init__()
         self.widths = widths
@@ -115,6 +118,13 @@ def depth_metrics(pred_mm: np.ndarray, true_mm: np.ndarray, median_scaled: bool)
     }
 
 
+def _read_png(path: Path, flags: int) -> np.ndarray:
+    image = cv2.imread(str(path), flags)
+    if image is None:
+        raise ConfigError(f"{path}: not a readable image")
+    return image
+
+
 class DepthPairs(torch.utils.data.Dataset):
     """(image, log depth, mask) from a ``sim dataset`` folder's images/<split> and depth/<split>."""
 
@@ -133,8 +143,8 @@ class DepthPairs(torch.utils.data.Dataset):
         return len(self.images)
 
     def __getitem__(self, i: int):
-        image = cv2.imread(str(self.images[i]))
-        depth = depth_from_png(cv2.imread(str(self.depths[i]), cv2.IMREAD_UNCHANGED))
+        image = _read_png(self.images[i], cv2.IMREAD_COLOR)
+        depth = depth_from_png(_read_png(self.depths[i], cv2.IMREAD_UNCHANGED))
         depth = cv2.resize(depth, (INPUT_SIZE, INPUT_SIZE), interpolation=cv2.INTER_NEAREST)
         x = to_input(image)
         if self.augment:
@@ -159,7 +169,7 @@ class DepthTrainParams:
 
 def evaluate(model: DepthNet, dataset: DepthPairs) -> dict[str, dict[str, float]]:
     model.eval()
-    rows = {"metric": [], "median_scaled": []}
+    rows: dict[str, list[dict[str, float]]] = {"metric": [], "median_scaled": []}
     with torch.no_grad():
         for i in range(len(dataset)):
             x, log_true, mask = dataset[i]
@@ -251,7 +261,7 @@ def export_depth_onnx(weights: str | Path, out: str | Path) -> Path:
     # The TorchScript exporter: the dynamo one needs onnxscript, which nothing else here uses.
     torch.onnx.export(
         model,
-        example,
+        (example,),  # torch.onnx.export wraps a lone tensor so; its annotation asks for the tuple
         str(out),
         input_names=["image"],
         output_names=["log_depth_mm"],

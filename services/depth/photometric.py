@@ -25,7 +25,7 @@ def photometric_depth_mm(
     blur_px: float = 2.0,
 ) -> np.ndarray:
     """Relative depth along the ray from brightness, scaled to a typical median, HxW float32 (mm)."""
-    grey = cv2.cvtColor(image_bgr, cv2.COLOR_BGR2GRAY).astype(np.float32) / 255.0
+    grey: np.ndarray = cv2.cvtColor(image_bgr, cv2.COLOR_BGR2GRAY).astype(np.float32) / 255.0
     if blur_px > 0:
         grey = cv2.GaussianBlur(grey, (0, 0), blur_px)
     linear = np.power(np.clip(grey, 0.0, 1.0), gamma)

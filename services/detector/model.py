@@ -54,8 +54,8 @@ def postprocess(raw: np.ndarray, frame_wh: tuple[int, int], params: DetectorPara
     sx, sy = frame_wh[0] / params.imgsz, frame_wh[1] / params.imgsz
     boxes = np.stack([(cx - w / 2) * sx, (cy - h / 2) * sy, (cx + w / 2) * sx, (cy + h / 2) * sy], axis=1)
     xywh = np.column_stack([boxes[:, 0], boxes[:, 1], boxes[:, 2] - boxes[:, 0], boxes[:, 3] - boxes[:, 1]])
-    chosen = cv2.dnn.NMSBoxes(xywh.tolist(), scores.tolist(), params.conf, params.iou)
-    chosen = np.asarray(chosen, dtype=int).reshape(-1)[: params.max_det]
+    kept = cv2.dnn.NMSBoxes(xywh.tolist(), scores.tolist(), params.conf, params.iou)
+    chosen = np.asarray(kept, dtype=int).reshape(-1)[: params.max_det]
     return Detections(boxes[chosen].astype(np.float64), scores[chosen].astype(np.float64), classes[chosen])
 
 

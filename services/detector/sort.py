@@ -138,8 +138,8 @@ class SortTracker:
             self._next_id += 1
         self._tracks = [t for t in self._tracks if t.since_update <= self.params.max_age]
         early = self.frame <= self.params.min_hits
-        for t in self._tracks:
-            t.confirmed = t.confirmed or t.hit_streak >= self.params.min_hits or early
+        for track in self._tracks:
+            track.confirmed = track.confirmed or track.hit_streak >= self.params.min_hits or early
         return [
             Track(t.id, _to_box(t.kf.x), t.score, t.class_id)
             for t in self._tracks

@@ -21,6 +21,7 @@ import os
 import shutil
 import tempfile
 from pathlib import Path
+from typing import TypedDict
 
 import cv2
 import numpy as np
@@ -46,9 +47,14 @@ class TrainParams:
     warmup_epochs: float = 3.0
 
 
+class _Finetune(TypedDict):
+    lr0: float
+    warmup_epochs: float
+
+
 # Fine-tuning from the stage-1 weights: a quarter of the learning rate and no warm-up,
 # whose high bias learning rate would first undo what stage 1 learnt.
-FINETUNE = {"lr0": 0.0005, "warmup_epochs": 0.0}
+FINETUNE: _Finetune = {"lr0": 0.0005, "warmup_epochs": 0.0}
 
 
 def offline_ultralytics(threads: int) -> None:
@@ -134,8 +140,10 @@ def pseudo_label(
             log.warning("skipping unreadable %s", path)
             continue
         h, w = image.shape[:2]
-        result = model.predict(image, imgsz=imgsz, conf=conf, verbose=False, device="cpu")[0]
-        boxes = result.boxes.xyxy.cpu().numpy() if result.boxes is not None else np.zeros((0, 4))
+        # ultralytics annotates predict() for every mode (stream=True: an iterator; raw tensors) and
+        # Boxes.xyxy as a tensor or an array: here it is a list of Results, whose boxes are tensors.
+        result = model.predict(image, imgsz=imgsz, conf=conf, verbose=False, device="cpu")[0]  # type: ignore[index]
+        boxes = result.boxes.xyxy.cpu().numpy() if result.boxes is not None else np.zeros((0, 4))  # type: ignore[union-attr]
         name = f"u{i:06d}"
         cv2.imwrite(str(out_dir / "images" / f"{name}.png"), image)
         rows = [

@@ -114,11 +114,14 @@ class FrameSource:
         seq = self.seq
         self.seq += 1
         if prepared is not None and prepared.unchanged and prepared.mask is None:
-            prepared, K = None, prepared.intrinsics.K  # nothing was done to it: published as captured
+            K = prepared.intrinsics.K  # nothing was done to it: published as captured
+            prepared = None
         if prepared is None:
+            assert K is not None  # the caller's, or the unchanged image's just above
             if item.jpeg is not None:
                 frame = Frame(seq, stamp_ns, item.width, item.height, FrameEncoding.JPEG, item.jpeg, K)
             else:
+                assert item.image_bgr is not None  # a CapturedImage holds its JPEG or its image
                 frame = Frame.from_image(
                     item.image_bgr, seq=seq, stamp_ns=stamp_ns, K=K, encoding=self.config.encoding
                 )
@@ -129,7 +132,8 @@ class FrameSource:
                 stamp_ns=stamp_ns,
                 K=prepared.intrinsics.K,
                 encoding=self.config.encoding,
-                roi_xywh=prepared.roi_xywh,
+                # Frame.from_image takes the crop as an array (it makes one of it anyway).
+                roi_xywh=None if prepared.roi_xywh is None else np.asarray(prepared.roi_xywh, np.int64),
                 valid_mask_png=self._encoded_mask(prepared),
             )
         out: list[Message] = [frame]
@@ -164,6 +168,7 @@ class FrameSource:
 
 
 def _decode(item: CapturedImage) -> np.ndarray:
+    assert item.jpeg is not None  # called for an image read as its JPEG's bytes
     image = cv2.imdecode(np.frombuffer(item.jpeg, np.uint8), cv2.IMREAD_COLOR)
     if image is None:  # the reader decoded it once already; a file changed under us
         raise ValueError(f"{item.name}: no longer decodes")

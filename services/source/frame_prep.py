@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import dataclasses
 import logging
+from typing import TYPE_CHECKING
 
 import cv2
 import numpy as np
@@ -42,6 +43,9 @@ from shared.fov import (
     field_of_view_from_file,
     valid_mask,
 )
+
+if TYPE_CHECKING:
+    from shared.calibration import Undistorter
 
 log = logging.getLogger(__name__)
 
@@ -138,7 +142,7 @@ class FramePrep:
         self._relit_checks = 0
         self._outside_lit_share = 0.0
         self._dark = False  # the field of view was looked for on black frames
-        self._undistorters: dict[Intrinsics, object] = {}
+        self._undistorters: dict[Intrinsics, Undistorter | None] = {}
         self.detections = 0  # times the field of view was found (1 + re-detections)
 
     # --- the steps --------------------------------------------------------------------------------
@@ -248,6 +252,7 @@ class FramePrep:
         self._set_mask(mask)
 
     def _outside_lit(self, gray: np.ndarray) -> float:
+        assert self._fov is not None  # called once a field of view is found
         outside = self._fov.mask == 0
         if not outside.any():
             return 0.0
@@ -281,6 +286,7 @@ class FramePrep:
         image = self._deinterlace(captured)
         image, intr = self._undistort(image, intrinsics)
         fov = self._fov
+        assert fov is not None  # frames are prepared once a field of view is found
         x, y, w, h = fov.bbox_xywh
         crop = image if fov.is_whole_frame else image[y : y + h, x : x + w]
         if intr is None:  # a typical scope: its image is the field of view, not the processor's frame

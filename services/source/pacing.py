@@ -47,7 +47,7 @@ class Pacer:
         """Wall-clock due time of the next item, or None for no wait."""
         if self.rate.mode == "max":
             return None
-        if self._start_wall is None:
+        if self._start_wall is None or self._start_media is None:  # the two are set together
             self._start_wall, self._start_media = self.clock(), media_time_s
         if self.rate.mode == "fixed":
             return self._start_wall + self._count / self.rate.fps

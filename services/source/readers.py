@@ -11,6 +11,7 @@ import logging
 import time
 from collections.abc import Iterator
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import cv2
 import numpy as np
@@ -18,6 +19,9 @@ import numpy as np
 from shared.errors import BronchovoError, ConfigError
 from shared.image_files import image_files
 from shared.messages import Stream
+
+if TYPE_CHECKING:
+    from shared.camera import Intrinsics
 
 log = logging.getLogger(__name__)
 
@@ -44,7 +48,7 @@ class CapturedImage:
     jpeg: bytes | None = None
     name: str = ""
     truth_T_world_cam: np.ndarray | None = None  # exact pose, from the simulator only
-    intrinsics: object | None = None  # the image's own calibration, when the reader knows it
+    intrinsics: Intrinsics | None = None  # the image's own calibration, when the reader knows it
 
 
 @dataclasses.dataclass(frozen=True)

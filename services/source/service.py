@@ -81,14 +81,14 @@ def open_reader(
     capture: readers.CaptureOptions | None = None,
 ) -> Iterator:
     kind, arg = parse_spec(spec)
-    if kind == "sim":
-        return readers.simulation(arg, sim.duration_s, sim.fps, sim.size, sim.randomize)
+    if isinstance(arg, int):  # parse_spec's seed of sim or index of camera
+        if kind == "sim":
+            return readers.simulation(arg, sim.duration_s, sim.fps, sim.size, sim.randomize)
+        return readers.camera(arg, capture or readers.CaptureOptions())
     if kind == "images":
         return readers.image_folder(arg, rate.fps if rate.mode == "fixed" else IMAGE_FOLDER_FPS)
     if kind == "video":
         return readers.video_file(arg)
-    if kind == "camera":
-        return readers.camera(arg, capture or readers.CaptureOptions())
     return readers.mcap_recording(arg, replay_streams)
 
 

@@ -208,6 +208,7 @@ class VoCore:
         return T_world_cam_raw.copy() if self.loops is None else self.loops.correction @ T_world_cam_raw
 
     def _not_stepped(self, frame: Frame) -> VoPose:
+        assert self._vo is not None  # update_frame has set the camera up
         T = self._published(self._vo.T_world_cam)
         return VoPose(frame.seq, frame.stamp_ns, T, TrackingState.LOST, 0, self.vo_config.backend)
 
@@ -221,6 +222,7 @@ class VoCore:
         if self._prev is None or (self._prev[1].state, estimate.state) != BOTH_TRACKED:
             return False
         dt = max((frame.stamp_ns - self._prev[1].stamp_ns) / 1e9, MIN_STEP_S)
+        assert self._prev_raw is not None  # set with every _prev
         step = float(np.linalg.norm(estimate.T_world_cam[:3, 3] - self._prev_raw[:3, 3]))
         return step > self.vo_config.max_speed_mm_s * dt
 
@@ -234,6 +236,7 @@ class VoCore:
         order = self._order(frame)
         if order == "duplicate":
             self.counters.duplicates += 1
+            assert self._prev is not None  # a duplicate is of the last frame stepped
             return self._prev[1], None
         if order in ("late", "held"):
             self.counters.late += order == "late"
@@ -242,6 +245,8 @@ class VoCore:
             log.warning("vo: seq went back to %d: a new run, so the VO starts over", frame.seq)
             self.counters.restarts += 1
             self._new_camera(frame, None)
+        # _new_camera has run, for this frame or an earlier one.
+        assert self._vo is not None and self._looming is not None and self._K is not None
         if order == "jump":  # the last frame is from long ago: a new map (where we are) and a new pair
             self.counters.jumps += 1
             self._vo.restart_at(self._vo.T_world_cam)
@@ -268,6 +273,7 @@ class VoCore:
             self.counters.invalid += not rigid
             self.counters.too_fast += too_fast
             good = self._prev_raw if self._prev is not None else self._vo.T_world_start
+            assert good is not None  # _prev_raw is set with every _prev
             self._vo.restart_at(good)
             estimate = dataclasses.replace(
                 estimate, T_world_cam=good.copy(), state=TrackingState.LOST, n_inliers=0, keyframe=False
@@ -301,6 +307,7 @@ class VoCore:
             prev_seq, prev_pose = self._prev
             depth_prev = self._depth_at(prev_seq)
             if (prev_pose.state, pose.state) == BOTH_TRACKED:  # the VO's own turn, not a closure's jump
+                assert self._prev_raw is not None  # set with every _prev
                 R_cur_prev = estimate.T_world_cam[:3, :3].T @ self._prev_raw[:3, :3]
         start = time.perf_counter()
         same_image = sigma == self.looming_config.contrast_sigma_px

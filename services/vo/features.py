@@ -19,6 +19,7 @@ cannot be downloaded here, and a matcher without trained weights would be a fake
 from __future__ import annotations
 
 import dataclasses
+from typing import TypedDict
 
 import cv2
 import numpy as np
@@ -44,8 +45,14 @@ class Matches:
         return float(np.median(np.linalg.norm(self.cur_pts - self.ref_pts, axis=1)))
 
 
+class _KltParams(TypedDict):
+    winSize: tuple[int, int]
+    maxLevel: int
+    criteria: tuple[int, int, float]
+
+
 # Pyramidal KLT as both the flow backend and the looming cue use it (through track_klt).
-KLT_PARAMS = dict(
+KLT_PARAMS: _KltParams = dict(
     winSize=(21, 21), maxLevel=3, criteria=(cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 30, 0.01)
 )
 
@@ -56,11 +63,14 @@ KLT_PARAMS = dict(
 FEATURE_MARGIN_PX = 10
 
 
-def track_klt(prev: np.ndarray, gray: np.ndarray, pts: np.ndarray, fb_max_px: float):
+def track_klt(
+    prev: np.ndarray, gray: np.ndarray, pts: np.ndarray, fb_max_px: float
+) -> tuple[np.ndarray, np.ndarray]:
     """KLT from ``prev`` to ``gray`` with a forward-backward check: (new (N, 2) float32, ok (N,) bool)."""
     p0 = np.asarray(pts, np.float32).reshape(-1, 1, 2)
-    p1, st1, _ = cv2.calcOpticalFlowPyrLK(prev, gray, p0, None, **KLT_PARAMS)
-    back, st2, _ = cv2.calcOpticalFlowPyrLK(gray, prev, p1, None, **KLT_PARAMS)
+    # cv2's stubs want an array for nextPts; None (OpenCV allocates the output) is what its docs use.
+    p1, st1, _ = cv2.calcOpticalFlowPyrLK(prev, gray, p0, None, **KLT_PARAMS)  # type: ignore[call-overload]
+    back, st2, _ = cv2.calcOpticalFlowPyrLK(gray, prev, p1, None, **KLT_PARAMS)  # type: ignore[call-overload]
     fb = np.linalg.norm((back - p0).reshape(-1, 2), axis=1)
     ok = (st1.ravel() == 1) & (st2.ravel() == 1) & (fb < fb_max_px)
     return p1.reshape(-1, 2), ok
@@ -104,12 +114,12 @@ class DescriptorMatcher:
 
     def __init__(self, kind: str, n_features: int = 1500, ratio: float = 0.8, max_step_px: float = 40.0):
         if kind == "orb":
-            self.detector = cv2.ORB_create(
+            self.detector: cv2.Feature2D = cv2.ORB.create(
                 nfeatures=n_features, fastThreshold=5, edgeThreshold=15, patchSize=15
             )
             self.matcher = cv2.BFMatcher(cv2.NORM_HAMMING)
         elif kind == "sift":
-            self.detector = cv2.SIFT_create(nfeatures=n_features, contrastThreshold=0.01)
+            self.detector = cv2.SIFT.create(nfeatures=n_features, contrastThreshold=0.01)
             self.matcher = cv2.BFMatcher(cv2.NORM_L2)
         else:
             raise ValueError(f"descriptor backend {kind!r}: orb or sift")
@@ -136,24 +146,26 @@ class DescriptorMatcher:
             self._last = (pts, desc, np.arange(len(pts)))
             self._adopt(pts, desc)
             return Matches(np.arange(len(pts)), pts, pts.copy())
-        ref_desc = self._seen_desc
+        ref_desc, seen_pts = self._seen_desc, self._seen_pts
+        assert seen_pts is not None  # _adopt sets it with _ref_pts
         if desc is None or ref_desc is None or len(desc) < 2 or len(ref_desc) < 2:
             self._last = (pts, desc, np.zeros(0, np.int64))
             return _EMPTY
-        cur_idx, ref_idx = [], []
+        cur_list: list[int] = []
+        ref_list: list[int] = []
         taken = set()
         for pair in self.matcher.knnMatch(desc, ref_desc, k=2):
             if len(pair) < 2 or pair[0].distance >= self.ratio * pair[1].distance:
                 continue
             q, r = pair[0].queryIdx, pair[0].trainIdx
-            if r in taken or np.hypot(*(pts[q] - self._seen_pts[r])) > self.max_step_px:
+            if r in taken or np.hypot(*(pts[q] - seen_pts[r])) > self.max_step_px:
                 continue
             taken.add(r)
-            cur_idx.append(q)
-            ref_idx.append(r)
-        cur_idx, ref_idx = np.array(cur_idx, np.int64), np.array(ref_idx, np.int64)
-        self._seen_pts[ref_idx] = pts[cur_idx]
-        self._seen_desc[ref_idx] = desc[cur_idx]
+            cur_list.append(q)
+            ref_list.append(r)
+        cur_idx, ref_idx = np.array(cur_list, np.int64), np.array(ref_list, np.int64)
+        seen_pts[ref_idx] = pts[cur_idx]
+        ref_desc[ref_idx] = desc[cur_idx]
         self._last = (pts, desc, cur_idx)
         return Matches(ref_idx, self._ref_pts[ref_idx], pts[cur_idx])
 
@@ -162,6 +174,7 @@ class DescriptorMatcher:
         self._seen_desc = None if desc is None else desc.copy()
 
     def promote(self) -> None:
+        assert self._last is not None  # promote follows a match
         pts, desc, cur_idx = self._last
         # Matched features first, in match order; then the rest of that frame's features.
         order = np.concatenate([cur_idx, np.setdiff1d(np.arange(len(pts)), cur_idx)]).astype(np.int64)
@@ -210,6 +223,7 @@ class FlowMatcher:
             self._prev = gray
             return Matches(self._alive_idx, self._ref_pts, self._ref_pts.copy())
         if len(self._alive_pts):
+            assert self._prev is not None  # set with _ref_pts
             p1, ok = track_klt(self._prev, gray, self._alive_pts, self.fb_max_px)
             h, w = gray.shape
             ok &= (p1[:, 0] >= 0) & (p1[:, 0] < w) & (p1[:, 1] >= 0) & (p1[:, 1] < h)
@@ -222,7 +236,11 @@ class FlowMatcher:
     def promote(self) -> None:
         room = self.n_features - len(self._alive_pts)
         # goodFeaturesToTrack reads maxCorners <= 0 as "no limit": a full set gets no fresh corners.
-        fresh = self._corners(self._prev, self._alive_pts, room) if room > 0 else np.zeros((0, 2), np.float32)
+        if room > 0:
+            assert self._prev is not None  # promote follows a match
+            fresh = self._corners(self._prev, self._alive_pts, room)
+        else:
+            fresh = np.zeros((0, 2), np.float32)
         self._ref_pts = np.concatenate([self._alive_pts, fresh]).astype(np.float32)
         self._alive_idx = np.arange(len(self._ref_pts))
         self._alive_pts = self._ref_pts.copy()

@@ -155,6 +155,7 @@ class LoomingEstimator:
         has_z = None if z is None else np.isfinite(z) & (z > 0)
         R = R_cur_prev if c.rotation != "none" else None
         if c.rotation == "depth" and has_z is not None and has_z.sum() >= c.min_features:
+            assert z is not None  # has_z is set only with z
             from_depth = self._rotation_from_depth(p0[has_z], z[has_z], p1[has_z])
             R = from_depth if from_depth is not None else R
         p0_derotated = p0 if R is None else self._derotate(p0, R)
@@ -170,11 +171,13 @@ class LoomingEstimator:
         rate = rho_dot[away] / rho0[away]
         speed = None
         if c.speed_model == "translation" and has_z is not None and has_z.sum() >= c.min_features:
+            assert z is not None
             speed = self._translation_speed(p0[has_z], z[has_z], p1[has_z], R, dt)
         elif c.speed_model == "radial" and has_z is not None and (has_z & away).sum() >= c.min_features:
             # Z0 along the optical axis, of the feature in the earlier frame. rho = f X / Z, so
             # (rho1 - rho0) / rho1 = 1 - Z1 / Z0 = v_z dt / Z0, and rho_dot Z0 / rho1 = v_z exactly;
             # dividing by rho0 instead reads v_z Z0 / Z1 (+3 % at 6 mm/s and 10 fps 20 mm away).
+            assert z is not None
             both = away & has_z & (rho1 > 0)
             speed = float(np.median(rho_dot[both] / rho1[both] * z[both]))
         return LoomingCue(

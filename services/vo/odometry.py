@@ -178,6 +178,7 @@ class MonocularVO:
     # -- tracking against the map --------------------------------------------------------------------
     def _track(self, m: Matches, depth_mm: np.ndarray | None) -> VoEstimate:
         c = self.config
+        assert self._points_world is not None  # update tracks only while there is a map
         points = self._points_world[m.ref_idx] if len(m) else np.zeros((0, 3))
         has_3d = np.isfinite(points).all(axis=1)
         if has_3d.sum() < c.min_pnp_inliers:
