@@ -1,14 +1,21 @@
-"""Seeded factories of test data and helpers for real-process tests."""
+"""Seeded factories of test data and helpers for real-process tests, shared by the test modules.
+
+A test module imports what it shares from here (or from another helper module: calibration_helpers,
+layouts, fuzz/harness), never from another ``test_*.py`` module.
+"""
 
 from __future__ import annotations
 
 import dataclasses
+import functools
 import os
+import struct
 import subprocess
 import sys
 import threading
 import time
 from pathlib import Path
+from typing import TypeVar
 
 import cv2
 import numpy as np
@@ -28,12 +35,15 @@ from shared.messages import (
     LumenTracks,
     MapPose,
     MapStatus,
+    Message,
     ObserverStatus,
     TrackingState,
     TruthPose,
     TruthSource,
     VoPose,
 )
+from sim.trajectory import fly_through
+from sim.tree import AirwayTree, TreeParams, generate_tree
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -50,8 +60,8 @@ def unit(rng: np.random.Generator) -> np.ndarray:
     return v / np.linalg.norm(v)
 
 
-def every_message(seed: int = 0) -> list:
-    """One valid instance of every message type, from a seed."""
+def every_message(seed: int = 0) -> list[Message]:
+    """One valid instance of every message type, from a seed; of some types two (see :func:`example`)."""
     rng = np.random.default_rng(seed)
     K = Intrinsics.default_for(64, 48).K
     image = rng.integers(0, 255, (48, 64, 3), dtype=np.uint8)
@@ -122,6 +132,167 @@ def every_message(seed: int = 0) -> list:
         fused,
         TruthPose(9, 90, random_pose(rng), TruthSource.SIM),
     ]
+
+
+M = TypeVar("M", bound=Message)
+
+
+def example(cls: type[M], seed: int = 0, **fields: object) -> M:
+    """The example of message type ``cls`` from :func:`every_message`; where it has two, the first whose
+    ``fields`` are the values given (``None`` matched by identity).
+
+    The first of each type is the one with its optional parts filled: a BGR8 Frame, a FLOAT16 DepthMap,
+    a valid Heading (with d_world and a lead track), a FusedState with a map. The others:
+    ``example(Frame, encoding=FrameEncoding.JPEG)``, ``example(DepthMap, encoding=DepthEncoding.UINT16)``,
+    ``example(Heading, valid=False)``, ``example(FusedState, map=None)``.
+    """
+    for message in every_message(seed):
+        if isinstance(message, cls) and all(
+            getattr(message, name) is value if value is None else getattr(message, name) == value
+            for name, value in fields.items()
+        ):
+            return message
+    raise LookupError(f"every_message() has no {cls.__name__} with {fields}")
+
+
+# The observer's three inputs of frame ``seq``, 10 fps apart, and a clock the test sets.
+OBSERVER_DT_NS = 100_000_000
+
+
+def vo_input(seq, p=(0.0, 0.0, 0.0), R=None, state=TrackingState.TRACKING) -> VoPose:
+    """A VO pose at ``p``, by default looking along world x (R_BODY_CAM)."""
+    T = np.eye(4)
+    T[:3, :3] = R if R is not None else np.array([[0.0, 0, 1], [1, 0, 0], [0, 1, 0]])  # R_BODY_CAM
+    T[:3, 3] = p
+    return VoPose(seq, seq * OBSERVER_DT_NS, T, state, 50, "flow")
+
+
+def heading_input(seq, d_cam=(0.0, 0.0, 1.0), valid=True) -> Heading:
+    """A heading along ``d_cam`` (normalised here), without rays."""
+    d = np.asarray(d_cam, float) / np.linalg.norm(d_cam)
+    return Heading(
+        seq,
+        seq * OBSERVER_DT_NS,
+        valid,
+        d,
+        None,
+        0.0,
+        0.0,
+        np.zeros((0, 3)),
+        np.zeros(0),
+        np.zeros(0, np.int64),
+    )
+
+
+def looming_input(seq, speed=5.0, valid=True) -> Looming:
+    return Looming(seq, seq * OBSERVER_DT_NS, 20.0, 0.2, speed, 100, valid)
+
+
+class ManualClock:
+    """A clock that reads ``now`` (seconds), which the test sets."""
+
+    def __init__(self) -> None:
+        self.now = 0.0
+
+    def __call__(self) -> float:
+        return self.now
+
+
+# Airway trees small enough to reason about, built from segments (every lobe "unknown").
+def straight_tube(radius=8.0, length=120.0) -> AirwayTree:
+    return AirwayTree.from_segments([(np.zeros(3), np.array([length, 0, 0]), radius, radius, None)])
+
+
+def symmetric_bifurcation(radius=8.0, child_radius=6.0, angle_deg=35.0) -> AirwayTree:
+    a = np.radians(angle_deg)
+    carina = np.array([60.0, 0, 0])
+    left = carina + 50 * np.array([np.cos(a), -np.sin(a), 0])  # camera x is world y: -y is image left
+    right = carina + 50 * np.array([np.cos(a), np.sin(a), 0])
+    return AirwayTree.from_segments(
+        [
+            (np.zeros(3), carina, radius, radius, None),
+            (carina - [3, 0, 0], left, child_radius, child_radius, 0),
+            (carina - [3, 0, 0], right, child_radius, child_radius, 0),
+        ]
+    )
+
+
+# Reference trajectories and monocular-looking estimates of them, for the trajectory metrics.
+def random_walk(rng: np.random.Generator, n: int) -> np.ndarray:
+    T = np.tile(np.eye(4), (n, 1, 1))
+    T[:, :3, :3] = Rotation.from_rotvec(np.cumsum(rng.normal(0, 0.05, (n, 3)), 0)).as_matrix()
+    T[:, :3, 3] = np.cumsum(rng.normal(0, 1.0, (n, 3)), 0)
+    return T
+
+
+def monocular_estimate(T_ref, rng, scale=0.4, noise_mm=0.5, noise_rad=0.02, drift_mm=0.01) -> np.ndarray:
+    """A monocular-looking estimate: other scale, other frame, noise and drift."""
+    n = len(T_ref)
+    A = Rotation.from_rotvec(rng.normal(0, 1, 3)).as_matrix()
+    T = T_ref.copy()
+    T[:, :3, :3] = A @ T_ref[:, :3, :3] @ Rotation.from_rotvec(rng.normal(0, noise_rad, (n, 3))).as_matrix()
+    drift = np.cumsum(rng.normal(0, drift_mm, (n, 3)), 0) * np.arange(n)[:, None] ** 0.5
+    T[:, :3, 3] = scale * (T_ref[:, :3, 3] + rng.normal(0, noise_mm, (n, 3)) + drift) @ A.T + rng.normal(
+        0, 50, 3
+    )
+    return T
+
+
+@functools.cache
+def trajectory_cases() -> tuple[tuple[str, np.ndarray, np.ndarray], ...]:
+    """(name, T_ref, T_est): four random walks, then a simulated fly-through. Shared: do not modify."""
+    rng = np.random.default_rng(42)
+    cases = []
+    for k in range(4):
+        ref = random_walk(rng, 150 + 50 * k)
+        cases.append((f"random{k}", ref, monocular_estimate(ref, rng)))
+    ref = fly_through(
+        generate_tree(3, TreeParams(generations=4)), seed=3, duration_s=40.0, fps=10.0
+    ).T_world_cam
+    cases.append(("fly-through", ref, monocular_estimate(ref, rng, scale=2.5)))
+    for _, T_ref, T_est in cases:
+        T_ref.flags.writeable = T_est.flags.writeable = False
+    return tuple(cases)
+
+
+VTK_STRUCT = {"float": "f", "double": "d", "int": "i", "vtktypeint64": "q", "unsigned_char": "B"}
+
+
+class LegacyVtkWriter:
+    """The legacy VTK format by hand: text lines, then each data block as ASCII numbers or big-endian
+    binary (struct, not numpy), per "VTK File Formats"."""
+
+    def __init__(self, binary: bool, version: str = "4.2", title: str = "bronchovo test") -> None:
+        self.binary = binary
+        self.out = bytearray(f"# vtk DataFile Version {version}\n{title}\n".encode())
+        self.out += b"BINARY\n" if binary else b"ASCII\n"
+        self.line("DATASET POLYDATA")
+
+    def line(self, text: str) -> LegacyVtkWriter:
+        self.out += text.encode() + b"\n"
+        return self
+
+    def data(self, values, type_name: str, per_line: int = 9) -> LegacyVtkWriter:
+        flat = list(np.asarray(values).ravel().tolist())
+        if self.binary:
+            self.out += struct.pack(">" + VTK_STRUCT[type_name] * len(flat), *flat) + b"\n"
+        else:
+            for k in range(0, len(flat), per_line):
+                self.out += " ".join(repr(v) for v in flat[k : k + per_line]).encode() + b"\n"
+        return self
+
+    def cells(self, section: str, cells: list[list[int]], layout: str = "classic") -> LegacyVtkWriter:
+        if layout == "classic":
+            flat = [v for c in cells for v in [len(c), *c]]
+            self.line(f"{section} {len(cells)} {len(flat)}")
+            return self.data(flat, "int", per_line=len(cells[0]) + 1 if cells else 9)
+        offsets = np.concatenate([[0], np.cumsum([len(c) for c in cells])]).astype(int)
+        self.line(f"{section} {len(offsets)} {offsets[-1]}")
+        self.line("OFFSETS vtktypeint64").data(offsets, "vtktypeint64")
+        return self.line("CONNECTIVITY vtktypeint64").data([v for c in cells for v in c], "vtktypeint64")
+
+    def write(self, path) -> None:
+        path.write_bytes(bytes(self.out))
 
 
 def write_image_folder(folder: Path, n: int, seed: int = 0, size=(64, 48), jpeg_every: int = 0) -> list[Path]:

@@ -16,12 +16,12 @@ from evaluation.loopback import open_session
 from shared.bus import ZenohBus
 from shared.errors import EXIT_CONFIG
 from shared.keys import KeySpace
-from shared.messages import SCHEMA_VERSION, Frame, FrameEncoding, Stream
+from shared.messages import SCHEMA_VERSION, Frame, FrameEncoding, Stream, TruthPose
 from shared.processes import free_ports
 from shared.recording import iter_recorded
 from tests.helpers import (
     REPO,
-    every_message,
+    example,
     run_cli,
     service_env,
     start_service,
@@ -182,7 +182,7 @@ def _recorded_frames(session, keys: KeySpace) -> dict:
 
 def test_bad_input_is_counted_and_nothing_dies(live_pair):
     bus, session = live_pair["bus"], live_pair["session"]
-    wrong_version = every_message()[0].to_msgpack()
+    wrong_version = example(Frame).to_msgpack()
     raw = msgpack.unpackb(wrong_version)
     raw["schema"] = SCHEMA_VERSION + 7
     for payload in (b"\xc1garbage", b"", msgpack.packb(raw), msgpack.packb({"schema": 1, "type": "Frame"})):
@@ -245,7 +245,7 @@ def test_sigkill_loses_at_most_about_a_second_of_recording(tmp_path):
         with open_session(listen=[endpoint_test], connect=[endpoint_rec]) as session:
             bus = ZenohBus(session, KeySpace(scope=scope), "test")
             wait_alive(bus, ("recorder",))
-            truth = every_message()[-1]
+            truth = example(TruthPose)
             t_end = time.monotonic() + 3.0
             while time.monotonic() < t_end:
                 bus.publish(Stream.TRUTH, truth)

@@ -7,6 +7,9 @@ from evaluation.fault_drill import VICTIMS, run_drill
 pytestmark = pytest.mark.e2e
 
 INPUTS = ("detector", "depth", "vo", "source")
+# degraded means an input unusable for more than stale_after_s (0.5 s); an outage must be longer than
+# this for /pose to have shown it (a VO without torch to import can be back in 0.6 s).
+SHOWS_DEGRADED_AFTER_S = 1.0
 
 
 @pytest.fixture(scope="module")
@@ -27,14 +30,19 @@ def test_each_killed_service_is_restarted_and_the_pipeline_resumes(drill, name):
 
 
 @pytest.mark.parametrize("name", INPUTS)
-def test_the_observer_serves_its_last_pose_as_degraded_while_an_input_is_down(drill, name):
+def test_the_observer_serves_its_last_pose_while_an_input_is_down(drill, name):
     r = _victim(drill, name)
     assert r["pose_answers_while_down"] > 0
     assert "HTTP 0" not in r["statuses_while_down"], "the REST API must not go away with an input"
-    # degraded means an input unusable for more than stale_after_s (0.5 s); a VO without torch to
-    # import can be back in 0.6 s, before that shows, so only a longer outage must have shown it.
-    if r["alive_s"] > 1.0:
-        assert set(r["statuses_while_down"]) & {"degraded", "lost"}, r["statuses_while_down"]
+
+
+@pytest.mark.parametrize("name", INPUTS)
+def test_the_pose_is_degraded_while_an_input_is_down_for_longer_than_it_may_be_stale(drill, name):
+    r = _victim(drill, name)
+    assert r["alive_s"] is not None, f"{name} never announced itself again"
+    if r["alive_s"] <= SHOWS_DEGRADED_AFTER_S:
+        pytest.skip(f"{name} was back {r['alive_s']:.2f} s after the kill: too soon for degraded to show")
+    assert set(r["statuses_while_down"]) & {"degraded", "lost"}, r["statuses_while_down"]
 
 
 def test_a_killed_observer_is_noticed_and_serves_again(drill):

@@ -13,8 +13,7 @@ from shared.errors import EXIT_CONFIG
 from shared.keys import KeySpace
 from shared.messages import FusedState, Stream
 from shared.processes import free_ports
-from tests.helpers import start_service, wait_alive, wait_until
-from tests.services.observer.test_observer_core import _heading, _looming, _vo
+from tests.helpers import heading_input, looming_input, start_service, vo_input, wait_alive, wait_until
 
 pytestmark = pytest.mark.e2e
 
@@ -48,7 +47,11 @@ def test_observer_fuses_serves_rest_and_answers_zenoh_queries(tmp_path):
             bus.publish_bytes(Stream.VO, b"not msgpack")
             start_ns = time.time_ns() - 3_000_000_000  # 20 frames at 10 fps, all in the past
             for seq in range(20):
-                for message in (_vo(seq, p=(seq * 0.5, 0.0, 0.0)), _heading(seq), _looming(seq, speed=5.0)):
+                for message in (
+                    vo_input(seq, p=(seq * 0.5, 0.0, 0.0)),
+                    heading_input(seq),
+                    looming_input(seq, speed=5.0),
+                ):
                     bus.publish(message.STREAM, _restamped(message, start_ns))
             assert wait_until(lambda: len(states) == 20)
 

@@ -55,7 +55,7 @@ def test_a_live_run_and_its_replay_agree_and_replays_repeat(tmp_path):
     # Perception and VO depend on the frames alone: identical.
     for stream in (Stream.LUMENS, Stream.VO, Stream.HEADING, Stream.LOOMING):
         live_msgs, replayed = _messages(live, stream), _messages(replays[0], stream)
-        assert live_msgs.keys() == replayed.keys()
+        assert live_msgs and live_msgs.keys() == replayed.keys(), stream
         assert all(live_msgs[k].to_msgpack() == replayed[k].to_msgpack() for k in live_msgs), stream
     # The observer steps on the same joins unless a stage ran past the join timeout on a loaded
     # machine; then the fused state differs by a hair from that frame on. Idle, it is identical.

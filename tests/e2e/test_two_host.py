@@ -36,15 +36,19 @@ def test_the_pipeline_works_across_the_link(report):
         assert recorded[stream]["messages"] > 50, (stream, recorded)
 
 
-def test_it_keeps_working_under_delay_and_loss_and_counts_the_drops(report):
+def test_it_keeps_working_under_delay_and_loss(report):
     impaired = report["phases"]["impaired"]
     assert impaired["fused_fps"] > MIN_FUSED_FPS, impaired
     assert impaired["ok_fraction"] > 0.9, impaired
-    if report["loss_percent"]:
-        dropped = sum(end["dropped"] for end in impaired["packets"].values())
-        assert dropped > 0, impaired["packets"]
     # Every service's counters are in /health; the impairment cost no message (TCP resent the packets).
     assert report["drops_impaired"]["observer"], report["drops_impaired"]
+
+
+def test_the_packets_lost_on_the_link_are_counted(report):
+    if not report["loss_percent"]:
+        pytest.skip(f"no packet loss can be made here: {report['impairment']}")
+    packets = report["phases"]["impaired"]["packets"]
+    assert sum(end["dropped"] for end in packets.values()) > 0, packets
 
 
 def test_it_recovers_on_its_own_after_the_link_was_down(report):

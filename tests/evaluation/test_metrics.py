@@ -7,45 +7,9 @@ from evo.core.trajectory import PoseTrajectory3D
 from scipy.spatial.transform import Rotation
 
 from evaluation.metrics import associate, ate, frame_pairs, rpe, time_pairs, umeyama_sim3
-from sim.trajectory import fly_through
-from sim.tree import TreeParams, generate_tree
+from tests.helpers import trajectory_cases
 
-
-def _random_walk(rng, n):
-    T = np.tile(np.eye(4), (n, 1, 1))
-    T[:, :3, :3] = Rotation.from_rotvec(np.cumsum(rng.normal(0, 0.05, (n, 3)), 0)).as_matrix()
-    T[:, :3, 3] = np.cumsum(rng.normal(0, 1.0, (n, 3)), 0)
-    return T
-
-
-def _estimate_of(T_ref, rng, scale=0.4, noise_mm=0.5, noise_rad=0.02, drift_mm=0.01):
-    """A monocular-looking estimate: other scale, other frame, noise and drift."""
-    n = len(T_ref)
-    A = Rotation.from_rotvec(rng.normal(0, 1, 3)).as_matrix()
-    T = T_ref.copy()
-    T[:, :3, :3] = A @ T_ref[:, :3, :3] @ Rotation.from_rotvec(rng.normal(0, noise_rad, (n, 3))).as_matrix()
-    drift = np.cumsum(rng.normal(0, drift_mm, (n, 3)), 0) * np.arange(n)[:, None] ** 0.5
-    T[:, :3, 3] = scale * (T_ref[:, :3, 3] + rng.normal(0, noise_mm, (n, 3)) + drift) @ A.T + rng.normal(
-        0, 50, 3
-    )
-    return T
-
-
-def _fly_through():
-    tree = generate_tree(3, TreeParams(generations=4))
-    return fly_through(tree, seed=3, duration_s=40.0, fps=10.0).T_world_cam
-
-
-def _cases():
-    rng = np.random.default_rng(42)
-    for k in range(4):
-        ref = _random_walk(rng, 150 + 50 * k)
-        yield f"random{k}", ref, _estimate_of(ref, rng)
-    ref = _fly_through()
-    yield "fly-through", ref, _estimate_of(ref, rng, scale=2.5)
-
-
-CASES = list(_cases())
+CASES = trajectory_cases()
 
 
 def _evo(T_est, T_ref):

@@ -8,11 +8,11 @@ from services.recorder.writer import RecordingOptions, RecordingWriter
 from shared.errors import EXIT_CONFIG
 from shared.messages import FusedState, Innovations, ObserverStatus, Stream, TruthPose, TruthSource
 from shared.trajectory import Trajectory, write_tum
-from tests.evaluation.test_metrics import CASES
+from tests.helpers import trajectory_cases
 
 
 def _tum_pair(tmp_path, jitter_s=0.004):
-    _, T_ref, T_est = CASES[0]
+    _, T_ref, T_est = trajectory_cases()[0]
     t = np.arange(len(T_ref)) * 0.1
     write_tum(tmp_path / "ref.tum", Trajectory(t, T_ref))
     write_tum(tmp_path / "est.tum", Trajectory(t + jitter_s, T_est))
@@ -58,7 +58,7 @@ def _state(seq, p, R):
 
 
 def test_eval_reads_a_recording_and_joins_by_seq(tmp_path):
-    _, T_ref, T_est = CASES[1]
+    _, T_ref, T_est = trajectory_cases()[1]
     path = tmp_path / "run.mcap"
     writer = RecordingWriter(path, {}, RecordingOptions())
     for seq in range(len(T_ref)):

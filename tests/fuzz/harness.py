@@ -7,6 +7,7 @@ is published on the FakeBus. The drivers here copy those loop bodies line for
 line (``tests/fuzz/test_service_loops.py`` also runs the real loops in a
 thread), so a message that passes decode but is semantically hostile reaches
 the core's update, and an exception out of it is what would kill the service.
+The clean run each target ends with is in :mod:`tests.fuzz.clean_inputs`.
 
 Case counts: each target's body is wrapped by :func:`counted`, and the
 session's summary (``tests/fuzz/conftest.py``) prints how many cases each

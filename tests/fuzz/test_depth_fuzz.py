@@ -10,17 +10,15 @@ from __future__ import annotations
 
 import functools
 
-import cv2
-import numpy as np
 import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
 from services.depth.core import DepthCore
-from shared.camera import Intrinsics
 from shared.fake_bus import FakeBus
 from shared.messages import Frame, LumenTrack, LumenTracks, Stream
 from tests.fuzz import strategies as hs
+from tests.fuzz.clean_inputs import CLEAN_SEQ, CLEAN_T0_NS, DEPTH_BOX, DEPTH_IMAGE, DEPTH_K, DEPTH_SIZE
 from tests.fuzz.harness import (
     bus_logs,
     check_counted_and_logged,
@@ -29,22 +27,6 @@ from tests.fuzz.harness import (
     depth_step,
     fuzz_settings,
 )
-
-CLEAN_SEQ = 10**13
-CLEAN_T0_NS = 10**18
-SIZE = 64
-K_CLEAN = Intrinsics.default_for(SIZE, SIZE).K
-BOX = np.array([36.0, 12.0, 56.0, 32.0])  # around the dark lumen of the clean frames
-
-
-def lumen_image() -> np.ndarray:
-    """A bright wall with one dark lumen up and to the right: photometrically, the deep part."""
-    image = np.full((SIZE, SIZE, 3), 170, np.uint8)
-    cv2.circle(image, (46, 22), 7, (15, 15, 15), -1)
-    return cv2.GaussianBlur(image, (0, 0), 1.5)
-
-
-CLEAN_IMAGE = lumen_image()
 
 
 @functools.cache
@@ -95,8 +77,8 @@ events = st.lists(
 def run_clean(bus, core, n: int = 6, lumens_first: bool = False) -> None:
     for k in range(n):
         seq, stamp = CLEAN_SEQ + k, CLEAN_T0_NS + k * 100_000_000
-        frame = Frame.from_image(CLEAN_IMAGE, seq=seq, stamp_ns=stamp, K=K_CLEAN)
-        tracks = LumenTracks(seq, stamp, SIZE, SIZE, (LumenTrack(7, BOX, 0.9, 0),))
+        frame = Frame.from_image(DEPTH_IMAGE, seq=seq, stamp_ns=stamp, K=DEPTH_K)
+        tracks = LumenTracks(seq, stamp, DEPTH_SIZE, DEPTH_SIZE, (LumenTrack(7, DEPTH_BOX, 0.9, 0),))
         order = [(Stream.LUMENS, tracks), (Stream.FRAME, frame)]
         for stream, message in order if lumens_first == bool(k % 2) else order[::-1]:
             depth_step(bus, core, stream, message.to_msgpack())
@@ -111,8 +93,8 @@ def assert_sane_after_clean_run(published, n: int = 6) -> None:
     assert sorted(h.seq - CLEAN_SEQ for h in headings) == list(range(n)), "one heading per frame"
     for h in headings:
         assert h.valid and h.stamp_ns == CLEAN_T0_NS + (h.seq - CLEAN_SEQ) * 100_000_000
-        u, v, w = K_CLEAN @ h.d_cam  # the heading looks into the lumen's box
-        assert BOX[0] <= u / w <= BOX[2] and BOX[1] <= v / w <= BOX[3], (u / w, v / w)
+        u, v, w = DEPTH_K @ h.d_cam  # the heading looks into the lumen's box
+        assert DEPTH_BOX[0] <= u / w <= DEPTH_BOX[2] and DEPTH_BOX[1] <= v / w <= DEPTH_BOX[3], (u / w, v / w)
 
 
 @pytest.mark.parametrize("method", ["photometric", "network"])

@@ -8,19 +8,15 @@ message for that seq, which the depth join drops as a duplicate.
 
 from __future__ import annotations
 
-import functools
-
-import cv2
 import numpy as np
-import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
 from services.detector.core import DetectorCore
-from shared.camera import Intrinsics
 from shared.fake_bus import FakeBus
-from shared.messages import Frame, Stream
+from shared.messages import Stream
 from tests.fuzz import strategies as hs
+from tests.fuzz.clean_inputs import DETECTOR_FRAMES, detector_lumen_image, lumen_detector
 from tests.fuzz.harness import (
     bus_logs,
     check_counted_and_logged,
@@ -30,38 +26,10 @@ from tests.fuzz.harness import (
     fuzz_settings,
 )
 
-CLEAN_SEQ = 10**13
-SIZE = 128
-
-
-def lumen_image() -> np.ndarray:
-    image = np.full((SIZE, SIZE, 3), 150, np.uint8)
-    cv2.circle(image, (80, 50), 14, (20, 20, 30), -1)
-    cv2.circle(image, (40, 80), 10, (20, 20, 30), -1)
-    return cv2.GaussianBlur(image, (0, 0), 3)
-
-
-CLEAN_FRAMES = [
-    Frame.from_image(lumen_image(), seq=CLEAN_SEQ + k, stamp_ns=k, K=Intrinsics.default_for(SIZE, SIZE).K)
-    for k in range(8)
-]
-
-
-@functools.cache
-def detector():
-    from services.detector.model import DetectorParams, LumenDetector
-    from shared.paths import models_dir
-
-    weights = models_dir() / "lumen_yolov8n.onnx"
-    if not weights.is_file():
-        pytest.skip("no detector weights in models/")
-    return LumenDetector(weights, "onnx", DetectorParams(threads=1))
-
-
 events = st.lists(
     st.one_of(
         hs.hostile(Stream.FRAME),
-        hs.frames(image=st.just(lumen_image()) | hs.images()).map(
+        hs.frames(image=st.just(detector_lumen_image()) | hs.images()).map(
             lambda m: hs.Payload(Stream.FRAME, m.to_msgpack(), None, "lumen")
         ),
     ),
@@ -72,10 +40,10 @@ events = st.lists(
 
 def clean_boxes(bus, core) -> list[np.ndarray]:
     before = len(bus.sent[Stream.LUMENS])
-    for frame in CLEAN_FRAMES:
+    for frame in DETECTOR_FRAMES:
         detector_step(bus, core, Stream.FRAME, frame.to_msgpack())
     out = check_published_decode(bus)[Stream.LUMENS][before:]
-    assert [m.seq for m in out] == [f.seq for f in CLEAN_FRAMES]
+    assert [m.seq for m in out] == [f.seq for f in DETECTOR_FRAMES]
     return [np.array(sorted(t.box_xyxy.tolist() for t in m.tracks)).reshape(-1, 4) for m in out]
 
 
@@ -83,13 +51,13 @@ def clean_boxes(bus, core) -> list[np.ndarray]:
 @given(events=events)
 @counted("detector/frame")
 def test_the_detector_survives_hostile_input_and_then_tracks_like_a_fresh_one(events):
-    bus, core = FakeBus("detector"), DetectorCore(detector())
+    bus, core = FakeBus("detector"), DetectorCore(lumen_detector())
     with bus_logs() as logs:
         for payload in events:
             detector_step(bus, core, payload.stream, payload.data)
         check_counted_and_logged(bus, [(p.stream, p.data) for p in events], logs)
     check_published_decode(bus)
     boxes = clean_boxes(bus, core)
-    fresh = clean_boxes(FakeBus("detector"), DetectorCore(detector()))
+    fresh = clean_boxes(FakeBus("detector"), DetectorCore(lumen_detector()))
     assert len(fresh[-1]) == 2  # both lumens of the clean frame
     assert boxes[-1].shape == fresh[-1].shape and np.allclose(boxes[-1], fresh[-1], atol=3.0)

@@ -10,17 +10,16 @@ from __future__ import annotations
 
 import time
 
-import cv2
 import numpy as np
 import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
 from services.vo.core import VoCore
-from shared.camera import Intrinsics
 from shared.fake_bus import FakeBus
 from shared.messages import DepthEncoding, DepthMap, Frame, Stream, TrackingState
 from tests.fuzz import strategies as hs
+from tests.fuzz.clean_inputs import CLEAN_SEQ, CLEAN_T0_NS, VO_IMAGES, VO_K, VO_SIZE
 from tests.fuzz.harness import (
     bus_logs,
     check_counted_and_logged,
@@ -30,52 +29,28 @@ from tests.fuzz.harness import (
     vo_step,
 )
 
-CLEAN_SEQ = 10**13
-CLEAN_T0_NS = 10**18
-SIZE = 96
-K_CLEAN = Intrinsics.default_for(SIZE, SIZE).K
-
-
-class Scene:
-    """Bright blobs at random depths, seen by a camera moving forward (and a little sideways)."""
-
-    def __init__(self, seed: int = 1) -> None:
-        rng = np.random.default_rng(seed)
-        n = 400
-        self.points = np.c_[rng.uniform(-40, 40, n), rng.uniform(-40, 40, n), rng.uniform(40, 120, n)]
-        self.shade = rng.uniform(60, 255, n)
-
-    def image(self, k: int) -> np.ndarray:
-        X = self.points - [0.8 * k, 0.3 * k, 1.5 * k]
-        front = X[:, 2] > 5
-        uv = X[front] @ K_CLEAN.T
-        uv = uv[:, :2] / uv[:, 2:3]
-        image = np.full((SIZE, SIZE), 30, np.float32)
-        for (u, v), shade, z in zip(uv, self.shade[front], X[front, 2], strict=True):
-            if -5 < u < SIZE + 5 and -5 < v < SIZE + 5:
-                centre = (int(round(u * 4)), int(round(v * 4)))
-                cv2.circle(image, centre, max(4, int(240 / z)), float(shade), -1, cv2.LINE_AA, shift=2)
-        image = cv2.GaussianBlur(image, (0, 0), 0.8)
-        return cv2.cvtColor(image.clip(0, 255).astype(np.uint8), cv2.COLOR_GRAY2BGR)
-
-
-SCENE = Scene()
-CLEAN_IMAGES = [SCENE.image(k) for k in range(16)]
-
 # Hostile input that reaches deep into the VO: frames of the scene (so features are found and a map
 # is made) with hostile seqs and stamps, and depth maps of the seqs the frames have, sized wrong.
 near_seqs = st.integers(0, 8)
 scene_frames = st.booleans().flatmap(
     lambda hostile_K: hs.frames(
         seq=st.one_of(near_seqs, hs.seqs),
-        image=st.sampled_from(CLEAN_IMAGES) | hs.images(),
+        image=st.sampled_from(VO_IMAGES) | hs.images(),
         hostile_K=hostile_K,
     )
 )
 sized_depths = hs.depth_maps(
     seq=st.one_of(near_seqs, hs.seqs),
     shape=st.sampled_from(
-        [(SIZE, SIZE), (0, SIZE), (SIZE, 0), (0, 0), (hs.H, hs.W), (1, 1), (SIZE // 2, SIZE)]
+        [
+            (VO_SIZE, VO_SIZE),
+            (0, VO_SIZE),
+            (VO_SIZE, 0),
+            (0, 0),
+            (hs.H, hs.W),
+            (1, 1),
+            (VO_SIZE // 2, VO_SIZE),
+        ]
     ),
 )
 events = st.lists(
@@ -91,27 +66,27 @@ events = st.lists(
 
 
 def run_clean(bus, core) -> None:
-    for k, image in enumerate(CLEAN_IMAGES):
+    for k, image in enumerate(VO_IMAGES):
         seq, stamp = CLEAN_SEQ + k, CLEAN_T0_NS + k * 100_000_000
         depth = DepthMap.from_mm(
-            np.full((SIZE, SIZE), 80.0), seq=seq, stamp_ns=stamp, encoding=DepthEncoding.FLOAT16
+            np.full((VO_SIZE, VO_SIZE), 80.0), seq=seq, stamp_ns=stamp, encoding=DepthEncoding.FLOAT16
         )
         vo_step(bus, core, Stream.DEPTH, depth.to_msgpack())
         vo_step(
-            bus, core, Stream.FRAME, Frame.from_image(image, seq=seq, stamp_ns=stamp, K=K_CLEAN).to_msgpack()
+            bus, core, Stream.FRAME, Frame.from_image(image, seq=seq, stamp_ns=stamp, K=VO_K).to_msgpack()
         )
 
 
 def assert_sane_after_clean_run(published) -> None:
-    poses = [p for p in published.get(Stream.VO, []) if CLEAN_SEQ <= p.seq < CLEAN_SEQ + len(CLEAN_IMAGES)]
-    assert [p.seq - CLEAN_SEQ for p in poses] == list(range(len(CLEAN_IMAGES)))
+    poses = [p for p in published.get(Stream.VO, []) if CLEAN_SEQ <= p.seq < CLEAN_SEQ + len(VO_IMAGES)]
+    assert [p.seq - CLEAN_SEQ for p in poses] == list(range(len(VO_IMAGES)))
     tracked = [p for p in poses if p.state is TrackingState.TRACKING]
     assert len(tracked) >= 5, [p.state.value for p in poses]
     # the camera moves as the scene says, mostly forward along its z: seen in the world, wherever it started
     moved = tracked[-1].T_world_cam[:3, 3] - tracked[0].T_world_cam[:3, 3]
     assert moved @ (tracked[0].T_world_cam[:3, :3] @ [0.8, 0.3, 1.5]) > 0, moved
-    cues = [m for m in published.get(Stream.LOOMING, []) if CLEAN_SEQ < m.seq < CLEAN_SEQ + len(CLEAN_IMAGES)]
-    assert len(cues) >= len(CLEAN_IMAGES) - 2 and all(c.valid for c in cues)
+    cues = [m for m in published.get(Stream.LOOMING, []) if CLEAN_SEQ < m.seq < CLEAN_SEQ + len(VO_IMAGES)]
+    assert len(cues) >= len(VO_IMAGES) - 2 and all(c.valid for c in cues)
     assert np.median([c.rho_dot_median for c in cues]) > 0  # insertion looms outward
 
 

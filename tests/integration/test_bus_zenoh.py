@@ -8,8 +8,8 @@ import pytest
 from evaluation.loopback import session_pair
 from shared.bus import ZenohBus
 from shared.keys import KeySpace
-from shared.messages import Stream
-from tests.helpers import every_message, wait_until
+from shared.messages import Frame, Looming, Stream, TruthPose
+from tests.helpers import example, wait_until
 
 pytestmark = pytest.mark.integration
 
@@ -31,7 +31,7 @@ def test_two_scopes_on_the_same_endpoints_never_mix(sessions):
     assert pub1.wait_for(("s1",), 10, threading.Event()) == []
     assert pub2.wait_for(("s2",), 10, threading.Event()) == []
     assert pub1.wait_for(("s2",), 0.2, threading.Event()) == ["s2"]  # liveliness is per scope too
-    truth = every_message()[-1]
+    truth = example(TruthPose)
     for _ in range(5):
         pub1.publish(Stream.TRUTH, truth)
     pub2.publish(Stream.TRUTH, truth)
@@ -48,7 +48,7 @@ def test_stats_are_served_over_a_queryable(sessions):
     a, b = sessions
     keys = KeySpace(scope="stats")
     server, client = ZenohBus(a, keys, "server"), ZenohBus(b, keys, "client")
-    server.publish(Stream.LOOMING, every_message()[8])
+    server.publish(Stream.LOOMING, example(Looming))
     # A query sent before the queryable's declaration has reached the other session finds nobody
     # (one suite run in ten here). Whoever asks waits for the liveliness token, as `bronchovo
     # health` does: it is declared after the queryable and travels on the same link behind it.
@@ -71,10 +71,8 @@ def test_large_frames_arrive_intact(sessions):
     assert pub.wait_for(("sub",), 10, threading.Event()) == []
     import numpy as np
 
-    from shared.messages import Frame
-
     image = np.random.default_rng(0).integers(0, 255, (480, 640, 3), dtype=np.uint8)
-    pub.publish(Stream.FRAME, Frame.from_image(image, seq=0, stamp_ns=1, K=every_message()[0].K))
+    pub.publish(Stream.FRAME, Frame.from_image(image, seq=0, stamp_ns=1, K=example(Frame).K))
     item = inbox.get(10.0)
     assert item is not None
     assert np.array_equal(sub.decode(Stream.FRAME, item).image(), image)

@@ -26,8 +26,16 @@ from shared.keys import KeySpace
 from shared.messages import FusedState, Heading, Stream
 from shared.processes import free_ports
 from shared.zenoh_config import build_zenoh_config
-from tests.helpers import REPO, every_message, start_service, wait_alive, wait_until
-from tests.services.observer import test_observer_core as observer_inputs
+from tests.helpers import (
+    REPO,
+    example,
+    heading_input,
+    looming_input,
+    start_service,
+    vo_input,
+    wait_alive,
+    wait_until,
+)
 
 pytestmark = pytest.mark.integration
 
@@ -87,11 +95,11 @@ def _endpoints(n: int) -> list[str]:
 
 
 def _heading(seq: int) -> Heading:
-    return dataclasses.replace(every_message()[5], seq=seq)
+    return dataclasses.replace(example(Heading), seq=seq)
 
 
 def _state(seq: int) -> FusedState:
-    return dataclasses.replace(every_message()[9], seq=seq)
+    return dataclasses.replace(example(FusedState), seq=seq)
 
 
 def _seqs(bus: ZenohBus, stream: Stream, inbox) -> list[int]:
@@ -132,20 +140,35 @@ def test_every_shipped_config_loads_and_the_template_holds_only_placeholders(sec
         assert Path(usrpwd["dictionary_file"]).is_file()
 
 
-def test_the_repository_holds_no_private_key_and_no_password():
-    if shutil.which("git") is None or not (REPO / ".git").exists():
-        pytest.skip("not a git checkout")
-    # Tracked files and those git would add (untracked, not ignored).
+def _files_git_tracks_or_would_track() -> list[Path]:
+    """Every file of the checkout that git tracks, and every untracked one that it would add (not
+    ignored by .gitignore, .git/info/exclude or the user's excludes); nothing else the folder holds
+    (a virtual environment, build outputs). Skips where git cannot say."""
+    git = shutil.which("git")
+    if git is None:
+        pytest.skip("git is not installed: the files the repository holds cannot be listed")
+    inside = subprocess.run(
+        [git, "rev-parse", "--is-inside-work-tree"], cwd=REPO, capture_output=True, text=True, timeout=60
+    )
+    if inside.returncode != 0 or inside.stdout.strip() != "true":
+        pytest.skip(f"{REPO} is not a git checkout: {inside.stderr.strip() or inside.stdout.strip()}")
     listed = subprocess.run(
-        ["git", "ls-files", "-z", "--cached", "--others", "--exclude-standard"],
-        cwd=REPO,
+        [git, "ls-files", "-z", "--cached", "--others", "--exclude-standard", "--", "."],
+        cwd=REPO,  # the project's root: paths come relative to it
         check=True,
         capture_output=True,
+        timeout=60,
     ).stdout.split(b"\0")
-    files = [REPO / f.decode() for f in listed if f]
-    assert files
+    return [REPO / os.fsdecode(f) for f in listed if f]
+
+
+def test_the_repository_holds_no_private_key_and_no_password():
+    files = _files_git_tracks_or_would_track()
+    assert REPO / "pyproject.toml" in files and Path(__file__).resolve() in files
+    # A tracked file deleted in the working tree is not there to read; a link is tracked as a link.
+    contents = [f for f in files if f.is_file() and not f.is_symlink()]
     private_key = re.compile(rb"-----BEGIN [A-Z0-9 ]*PRIVATE" + rb" KEY-----")
-    leaks = [str(f.relative_to(REPO)) for f in files if f.is_file() and private_key.search(f.read_bytes())]
+    leaks = [str(f.relative_to(REPO)) for f in contents if private_key.search(f.read_bytes())]
     assert leaks == []
     assert not [f for f in files if f.relative_to(REPO).parts[:1] == ("secrets",)]
     # The dictionary example: one line per identity of the policy, every password a placeholder.
@@ -349,9 +372,9 @@ def test_the_observer_process_runs_on_its_rendered_config(secrets, tmp_path):
             for bus in buses:
                 wait_alive(bus, ("observer",))
             for seq in range(5):
-                vo_bus.publish(Stream.VO, observer_inputs._vo(seq))
-                depth_bus.publish(Stream.HEADING, observer_inputs._heading(seq))
-                vo_bus.publish(Stream.LOOMING, observer_inputs._looming(seq))
+                vo_bus.publish(Stream.VO, vo_input(seq))
+                depth_bus.publish(Stream.HEADING, heading_input(seq))
+                vo_bus.publish(Stream.LOOMING, looming_input(seq))
             # A generous wait: on a busy two-core machine the child process may be starved for seconds.
             wait_until(lambda: len(states) == 5, 30)
             assert _seqs(recorder_bus, Stream.STATE, states) == list(range(5))

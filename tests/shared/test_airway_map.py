@@ -8,7 +8,7 @@ import pytest
 
 from shared.airway_map import SCHEMA, AirwayMap, MapError, anatomical_labels, frame_axes
 from sim.tree import TreeParams, generate_tree
-from tests.helpers import REPO
+from tests.helpers import REPO, LegacyVtkWriter, symmetric_bifurcation
 
 # sim frame -> LPS: the trachea runs down sim +x (caudal, LPS -z); the sim's right (+y) is LPS -x.
 R_LPS_SIM = np.array([[0.0, -1.0, 0.0], [0.0, 0.0, 1.0], [-1.0, 0.0, 0.0]])
@@ -60,8 +60,6 @@ def test_the_sim_tree_becomes_a_map_with_the_same_ids_geometry_and_lobes(tree, a
 
 
 def test_a_tree_without_lobes_is_labelled_from_its_shape_in_the_sim_frame():
-    from tests.sim.conftest import symmetric_bifurcation
-
     tree = symmetric_bifurcation()  # from_segments: every lobe "unknown"; child 2 goes to +y
     airway = AirwayMap.from_tree(tree)
     assert [b.label for b in airway] == ["trachea", "LMB", "RMB"] and airway.source == "sim"
@@ -336,8 +334,6 @@ def test_the_frame_a_slicer_file_names_in_its_header_is_used_and_checked(tmp_pat
 
 
 def test_a_binary_vtk_centreline_keeps_its_radius_array(tree, tmp_path):
-    from tests.shared.test_vtk_legacy import LegacyWriter
-
     rng = np.random.default_rng(3)
     paths = root_to_leaf_paths(tree, rng, noise_mm=0.0, reverse=1.0)  # all leaf first
     points = np.concatenate(paths)
@@ -349,7 +345,7 @@ def test_a_binary_vtk_centreline_keeps_its_radius_array(tree, tmp_path):
     for p in paths:
         lines.append(list(range(n, n + len(p))))
         n += len(p)
-    w = LegacyWriter(binary=True, version="5.1")
+    w = LegacyVtkWriter(binary=True, version="5.1")
     w.line(f"POINTS {len(points)} float").data(points, "float")
     w.cells("LINES", lines, "offsets")
     w.line(f"POINT_DATA {len(points)}").line("SCALARS Radius double 1").line("LOOKUP_TABLE default")
@@ -400,12 +396,10 @@ def test_a_surface_gives_the_radii_of_branches_recovered_from_paths(tmp_path):
 
 
 def test_a_surface_file_in_legacy_vtk_is_read_with_numpy_only(tmp_path):
-    from tests.shared.test_vtk_legacy import LegacyWriter
-
     tree = generate_tree(9, TreeParams(generations=3))
     write_obj(tmp_path / "c.obj", root_to_leaf_paths(tree, np.random.default_rng(5)))
     vertices, faces = ring_surface(tree)
-    w = LegacyWriter(binary=True).line(f"POINTS {len(vertices)} float").data(vertices, "float")
+    w = LegacyVtkWriter(binary=True).line(f"POINTS {len(vertices)} float").data(vertices, "float")
     w.cells("POLYGONS", faces.tolist()).write(tmp_path / "surface.vtk")
     airway = AirwayMap.load(tmp_path / "c.obj", surface=tmp_path / "surface.vtk")
     assert np.allclose(airway.surface[0], vertices, atol=1e-4)

@@ -4,8 +4,8 @@ import pytest
 
 from shared.channels import Inbox, Received
 from shared.fake_bus import FakeBus
-from shared.messages import Stream
-from tests.helpers import every_message
+from shared.messages import Frame, FrameEncoding, Stream, TruthPose
+from tests.helpers import example
 
 
 def _item(i: int) -> Received:
@@ -38,9 +38,9 @@ def test_get_waits_for_a_push_from_another_thread():
 def test_fake_bus_counts_bad_messages_and_keeps_going():
     bus = FakeBus("svc")
     inbox = bus.subscribe(Stream.TRUTH)
-    truth = every_message()[-1]
+    truth = example(TruthPose)
     bus.inject(bus.keys.stream(Stream.TRUTH), b"\x00garbage")
-    bus.inject(bus.keys.stream(Stream.TRUTH), every_message()[0].to_msgpack())  # a Frame on truth
+    bus.inject(bus.keys.stream(Stream.TRUTH), example(Frame).to_msgpack())  # a Frame on truth
     bus.publish(Stream.TRUTH, truth)
     decoded = [bus.decode(Stream.TRUTH, inbox.pop()) for _ in range(3)]
     assert decoded[:2] == [None, None] and decoded[2] is not None
@@ -50,11 +50,9 @@ def test_fake_bus_counts_bad_messages_and_keeps_going():
 
 
 def test_a_frame_whose_jpeg_does_not_decode_is_a_counted_bad_message():
-    from shared.messages import Frame, FrameEncoding
-
     bus = FakeBus("svc")
     inbox = bus.subscribe(Stream.FRAME)
-    good = every_message()[1]
+    good = example(Frame, encoding=FrameEncoding.JPEG)
     sof = good.data.find(b"\xff\xc0")
     header_only = good.data[: sof + 2 + int.from_bytes(good.data[sof + 2 : sof + 4], "big")] + b"\xff\xd9"
     bus.publish(Stream.FRAME, Frame(0, 1, good.width, good.height, FrameEncoding.JPEG, header_only, good.K))
@@ -67,9 +65,9 @@ def test_a_frame_whose_jpeg_does_not_decode_is_a_counted_bad_message():
 
 
 def test_a_jpeg_is_refused_at_decode_when_its_header_disagrees_with_the_frame():
-    from shared.messages import Frame, FrameEncoding, jpeg_size
+    from shared.messages import jpeg_size
 
-    good = every_message()[1]
+    good = example(Frame, encoding=FrameEncoding.JPEG)
     assert jpeg_size(good.data) == (good.width, good.height)
     with pytest.raises(ValueError, match="JPEG header says 64x48"):
         Frame(0, 1, good.width + 1, good.height, FrameEncoding.JPEG, good.data, good.K)

@@ -12,6 +12,7 @@ from shared.errors import MessageError
 from shared.messages import (
     MESSAGE_TYPES,
     SCHEMA_VERSION,
+    DepthEncoding,
     DepthMap,
     Frame,
     FrameEncoding,
@@ -26,7 +27,7 @@ from shared.messages import (
     to_plain,
 )
 from tests.fuzz.strategies import msgpack_values  # nested msgpack-able values
-from tests.helpers import every_message
+from tests.helpers import every_message, example
 
 
 def _same(a, b) -> bool:
@@ -52,15 +53,24 @@ def test_every_stream_has_a_message_type():
     assert set(MESSAGE_TYPES) == set(Stream)
 
 
+def test_the_examples_hold_every_message_type_and_are_found_by_type():
+    assert {type(m) for m in every_message()} == set(MESSAGE_TYPES.values())
+    assert example(Frame).encoding is not FrameEncoding.JPEG
+    assert example(Frame, encoding=FrameEncoding.JPEG).encoding is FrameEncoding.JPEG
+    assert example(FusedState).map is not None and example(FusedState, map=None).map is None
+    with pytest.raises(LookupError, match="no Heading"):
+        example(Heading, seq=-1)
+
+
 def test_frame_image_survives_bgr8_exactly_and_jpeg_approximately():
-    raw, jpeg = every_message()[:2]
+    raw, jpeg = example(Frame), example(Frame, encoding=FrameEncoding.JPEG)
     assert np.array_equal(Frame.from_msgpack(raw.to_msgpack()).image(), raw.image())
     assert jpeg.encoding is FrameEncoding.JPEG
     assert Frame.from_msgpack(jpeg.to_msgpack()).image().shape == (48, 64, 3)
 
 
 def test_depth_round_trips_in_mm():
-    depth = every_message()[4]
+    depth = example(DepthMap, encoding=DepthEncoding.UINT16)
     back = decode(Stream.DEPTH, depth.to_msgpack())
     assert np.allclose(back.depth_mm(), depth.depth_mm())
     assert back.depth_mm().max() > 1.0  # scale applied: uint16 units of 0.01 mm
@@ -81,20 +91,20 @@ def _error(cls, raw: dict) -> MessageError:
 
 
 def test_wrong_schema_version_names_the_field():
-    raw = _raw(every_message()[0])
+    raw = _raw(example(Frame))
     raw["schema"] = SCHEMA_VERSION + 1
     err = _error(Frame, raw)
     assert (err.stream, err.field) == ("frame", "schema")
 
 
 def test_wrong_type_is_refused():
-    raw = _raw(every_message()[-1])
+    raw = _raw(example(TruthPose))
     err = _error(Frame, raw)
     assert err.field == "type"
 
 
 def test_nan_in_an_array_names_stream_and_field():
-    message = every_message()[-1]
+    message = example(TruthPose)
     raw = _raw(message)
     T = message.T_world_cam.copy()
     T[0, 3] = math.nan
@@ -105,7 +115,7 @@ def test_nan_in_an_array_names_stream_and_field():
 
 
 def test_wrong_shape_and_nested_paths_are_named():
-    tracks = every_message()[2]
+    tracks = example(LumenTracks)
     raw = _raw(tracks)
     raw["tracks"][1]["box_xyxy"] = codec.Array(("float64",), (3,)).encode(np.zeros(3))
     err = _error(LumenTracks, raw)
@@ -113,38 +123,38 @@ def test_wrong_shape_and_nested_paths_are_named():
 
 
 def test_inverted_box_is_refused():
-    raw = _raw(every_message()[2])
+    raw = _raw(example(LumenTracks))
     raw["tracks"][0]["box_xyxy"] = codec.Array(("float64",), (4,)).encode(np.array([10.0, 0, 5, 5]))
     assert _error(LumenTracks, raw).field == "tracks.0.box_xyxy"
 
 
 def test_array_beyond_the_size_limit_is_refused_before_allocation():
-    raw = _raw(every_message()[3])
+    raw = _raw(example(DepthMap))
     raw["data"] = {"dtype": "<f2", "shape": [16384, 16384], "data": b""}
     err = _error(DepthMap, raw)
     assert err.field == "data" and "exceeds" in err.reason
 
 
 def test_bgr8_size_mismatch_and_bad_K_are_refused():
-    raw = _raw(every_message()[0])
+    raw = _raw(example(Frame))
     raw["data"] = raw["data"][:-1]
     assert _error(Frame, raw).field == "data"
-    raw = _raw(every_message()[0])
+    raw = _raw(example(Frame))
     raw["K"] = codec.Array(("float64",), (3, 3)).encode(np.zeros((3, 3)))
     assert _error(Frame, raw).field == "K"
 
 
 def test_huge_strings_and_unknown_fields_are_refused():
-    raw = _raw(every_message()[7])
+    raw = _raw(example(VoPose))
     raw["backend"] = "x" * 10_000
     assert _error(VoPose, raw).field == "backend"
-    raw = _raw(every_message()[7])
+    raw = _raw(example(VoPose))
     raw["extra"] = 1
     assert "unknown" in _error(VoPose, raw).reason
 
 
 def test_heading_lengths_must_agree():
-    raw = _raw(every_message()[5])
+    raw = _raw(example(Heading))
     raw["weights"] = codec.Array(("float64",), (None,)).encode(np.ones(1))
     assert _error(Heading, raw).field == "weights"
 
@@ -163,9 +173,8 @@ def test_random_bytes_raise_only_message_error(payload, stream):
 
 
 @settings(max_examples=300, deadline=None)
-@given(index=st.integers(0, len(every_message()) - 1), data=st.data())
-def test_mutated_maps_raise_only_message_error(index, data):
-    message = every_message()[index]
+@given(message=st.sampled_from(every_message()), data=st.data())
+def test_mutated_maps_raise_only_message_error(message, data):
     raw = _raw(message)
     key = data.draw(st.sampled_from(sorted(raw)))
     raw[key] = data.draw(msgpack_values)
@@ -189,25 +198,25 @@ def test_random_maps_raise_only_message_error(raw, stream):
 
 @pytest.mark.parametrize("version", [True, 1.0])
 def test_a_schema_that_only_equals_the_version_is_refused(version):
-    raw = _raw(every_message()[0])
+    raw = _raw(example(Frame))
     raw["schema"] = version
     assert _error(Frame, raw).field == "schema"
 
 
 def test_errors_quote_hostile_values_briefly():
-    raw = _raw(every_message()[7])
+    raw = _raw(example(VoPose))
     raw["state"] = "x" * 60_000
     assert len(str(_error(VoPose, raw))) < 200
-    raw = _raw(every_message()[7])
+    raw = _raw(example(VoPose))
     raw["k" * 60_000] = 1
     assert len(str(_error(VoPose, raw))) < 200
-    raw = _raw(every_message()[0])
+    raw = _raw(example(Frame))
     raw["schema"] = b"\x00" * 1_000_000
     assert len(str(_error(Frame, raw))) < 200
 
 
 def test_a_rotation_block_of_huge_entries_is_refused_without_overflow():
-    raw = _raw(every_message()[-1])
+    raw = _raw(example(TruthPose))
     T = np.eye(4)
     T[:3, :3] *= 1e300
     raw["T_world_cam"] = codec.Array(("float64",), (4, 4)).encode(T)
@@ -218,15 +227,15 @@ def test_a_rotation_block_of_huge_entries_is_refused_without_overflow():
     "entry, value", [((0, 0), 5e-324), ((1, 1), 1e300), ((0, 2), -1e300), ((0, 1), 1e7), ((1, 1), 1e-4)]
 )
 def test_intrinsics_no_camera_has_are_refused(entry, value):
-    raw = _raw(every_message()[0])
-    K = every_message()[0].K.copy()
+    raw = _raw(example(Frame))
+    K = example(Frame).K.copy()
     K[entry] = value
     raw["K"] = codec.Array(("float64",), (3, 3)).encode(K)
     assert _error(Frame, raw).field == "K"
 
 
 def test_a_heading_from_before_the_lead_field_still_reads_and_a_lead_must_be_one_of_its_tracks():
-    heading = every_message()[5]
+    heading = example(Heading)
     assert heading.lead_track_id is not None
     raw = msgpack.unpackb(heading.to_msgpack())
     del raw["lead_track_id"]  # a recording made before Heading named its lead
@@ -236,7 +245,7 @@ def test_a_heading_from_before_the_lead_field_still_reads_and_a_lead_must_be_one
 
 
 def test_a_fused_state_from_before_the_map_field_still_reads_and_has_no_map():
-    with_map, plain = (m for m in every_message() if isinstance(m, FusedState))
+    with_map, plain = example(FusedState), example(FusedState, map=None)
     raw = msgpack.unpackb(plain.to_msgpack())
     del raw["map"]  # a recording made before FusedState had it
     old = FusedState.from_msgpack(msgpack.packb(raw))

@@ -2,52 +2,12 @@
 
 from __future__ import annotations
 
-import struct
-
 import numpy as np
 import pytest
 
 from shared import vtk_legacy
 from shared.vtk_legacy import VtkError
-
-STRUCT = {"float": "f", "double": "d", "int": "i", "vtktypeint64": "q", "unsigned_char": "B"}
-
-
-class LegacyWriter:
-    """The legacy format by hand: text lines, then each data block as ASCII numbers or big-endian
-    binary (struct, not numpy), per "VTK File Formats"."""
-
-    def __init__(self, binary: bool, version: str = "4.2", title: str = "bronchovo test") -> None:
-        self.binary = binary
-        self.out = bytearray(f"# vtk DataFile Version {version}\n{title}\n".encode())
-        self.out += b"BINARY\n" if binary else b"ASCII\n"
-        self.line("DATASET POLYDATA")
-
-    def line(self, text: str) -> LegacyWriter:
-        self.out += text.encode() + b"\n"
-        return self
-
-    def data(self, values, type_name: str, per_line: int = 9) -> LegacyWriter:
-        flat = list(np.asarray(values).ravel().tolist())
-        if self.binary:
-            self.out += struct.pack(">" + STRUCT[type_name] * len(flat), *flat) + b"\n"
-        else:
-            for k in range(0, len(flat), per_line):
-                self.out += " ".join(repr(v) for v in flat[k : k + per_line]).encode() + b"\n"
-        return self
-
-    def cells(self, section: str, cells: list[list[int]], layout: str = "classic") -> LegacyWriter:
-        if layout == "classic":
-            flat = [v for c in cells for v in [len(c), *c]]
-            self.line(f"{section} {len(cells)} {len(flat)}")
-            return self.data(flat, "int", per_line=len(cells[0]) + 1 if cells else 9)
-        offsets = np.concatenate([[0], np.cumsum([len(c) for c in cells])]).astype(int)
-        self.line(f"{section} {len(offsets)} {offsets[-1]}")
-        self.line("OFFSETS vtktypeint64").data(offsets, "vtktypeint64")
-        return self.line("CONNECTIVITY vtktypeint64").data([v for c in cells for v in c], "vtktypeint64")
-
-    def write(self, path) -> None:
-        path.write_bytes(bytes(self.out))
+from tests.helpers import LegacyVtkWriter
 
 
 def square_pyramid():
@@ -60,7 +20,7 @@ def square_pyramid():
 
 def write_pyramid(path, binary: bool, point_type: str = "float", layout: str = "classic"):
     points, tris, quad = square_pyramid()
-    w = LegacyWriter(binary, "5.1" if layout == "offsets" else "4.2")
+    w = LegacyVtkWriter(binary, "5.1" if layout == "offsets" else "4.2")
     w.line("FIELD FieldData 1").line("TimeValue 1 1 double").data([0.5], "double")
     w.line(f"POINTS 5 {point_type}").data(points, point_type)
     w.cells("POLYGONS", [*tris, quad], layout)
@@ -107,7 +67,7 @@ def test_a_slicer_style_binary_model_with_metadata_blocks_reads(tmp_path):
     rng = np.random.default_rng(3)
     points = rng.normal(0, 20, (40, 3))
     tris = rng.integers(0, 40, (30, 3)).tolist()
-    w = LegacyWriter(True, "5.1", "vtk output")
+    w = LegacyVtkWriter(True, "5.1", "vtk output")
     w.line("POINTS 40 float").data(points, "float")
     w.line("METADATA").line("INFORMATION 2")
     w.line("NAME L2_NORM_RANGE LOCATION vtkDataArray").line("DATA 2 1.5 50.25")
@@ -124,7 +84,7 @@ def test_a_slicer_style_binary_model_with_metadata_blocks_reads(tmp_path):
 
 
 def test_ascii_string_arrays_in_field_data_are_passed_over(tmp_path):
-    w = LegacyWriter(False).line("FIELD FieldData 2").line("Names 1 2 string").line("trachea").line("")
+    w = LegacyVtkWriter(False).line("FIELD FieldData 2").line("Names 1 2 string").line("trachea").line("")
     w.line("Time 1 1 double").data([2.5], "double")
     w.line("POINTS 2 float").data([0, 0, 0, 1, 2, 3], "float").cells("LINES", [[0, 1]])
     w.write(tmp_path / "s.vtk")
@@ -137,7 +97,7 @@ def test_ascii_string_arrays_in_field_data_are_passed_over(tmp_path):
 def test_lines_come_back_as_polylines_with_their_radius(tmp_path, binary, layout):
     points = np.column_stack([np.arange(7.0), np.zeros(7), np.zeros(7)])
     lines = [[0, 1, 2, 3], [3, 4], [6, 5, 4, 2]]
-    w = LegacyWriter(binary, "5.1" if layout == "offsets" else "4.2")
+    w = LegacyVtkWriter(binary, "5.1" if layout == "offsets" else "4.2")
     w.line("POINTS 7 double").data(points, "double")
     w.cells("LINES", lines, layout)
     w.line("POINT_DATA 7").line("SCALARS Radius double").line("LOOKUP_TABLE default")
@@ -150,7 +110,7 @@ def test_lines_come_back_as_polylines_with_their_radius(tmp_path, binary, layout
 
 def test_triangle_strips_split_into_triangles_of_one_orientation(tmp_path):
     points = np.array([[0, 0, 0], [0, 1, 0], [1, 0, 0], [1, 1, 0], [2, 0, 0]], float)
-    w = LegacyWriter(False).line("POINTS 5 float").data(points, "float")
+    w = LegacyVtkWriter(False).line("POINTS 5 float").data(points, "float")
     w.cells("TRIANGLE_STRIPS", [[0, 1, 2, 3, 4]])
     w.write(tmp_path / "s.vtk")
     poly = vtk_legacy.read(tmp_path / "s.vtk")
@@ -171,15 +131,15 @@ def test_malformed_files_raise_one_error_naming_the_file(tmp_path):
     (tmp_path / "cut.vtk").write_bytes(data[:cut])
     with pytest.raises(VtkError, match="cut.vtk.*POINTS.*ends 30 bytes early"):
         vtk_legacy.read(tmp_path / "cut.vtk")
-    w = LegacyWriter(False).line("POINTS 2 float").data(np.zeros((2, 3)), "float")
+    w = LegacyVtkWriter(False).line("POINTS 2 float").data(np.zeros((2, 3)), "float")
     w.cells("LINES", [[0, 5]]).write(tmp_path / "index.vtk")
     with pytest.raises(VtkError, match=r"index.vtk.*LINES.*outside 0..1"):
         vtk_legacy.read(tmp_path / "index.vtk")
-    w = LegacyWriter(False).line("POINTS 1 float").data(np.zeros(3), "float").line("SPHERES 1 2")
+    w = LegacyVtkWriter(False).line("POINTS 1 float").data(np.zeros(3), "float").line("SPHERES 1 2")
     w.write(tmp_path / "odd.vtk")
     with pytest.raises(VtkError, match="odd.vtk.*unexpected section 'SPHERES'"):
         vtk_legacy.read(tmp_path / "odd.vtk")
-    w = LegacyWriter(False).line("POINTS 2 float").line("0 0 0 1 1")
+    w = LegacyVtkWriter(False).line("POINTS 2 float").line("0 0 0 1 1")
     w.write(tmp_path / "short.vtk")
     with pytest.raises(VtkError, match="short.vtk.*POINTS.*after 5 of 6 values"):
         vtk_legacy.read(tmp_path / "short.vtk")
@@ -208,7 +168,7 @@ def test_the_same_mesh_reads_as_meshio_reads_its_unstructured_grid(tmp_path):
     tris = rng.integers(0, 25, (18, 3))
     meshio.write(tmp_path / "grid.vtk", meshio.Mesh(points, [("triangle", tris)]), binary=True)
     ref = meshio.read(tmp_path / "grid.vtk")
-    w = LegacyWriter(True).line("POINTS 25 float").data(points, "float")
+    w = LegacyVtkWriter(True).line("POINTS 25 float").data(points, "float")
     w.cells("POLYGONS", tris.tolist()).write(tmp_path / "poly.vtk")
     ours = vtk_legacy.read(tmp_path / "poly.vtk")
     assert np.array_equal(ours.points, ref.points) and np.array_equal(ours.triangles, ref.cells[0].data)

@@ -12,15 +12,13 @@ from sim.mesh import load_surface, mesh_from_tree
 from sim.outputs import write_sequence
 from sim.simulation import SimConfig
 from sim.tree import TreeParams, generate_tree
-from tests.helpers import run_cli
-from tests.shared.test_vtk_legacy import LegacyWriter
-from tests.sim.conftest import symmetric_bifurcation
+from tests.helpers import LegacyVtkWriter, run_cli, symmetric_bifurcation
 
 
 def write_slicer_model(path, vertices, faces):
     """A model as 3D Slicer 5 writes it: legacy VTK 5.1, binary, POLYDATA, offsets and connectivity,
     with METADATA and point normals."""
-    w = LegacyWriter(binary=True, version="5.1", title="vtk output")
+    w = LegacyVtkWriter(binary=True, version="5.1", title="vtk output")
     w.line(f"POINTS {len(vertices)} float").data(vertices, "float")
     w.line("METADATA").line("INFORMATION 0").line("")
     w.cells("POLYGONS", np.asarray(faces).tolist(), "offsets")

@@ -17,8 +17,7 @@ from sim.appearance import ArtefactParams, Artefacts, apply_artefacts, random_ar
 from sim.clinical import CLOCK, FRAME_SIZES, ClinicalLayout, interlace
 from sim.mesh import mesh_from_tree
 from sim.render import Appearance, Renderer, randomized
-from tests.helpers import run_cli
-from tests.sim.conftest import straight_tube
+from tests.helpers import run_cli, straight_tube
 
 SOURCE = (128, 128)
 GREY = (100, 100, 100)

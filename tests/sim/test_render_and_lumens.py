@@ -10,7 +10,7 @@ from shared.geometry import T_world_cam_from_state, rot_x, rot_z
 from sim.lumens import branch_at, lumen_boxes
 from sim.mesh import load_surface, mesh_from_tree
 from sim.render import LOOKS, PHANTOM, Appearance, Renderer, camera_rays, look_named
-from tests.sim.conftest import straight_tube, symmetric_bifurcation
+from tests.helpers import straight_tube, symmetric_bifurcation
 
 INTR = Intrinsics(128, 128, 120.0, 120.0, 63.5, 63.5)
 PLAIN = Appearance(noise_sigma=0.0, blur=0.0)

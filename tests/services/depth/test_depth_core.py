@@ -5,11 +5,11 @@ from services.depth.core import DepthCore
 from services.depth.service import run
 from shared.fake_bus import FakeBus
 from shared.messages import Frame, LumenTrack, LumenTracks, Stream
-from tests.helpers import every_message
+from tests.helpers import example
 
 
 def _frame(seq: int) -> Frame:
-    frame = every_message()[0]
+    frame = example(Frame)
     return Frame(seq, 1000 + seq, frame.width, frame.height, frame.encoding, frame.data, frame.K)
 
 

@@ -7,7 +7,7 @@ from shared.geometry import T_world_cam_from_state
 from sim.lumens import lumen_boxes
 from sim.mesh import mesh_from_tree
 from sim.render import Appearance, Renderer
-from tests.sim.conftest import straight_tube
+from tests.helpers import straight_tube
 
 INTR = Intrinsics(128, 128, 120.0, 120.0, 63.5, 63.5)
 

@@ -16,7 +16,9 @@ def test_the_default_is_the_onnx_export_and_it_gives_the_checkpoints_depth():
     onnx = load_depth_estimator(default_weights("depth"))
     torch = load_depth_estimator(models_dir() / "depth_unet.pt")
     sim = Simulation(SimConfig(seed=5, duration_s=6.0, randomize=True))  # an evaluation seed
-    for frame in sim.frames(step=15):
+    frames = list(sim.frames(step=15))
+    assert len(frames) >= 3
+    for frame in frames:
         a, b = onnx(frame.image_bgr), torch(frame.image_bgr)
         assert a.shape == b.shape == frame.image_bgr.shape[:2]
         assert np.max(np.abs(a / b - 1)) < 1e-4

@@ -6,8 +6,8 @@ from services.detector.core import DetectorCore
 from services.detector.model import Detections, DetectorParams, postprocess
 from services.detector.service import run
 from shared.fake_bus import FakeBus
-from shared.messages import Stream
-from tests.helpers import every_message, wait_until
+from shared.messages import Frame, Stream
+from tests.helpers import example, wait_until
 
 
 class FixedDetector:
@@ -26,7 +26,7 @@ class FixedDetector:
 
 def test_the_detector_core_tracks_every_frame_and_keeps_the_frame_stamp():
     core = DetectorCore(FixedDetector())
-    frame = every_message()[0]
+    frame = example(Frame)
     outputs = [core.update(frame) for _ in range(6)]
     assert all(o.seq == frame.seq and o.stamp_ns == frame.stamp_ns for o in outputs)
     assert [len(o.tracks) for o in outputs] == [1, 1, 0, 1, 1, 1]
@@ -53,7 +53,7 @@ def test_the_detector_service_counts_bad_frames_and_publishes_tracks():
     try:
         assert wait_until(lambda: len(bus._subscribers) >= 1)
         bus.inject(bus.keys.stream(Stream.FRAME), b"\x00")
-        bus.publish(Stream.FRAME, every_message()[0])
+        bus.publish(Stream.FRAME, example(Frame))
         assert wait_until(lambda: len(bus.sent[Stream.LUMENS]) == 1)
     finally:
         stop.set()

@@ -22,12 +22,14 @@ def frames():
 def test_torch_and_onnx_give_the_same_boxes(frames):
     torch_det = LumenDetector(MODELS / "lumen_yolov8n.pt", "torch", DetectorParams(threads=1))
     onnx_det = LumenDetector(MODELS / "lumen_yolov8n.onnx", "onnx", DetectorParams(threads=1))
+    compared = 0
     for frame in frames:
         a, b = torch_det.detect(frame.image_bgr), onnx_det.detect(frame.image_bgr)
         assert len(a.scores) == len(b.scores)
-        if len(a.scores):
-            assert np.allclose(a.boxes_xyxy, b.boxes_xyxy, atol=0.5)
-            assert np.allclose(a.scores, b.scores, atol=1e-3)
+        assert np.allclose(a.boxes_xyxy, b.boxes_xyxy, atol=0.5)
+        assert np.allclose(a.scores, b.scores, atol=1e-3)
+        compared += len(a.scores)
+    assert compared > 10  # boxes were compared, not only empty frames
 
 
 def test_the_int8_model_finds_the_float_models_lumens_again(frames):

@@ -14,8 +14,7 @@ from services.observer.core import ObserverConfig, ObserverCore
 from services.observer.estimator import ObserverGains
 from shared.fake_bus import FakeBus
 from shared.messages import Stream
-from tests.helpers import wait_until
-from tests.services.observer.test_observer_core import _heading, _looming, _vo
+from tests.helpers import heading_input, looming_input, vo_input, wait_until
 
 
 def _messages(seqs, seed=0):
@@ -25,7 +24,11 @@ def _messages(seqs, seed=0):
     for seq in seqs:
         p = (2.0 * seq + rng.normal(0, 0.3), 0.1 * seq**1.2 + rng.normal(0, 0.3), rng.normal(0, 0.3))
         d = (0.15 * math.sin(seq / 7), 0.1 + rng.normal(0, 0.02), 1.0)
-        out += [_vo(seq, p=p), _heading(seq, d_cam=d), _looming(seq, speed=18.0 + rng.normal(0, 2))]
+        out += [
+            vo_input(seq, p=p),
+            heading_input(seq, d_cam=d),
+            looming_input(seq, speed=18.0 + rng.normal(0, 2)),
+        ]
     return out
 
 
@@ -66,7 +69,8 @@ def test_a_resumed_core_does_not_jump_to_the_vo_position_as_a_fresh_one_does():
     snapshot = original.snapshot()
     # The VO has drifted 40 mm from where the fused estimate was: a fresh core starts there.
     drifted = [
-        m if m.STREAM is not Stream.VO else _vo(m.seq, p=m.T_world_cam[:3, 3] + 40.0) for m in _messages([45])
+        m if m.STREAM is not Stream.VO else vo_input(m.seq, p=m.T_world_cam[:3, 3] + 40.0)
+        for m in _messages([45])
     ]
     fresh = _stepped(_core(), drifted)
     resumed_core = _core()

@@ -16,7 +16,7 @@ from mcap_protobuf.decoder import DecoderFactory
 from services.observer.foxglove_live import FoxgloveLive
 from shared.errors import ConfigError
 from shared.messages import Frame, FrameEncoding
-from tests.services.observer.test_observer_core import _vo
+from tests.helpers import vo_input
 
 K = np.array([[200.0, 0.0, 32.0], [0.0, 200.0, 32.0], [0.0, 0.0, 1.0]])
 MESSAGE_DATA = 0x01  # the binary opcode of a message on a subscribed channel
@@ -42,7 +42,7 @@ def test_the_channels_are_advertised_and_a_subscription_receives_messages_that_d
         async with websockets.connect(url, subprotocols=["foxglove.sdk.v1"]) as ws:
             await _json_op(ws, "serverInfo")
             live.update(_frame(1))
-            live.update(_vo(1))
+            live.update(vo_input(1))
             channels = {}
             while {"/foxglove/camera", "/foxglove/pose/vo"} - set(channels):
                 for channel in (await _json_op(ws, "advertise"))["channels"]:

@@ -13,7 +13,7 @@ from shared.errors import ConfigError
 from shared.geometry import R_BODY_CAM
 from shared.messages import MapStatus
 from sim.tree import generate_tree
-from tests.services.observer.test_observer_core import _heading, _looming, _vo
+from tests.helpers import heading_input, looming_input, vo_input
 
 
 @pytest.fixture(scope="module")
@@ -28,7 +28,11 @@ def _down_the_trachea(n: int, speed_mm_s: float = 10.0):
     out = []
     for seq in range(n):
         p = (5.0 + speed_mm_s * seq * 0.1, 0.0, 0.0)
-        out += [_vo(seq, p=p, R=R_BODY_CAM), _heading(seq, d_cam=(0.0, 0.0, 1.0)), _looming(seq, speed_mm_s)]
+        out += [
+            vo_input(seq, p=p, R=R_BODY_CAM),
+            heading_input(seq, d_cam=(0.0, 0.0, 1.0)),
+            looming_input(seq, speed_mm_s),
+        ]
     return out
 
 
@@ -115,7 +119,7 @@ def test_the_start_view_flag_sets_the_roll_the_localiser_starts_from(airway):
     regs = {}
     for view in ("head", "face", "unknown"):
         core = _core(airway, "--start-view", view)
-        core.update(_vo(0, p=(5.0, 0.0, 0.0), R=R_BODY_CAM), now_s=0.0)
+        core.update(vo_input(0, p=(5.0, 0.0, 0.0), R=R_BODY_CAM), now_s=0.0)
         regs[view] = core.navigator.localiser.registration
     assert regs["head"].roll_known and regs["face"].roll_known and not regs["unknown"].roll_known
     np.testing.assert_allclose(regs["face"].T_map_world[:3, 1], -regs["head"].T_map_world[:3, 1], atol=1e-9)

@@ -12,7 +12,7 @@ from shared.foxglove_views import FoxgloveView
 from shared.messages import Frame, FrameEncoding, FusedState, Stream
 from shared.recording import iter_recorded
 from sim.tree import generate_tree
-from tests.helpers import every_message
+from tests.helpers import every_message, example
 
 
 def _record(tmp_path):
@@ -79,7 +79,7 @@ def test_readers_of_the_raw_streams_ignore_the_foxglove_channels(tmp_path):
 def test_with_an_airway_map_the_centreline_and_the_tips_map_pose_are_drawn_in_the_map_frame(tmp_path):
     airway = AirwayMap.from_tree(generate_tree(3))
     view = FoxgloveView(airway)
-    with_map = next(m for m in every_message() if isinstance(m, FusedState) and m.map is not None)
+    with_map = example(FusedState)  # the one with a map
     path = tmp_path / "map.mcap"
     writer = RecordingWriter(path, {}, RecordingOptions())
     writer.write_foxglove(view.airway_scene(5), 5, 5)

@@ -9,9 +9,9 @@ from services.recorder.writer import RecordingOptions, RecordingWriter
 from shared.errors import ConfigError
 from shared.fake_bus import FakeBus
 from shared.keys import KeySpace
-from shared.messages import Stream
+from shared.messages import Looming, Stream, TruthPose
 from shared.recording import RecordingError, iter_recorded
-from tests.helpers import every_message
+from tests.helpers import every_message, example
 
 
 def _write(path, messages, options=None, clock=None):
@@ -54,7 +54,7 @@ def test_rotation_by_duration(tmp_path):
     now = [0.0]
     writer = _write(tmp_path / "r.mcap", [], RecordingOptions(max_seconds=1.0), clock=lambda: now[0])
     keys = KeySpace()
-    truth = every_message()[-1]
+    truth = example(TruthPose)
     for i in range(7):  # files hold t = 0..1.0, 1.5..2.5 and 3.0
         now[0] = i * 0.5
         writer.write(keys.stream(Stream.TRUTH), Stream.TRUTH, truth.to_msgpack(), i, i)
@@ -81,10 +81,10 @@ def test_recorder_service_records_valid_and_counts_bad_on_a_fake_bus(tmp_path):
     thread.start()
     try:
         assert _wait(lambda: "**" in bus._subscribers)
-        truth = every_message()[-1]
+        truth = example(TruthPose)
         bus.publish(Stream.TRUTH, truth)
         bus.inject(bus.keys.stream(Stream.FRAME), b"garbage")
-        bus.publish(Stream.LOOMING, every_message()[8])
+        bus.publish(Stream.LOOMING, example(Looming))
         assert _wait(lambda: bus.stats.counters("looming").received == 1)
     finally:
         stop.set()

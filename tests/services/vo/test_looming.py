@@ -56,7 +56,7 @@ def test_removing_rotation_helps(sim_run):
 
 def test_no_depth_means_no_metric_cue_and_a_blank_frame_is_invalid(sim_run):
     cues = _cues(sim_run, np.arange(5), with_depth=False)
-    assert all(c.speed_mm_s is None for c in cues)
+    assert cues and all(c.speed_mm_s is None for c in cues)
     est = LoomingEstimator(sim_run.frames[0].K)
     blank = np.zeros_like(sim_run.gray(0))
     assert est.update(blank, 0.0) is None

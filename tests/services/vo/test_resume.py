@@ -10,12 +10,12 @@ from services.vo.core import VoCore
 from services.vo.loops import LoopConfig
 from services.vo.service import resume_from_fused_pose, run
 from shared.fake_bus import FakeBus
-from shared.messages import ObserverStatus, Stream
-from tests.helpers import every_message
+from shared.messages import FusedState, ObserverStatus, Stream
+from tests.helpers import example
 
 
 def _fused(stamp_ns: int, status=ObserverStatus.OK):
-    state = every_message()[-2]
+    state = example(FusedState, map=None)
     return dataclasses.replace(state, stamp_ns=stamp_ns, status=status, p_hat=np.array([40.0, -3.0, 2.0]))
 
 
