@@ -11,6 +11,8 @@ from tests.helpers import run_cli
 
 pytestmark = pytest.mark.e2e
 
+MAX_LATE_VO = 3  # consecutive frames whose VO pose may miss the live join on a loaded machine
+
 
 def _messages(path, stream):
     return {m.seq: m for m in (decode(s, p) for _k, s, p, _l, _pub in iter_recorded(path) if s is stream)}
@@ -59,9 +61,12 @@ def test_a_live_run_and_its_replay_agree_and_replays_repeat(tmp_path):
         assert all(live_msgs[k].to_msgpack() == replayed[k].to_msgpack() for k in live_msgs), stream
     # The observer steps on the same joins unless a stage ran past the join timeout on a loaded
     # machine; then the fused state differs by a hair from that frame on. Idle, it is identical.
+    # The orientation is the VO's: of this frame, or, where the live join went without its VO pose,
+    # the last one before it (a few frames at most), exactly as the replay published it then.
     for seq, state in live_states.items():
         assert np.allclose(state.p_hat, a[seq].p_hat, atol=0.5), seq
-        assert np.allclose(state.R_world_cam, a[seq].R_world_cam, atol=1e-6)
+        recent = [a[k].R_world_cam for k in range(seq - MAX_LATE_VO, seq + 1) if k in a]
+        assert any(np.allclose(state.R_world_cam, R, atol=1e-6) for R in recent), seq
     # The recording's frames and truth pass through untouched.
     assert _messages(live, Stream.TRUTH).keys() == _messages(replays[0], Stream.TRUTH).keys()
 

@@ -172,3 +172,12 @@ def test_the_same_mesh_reads_as_meshio_reads_its_unstructured_grid(tmp_path):
     w.cells("POLYGONS", tris.tolist()).write(tmp_path / "poly.vtk")
     ours = vtk_legacy.read(tmp_path / "poly.vtk")
     assert np.array_equal(ours.points, ref.points) and np.array_equal(ours.triangles, ref.cells[0].data)
+
+
+def test_ascii_bit_scalars_read_as_zeros_and_ones(tmp_path):
+    # An ASCII "bit" array once raised inside the reader (a dtype class where a dtype was needed).
+    w = LegacyVtkWriter(False).line("POINTS 3 float").data(np.eye(3), "float").cells("LINES", [[0, 1, 2]])
+    w.line("POINT_DATA 3").line("SCALARS flag bit").line("LOOKUP_TABLE default").line("1 0 1")
+    w.write(tmp_path / "bits.vtk")
+    flag = vtk_legacy.read(tmp_path / "bits.vtk").point_data["flag"]
+    assert flag.tolist() == [1, 0, 1] and flag.dtype == np.uint8
