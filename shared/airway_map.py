@@ -2,23 +2,7 @@
 
 This is what a CT segmentation gives, and nothing else: geometry and labels,
 never anything about where the scope will go. One type, :class:`AirwayMap`,
-loaded the ways a user has one:
-
-- ``airway.json`` (schema ``bronchovo.airway/1``), which ``bronchovo sim sequence``
-  writes and :meth:`AirwayMap.save` writes; its surface, when there is one, sits
-  beside it as an ``.npz`` (numpy only, so the cart PC reads it without trimesh);
-- the simulator's own tree (:meth:`AirwayMap.from_tree`);
-- the centreline JSON that ``sim --centreline`` reads;
-- centreline polylines as a CT segmentation tool exports them (OBJ line sets,
-  legacy VTK ``LINES``), one path per leaf, whose shared prefixes are merged
-  back into branches (:func:`branches_from_paths`).
-
-Units are millimetres. Each map names the frame of its coordinates
-(``frame``): ``"sim"`` for the simulator (trachea along +x from the origin,
-the right main bronchus toward +y), or a three-letter patient orientation
-such as ``"LPS"`` (3D Slicer's model files, DICOM) or ``"RAS"``, which is what
-the anatomical labelling needs to tell right from left and up from down
-(see :func:`anatomical_labels`).
+loaded the ways a user has one (listed on the class).
 
 Only numpy and the standard library are imported here; trimesh and meshio
 are imported inside the functions that read other surface formats.
@@ -95,6 +79,24 @@ class AirwayMap:
 
     Build one with :meth:`load`, :meth:`from_tree` or :meth:`from_json`; the
     constructor takes finished branches and checks that they form one tree.
+
+    The ways a user has one:
+
+    - ``airway.json`` (schema ``bronchovo.airway/1``), which ``bronchovo sim sequence``
+      writes and :meth:`AirwayMap.save` writes; its surface, when there is one, sits
+      beside it as an ``.npz`` (numpy only, so the cart PC reads it without trimesh);
+    - the simulator's own tree (:meth:`AirwayMap.from_tree`);
+    - the centreline JSON that ``sim --centreline`` reads;
+    - centreline polylines as a CT segmentation tool exports them (OBJ line sets,
+      legacy VTK ``LINES``), one path per leaf, whose shared prefixes are merged
+      back into branches (:func:`branches_from_paths`).
+
+    Units are millimetres. Each map names the frame of its coordinates
+    (``frame``): ``"sim"`` for the simulator (trachea along +x from the origin,
+    the right main bronchus toward +y), or a three-letter patient orientation
+    such as ``"LPS"`` (3D Slicer's model files, DICOM) or ``"RAS"``, which is what
+    the anatomical labelling needs to tell right from left and up from down
+    (see :func:`anatomical_labels`).
     """
 
     def __init__(

@@ -4,9 +4,6 @@ Every message in :mod:`shared.messages` is a frozen dataclass whose fields
 carry one of these specs in their metadata. The specs do all the checking:
 type, range, shape, dtype, finiteness and size. A message type therefore never
 writes its own decoder, and every decode error names the stream and the field.
-
-Arrays travel as ``{"dtype": "<f8", "shape": [3, 3], "data": <bytes>}``, in
-little-endian byte order whatever the host, so a recording is portable.
 """
 
 from __future__ import annotations
@@ -152,7 +149,11 @@ class Enum(Spec):
 
 @dataclasses.dataclass(frozen=True)
 class Array(Spec):
-    """An ndarray with allowed dtypes and a shape pattern (None: any length)."""
+    """An ndarray with allowed dtypes and a shape pattern (None: any length).
+
+    Arrays travel as ``{"dtype": "<f8", "shape": [3, 3], "data": <bytes>}``, in
+    little-endian byte order whatever the host, so a recording is portable.
+    """
 
     dtypes: tuple[str, ...]
     shape: tuple[int | None, ...]

@@ -5,20 +5,9 @@ burnt-in text (patient ID, a clock, settings) beside or on it. Every stage must 
 the scope's image: black corners are "deep" to a depth network and dark to the heading, and a static
 mask edge or a line of text gives features that never move to the VO and the looming cue.
 
-Three pure pieces, numpy and OpenCV only:
-
-- :func:`detect_field_of_view` finds the field of view from a few frames. The per-pixel maximum over
-  frames lights up every part of the image that was ever bright, so a dark lumen touching the edge
-  in one frame does not cut a notch into the region (the scope moves; its lumens move with it). A
-  field of view is convex (a circle, an octagon, a rectangle), so the region is the convex hull of
-  the largest bright component: what a lumen that never moved still leaves open at the edge, the
-  hull closes, and text beside the region, a separate component, is left out.
-- :class:`OverlayFinder` finds burnt-in graphics *inside* that region: pixels that stay the same
-  while the scene around them changes. Text outside the field of view is masked by it already.
-- :func:`field_of_view_from_file` reads a user's own mask (an image, or a polygon or circle in JSON).
-
-Conventions: masks are uint8, 255 where the pixel is valid image, 0 elsewhere; boxes are
-``(x, y, w, h)`` in pixels of the image they were found in.
+Three pure pieces, numpy and OpenCV only: :func:`detect_field_of_view`, :class:`OverlayFinder` and
+:func:`field_of_view_from_file`. Masks are uint8, 255 where the pixel is valid image, 0 elsewhere;
+boxes are ``(x, y, w, h)`` in pixels of the image they were found in.
 """
 
 from __future__ import annotations
@@ -88,7 +77,15 @@ def black_level(gray: np.ndarray) -> float:
 
 def detect_field_of_view(frames_bgr: list[np.ndarray]) -> FieldOfView:
     """The field of view common to ``frames_bgr`` (all of one size): the whole frame when no region
-    stands out on black (a plain camera image), else the convex region of the scope's image."""
+    stands out on black (a plain camera image), else the convex region of the scope's image.
+
+    The per-pixel maximum over frames lights up every part of the image that was ever bright, so a
+    dark lumen touching the edge in one frame does not cut a notch into the region (the scope
+    moves; its lumens move with it). A field of view is convex (a circle, an octagon, a
+    rectangle), so the region is the convex hull of the largest bright component: what a lumen
+    that never moved still leaves open at the edge, the hull closes, and text beside the region, a
+    separate component, is left out.
+    """
     if not frames_bgr:
         raise ValueError("detect_field_of_view needs at least one frame")
     height, width = frames_bgr[0].shape[:2]
@@ -249,6 +246,9 @@ class OverlayConfig:
 
 class OverlayFinder:
     """``update(gray, fov_mask) -> overlay mask | None``: static bright pixels inside the field of view.
+
+    It finds burnt-in graphics *inside* the field of view: pixels that stay the same while the
+    scene around them changes. Text outside the field of view is masked by it already.
 
     Counts, per pixel, the frame pairs it changed in, over the pairs in which the scene as a whole
     changed (a still scope changes nothing, and proves nothing). Once ``pairs_needed`` such pairs

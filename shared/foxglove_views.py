@@ -3,29 +3,8 @@
 Foxglove opens the raw channels but cannot draw them; these channels use the
 standard Foxglove schemas (protobuf, encoded by ``foxglove-sdk``), so that
 Foxglove's Image panel shows the camera with the lumen boxes and the heading
-drawn on it, and its 3D panel the fused, VO and true tip poses as paths:
-
-==========================  ==================  ==========================================
-topic                       schema              from
-==========================  ==================  ==========================================
-/foxglove/camera            CompressedImage     frame (JPEG as is; raw frames encoded once)
-/foxglove/lumens            ImageAnnotations    lumens: boxes and SORT ids
-/foxglove/heading           ImageAnnotations    heading: the vanishing point, projected
-/foxglove/pose/fused        PoseInFrame         state (frame "world")
-/foxglove/pose/vo           PoseInFrame         vo
-/foxglove/pose/truth        PoseInFrame         truth
-/foxglove/tf                FrameTransform      world -> tip_fused, tip_vo, tip_truth;
-                                                map -> tip_map
-/foxglove/pose/map          PoseInFrame         state's map pose (frame "map"), with --airway
-/foxglove/airway            SceneUpdate         the airway map's centreline, once (--airway),
-                                                and the tip's branch label as it changes
-==========================  ==================  ==========================================
-
-The map's frame ("map") is the airway map's own (a CT's), not the VO's world: the two are not
-joined by a transform, since that is exactly what the map-aided estimator estimates.
-
-Topics start with "/", which no bronchovo key does, so readers of the raw
-streams never mistake one for the other.
+drawn on it, and its 3D panel the fused, VO and true tip poses as paths.
+The topics, and the streams each is drawn from, are listed on :class:`FoxgloveView`.
 """
 
 from __future__ import annotations
@@ -92,6 +71,30 @@ class FoxgloveView:
     """``convert(message) -> [FoxgloveMessage]``; remembers the camera matrix to project headings.
 
     With an airway map, :meth:`airway_scene` draws it, and each fused state's map pose is shown in it.
+
+    The topics:
+
+    ==========================  ==================  ==========================================
+    topic                       schema              from
+    ==========================  ==================  ==========================================
+    /foxglove/camera            CompressedImage     frame (JPEG as is; raw frames encoded once)
+    /foxglove/lumens            ImageAnnotations    lumens: boxes and SORT ids
+    /foxglove/heading           ImageAnnotations    heading: the vanishing point, projected
+    /foxglove/pose/fused        PoseInFrame         state (frame "world")
+    /foxglove/pose/vo           PoseInFrame         vo
+    /foxglove/pose/truth        PoseInFrame         truth
+    /foxglove/tf                FrameTransform      world -> tip_fused, tip_vo, tip_truth;
+                                                    map -> tip_map
+    /foxglove/pose/map          PoseInFrame         state's map pose (frame "map"), with --airway
+    /foxglove/airway            SceneUpdate         the airway map's centreline, once (--airway),
+                                                    and the tip's branch label as it changes
+    ==========================  ==================  ==========================================
+
+    The map's frame ("map") is the airway map's own (a CT's), not the VO's world: the two are not
+    joined by a transform, since that is exactly what the map-aided estimator estimates.
+
+    Topics start with "/", which no bronchovo key does, so readers of the raw
+    streams never mistake one for the other.
     """
 
     def __init__(self, airway=None) -> None:

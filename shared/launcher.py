@@ -1,12 +1,6 @@
 """``bronchovo up``: every chosen service as its own OS process, all Zenoh peers on 127.0.0.1.
 
-Each child listens on its own loopback port and connects to the port of
-every child before it (explicit endpoints, multicast scouting off), one link
-per pair, so the mesh needs no router and no discovery. The run ends when a finite source finishes, when
-``--duration`` has passed, on Ctrl-C, when every child has exited, or when a
-child stops with a configuration error (exit status ``EXIT_CONFIG``: a missing
-file, a busy port), which no restart can mend; the children are then stopped in
-pipeline order so the recorder gets the last messages.
+:func:`plan` gives the commands, :func:`run` starts, supervises and stops them.
 """
 
 from __future__ import annotations
@@ -66,6 +60,10 @@ def plan(
     zenoh_config_dir: str | None = None,
 ) -> list[ServiceCommand]:
     """The exact commands ``up`` runs. ``service_args`` adds flags to named services.
+
+    Each child listens on its own loopback port and connects to the port of every child before it
+    (explicit endpoints, multicast scouting off), one link per pair, so the mesh needs no router
+    and no discovery.
 
     For one host of a multi-host deployment, ``listen_host`` is the address the other hosts reach
     this one on (with fixed ``ports``) and ``peers`` the other hosts' endpoints, which every child
@@ -250,6 +248,11 @@ def run(
 
     ``started`` is called once with each child's pid, for a caller that watches them;
     ``on_spawn(name, pid)`` on every restart under ``restart``'s policy.
+
+    The run ends when a finite source finishes, when ``duration_s`` (``--duration``) has passed, on
+    Ctrl-C, when every child has exited, or when a child stops with a configuration error (exit
+    status ``EXIT_CONFIG``: a missing file, a busy port), which no restart can mend; the children
+    are then stopped in pipeline order so the recorder gets the last messages.
     """
     stop = stop or threading.Event()
     folder = Path(log_dir) if log_dir else Path(tempfile.mkdtemp(prefix="bronchovo-up-"))

@@ -9,9 +9,7 @@ Conventions (written down here once, and tested in ``tests/shared``):
   frame it was computed from, so that joins are exact and latency can be
   measured anywhere downstream.
 
-A payload is a msgpack map ``{"schema": SCHEMA_VERSION, "type": <name>, **fields}``.
-Decoding checks the version, the type and every field, and raises only
-:class:`shared.errors.MessageError`, which names the stream and the field.
+The payload format is on :class:`Message`.
 """
 
 from __future__ import annotations
@@ -109,7 +107,12 @@ _VEC3 = Array(("float64",), (3,))
 
 
 class Message:
-    """Base of every message: versioned msgpack in, validated dataclass out."""
+    """Base of every message: versioned msgpack in, validated dataclass out.
+
+    A payload is a msgpack map ``{"schema": SCHEMA_VERSION, "type": <name>, **fields}``.
+    Decoding checks the version, the type and every field, and raises only
+    :class:`shared.errors.MessageError`, which names the stream and the field.
+    """
 
     STREAM: ClassVar[Stream]
     # Every message's first two fields (each subclass declares them as dataclass fields).

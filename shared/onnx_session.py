@@ -1,10 +1,6 @@
 """An onnxruntime session for a perception network: its threads, its device, and one clear error.
 
-The detector and the depth network both ship ONNX exports, because onnxruntime runs them on one
-CPU core at about half torch's time (models/README.md), and neither then needs torch loaded.
-``--device`` means what it means for torch (:mod:`shared.torch_device`): ``auto`` takes CUDA
-where this onnxruntime has the provider, ``cpu`` never does, and ``cuda`` without it is a
-configuration error rather than a silent fall-back.
+See docs/decisions.md, "The perception networks run as ONNX exports".
 """
 
 from __future__ import annotations
@@ -15,7 +11,12 @@ from shared.errors import ConfigError
 
 
 def onnx_session(path: str | Path, threads: int, device: str, what: str):
-    """(session, the device it runs on: "cpu" or "cuda") for the ONNX model at ``path``."""
+    """(session, the device it runs on: "cpu" or "cuda") for the ONNX model at ``path``.
+
+    ``device`` means what ``--device`` means for torch (:mod:`shared.torch_device`): ``auto`` takes
+    CUDA where this onnxruntime has the provider, ``cpu`` never does, and ``cuda`` without it is a
+    configuration error rather than a silent fall-back.
+    """
     import onnxruntime as ort
 
     path = Path(path)

@@ -1,17 +1,8 @@
 """A reader for legacy VTK ``DATASET POLYDATA`` files (numpy only), the format 3D Slicer writes models in.
 
-meshio reads no legacy POLYDATA (it exits the process instead), and trimesh
-hands ``.vtk`` to meshio, so this reads it: ASCII and BINARY (big-endian, as
-the format says); ``POINTS n float|double|...``; ``POLYGONS``,
-``TRIANGLE_STRIPS``, ``LINES`` and ``VERTICES`` both in the classic layout
-(``n size`` then ``count i j k ...`` per cell) and in VTK 5.1's
-``OFFSETS``/``CONNECTIVITY`` layout. Polygons are fan-triangulated and strips
-split into triangles. ``POINT_DATA``/``CELL_DATA`` attributes, ``FIELD``
-arrays and ``METADATA`` blocks are parsed past; point and cell arrays are
-kept by name (a centreline's ``Radius``, for instance).
-
-The format is the one in "VTK File Formats" (the VTK User's Guide, legacy
-section) and VTK's own vtkDataReader.
+meshio reads no legacy POLYDATA (it exits the process instead), and trimesh hands ``.vtk`` to
+meshio, so :func:`read` reads it. The format is the one in "VTK File Formats" (the VTK User's
+Guide, legacy section) and VTK's own vtkDataReader.
 """
 
 from __future__ import annotations
@@ -317,7 +308,16 @@ def _attribute(cursor: _Cursor, words: list[str], n: int, store: dict[str, np.nd
 
 
 def read(path: str | Path) -> PolyData:
-    """A legacy VTK POLYDATA file's points, triangles, polylines and point/cell arrays."""
+    """A legacy VTK POLYDATA file's points, triangles, polylines and point/cell arrays.
+
+    It reads ASCII and BINARY (big-endian, as the format says); ``POINTS n float|double|...``;
+    ``POLYGONS``, ``TRIANGLE_STRIPS``, ``LINES`` and ``VERTICES`` both in the classic layout
+    (``n size`` then ``count i j k ...`` per cell) and in VTK 5.1's
+    ``OFFSETS``/``CONNECTIVITY`` layout. Polygons are fan-triangulated and strips
+    split into triangles. ``POINT_DATA``/``CELL_DATA`` attributes, ``FIELD``
+    arrays and ``METADATA`` blocks are parsed past; point and cell arrays are
+    kept by name (a centreline's ``Radius``, for instance).
+    """
     path = Path(path)
     try:
         data = path.read_bytes()

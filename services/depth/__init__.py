@@ -1,1 +1,1 @@
-"""The depth network and vanishing-point heading service (`depth`, `heading`); lands with issue #4."""
+"""The depth network and vanishing-point heading service (`depth`, `heading`)."""

@@ -1,35 +1,7 @@
-"""The vanishing-point heading, exactly as the paper's equations state it.
+"""The vanishing-point heading, exactly as the paper's equations state it (:func:`vanishing_heading`).
 
-For each lumen box B_i on the depth map D of the same frame:
-
-1. the depth sub-map D_i inside the box (clipped to the image);
-2. Omega_i: its pixels deeper than the box's 80th percentile of depth;
-3. the refined centre (u_i, v_i): the centroid of Omega_i;
-4. the ray r_i = K^-1 [u_i, v_i, 1] / |K^-1 [u_i, v_i, 1]|;
-5. the weight w_i = 1 / (eps + median(D_i)), which favours closer lumens;
-
-then d = sum w_i r_i / |sum w_i r_i|, theta = atan2(d_x, d_z) and
-phi = atan2(d_y, d_z), all in the camera frame (OpenCV: z forward).
-
-The lead lumen (:func:`lead_lumen`) is the lumen the scope is going into: at a bifurcation the
-motion goes into one child, not between two. It is the lumen nearest the optical axis, because
-the scope is steered into the airway it enters. Other cues were measured and not kept. On sim
-seeds 10-13 (2,400 frames; where two or more lumens are seen, the right one is the lumen whose ray
-is nearest the path's direction), the nearest-to-axis lumen is right on 72 % of the frames at a
-carina, 93 % near the wall and 68 % on the approach; adding the box's growth (looming) gave 57 %,
-78 % and 61 %; the track's age 72 % or less at the carina; a hysteresis between leads 55 %; the
-angle's trend extrapolated 0.3-2 s ahead 58-72 %. The heading itself stays the paper's weighted
-mean by default (``lead_boost`` 1): with the lead's weight tripled its p90 against the path rose
-from 14.3 to 18.4 degrees (worse on the approach, where the path runs between two openings),
-while a lead picked by the truth would have lowered it to 10.4. A better lead rule is worth
-that much; this one is right too rarely (``bench heading`` reports both rows).
-
-Two notes on reading the paper. Its heading angles are these camera-frame
-tangent angles, not the body-frame (phi, theta) of its kinematic model and
-observer (theta = arccos d_x there, with x forward); the two agree only to
-first order near the optical axis, so the observer is fed the direction
-vector, rotated into the world frame, and never these angles. And eps only
-guards a zero median: the paper says eps << 1, in the depth map's unit (mm).
+See docs/decisions.md, "The heading's lead lumen: the one nearest the optical axis" and "The heading
+stays the paper's weighted mean".
 """
 
 from __future__ import annotations
@@ -68,7 +40,18 @@ def lumen_ray(
     percentile: float = DEEP_PERCENTILE,
     eps_mm: float = EPS_MM,
 ) -> LumenRay | None:
-    """The refined centre, ray and weight of one box; None if the box holds no valid depth."""
+    """The refined centre, ray and weight of one box; None if the box holds no valid depth.
+
+    For the lumen box B_i on the depth map D of the same frame:
+
+    1. the depth sub-map D_i inside the box (clipped to the image);
+    2. Omega_i: its pixels deeper than the box's 80th percentile of depth;
+    3. the refined centre (u_i, v_i): the centroid of Omega_i;
+    4. the ray r_i = K^-1 [u_i, v_i, 1] / |K^-1 [u_i, v_i, 1]|;
+    5. the weight w_i = 1 / (eps + median(D_i)), which favours closer lumens.
+
+    eps only guards a zero median: the paper says eps << 1, in the depth map's unit (mm).
+    """
     h, w = depth_mm.shape
     x1, y1, x2, y2 = np.asarray(box_xyxy, dtype=np.float64)
     c1, r1 = int(np.clip(np.floor(x1), 0, w)), int(np.clip(np.floor(y1), 0, h))
@@ -93,7 +76,11 @@ def lumen_ray(
 
 
 def lead_lumen(rays: tuple[LumenRay, ...]) -> LumenRay | None:
-    """The lumen the scope is going into: the one whose ray is nearest the optical axis."""
+    """The lumen the scope is going into: the one whose ray is nearest the optical axis.
+
+    At a bifurcation the motion goes into one child, not between two; the lumen nearest the
+    optical axis is the lead because the scope is steered into the airway it enters.
+    """
     return max(rays, key=lambda r: r.ray_cam[2]) if rays else None
 
 
@@ -112,7 +99,16 @@ def vanishing_heading(
     lead_boost: float = 1.0,
 ) -> HeadingEstimate:
     """The weighted mean of the lumens' rays, the lead's weight times ``lead_boost`` (1: the paper's
-    mean); invalid (not made up) when no lumen gives a ray."""
+    mean); invalid (not made up) when no lumen gives a ray.
+
+    With each box's ray r_i and weight w_i (:func:`lumen_ray`), d = sum w_i r_i / |sum w_i r_i|,
+    theta = atan2(d_x, d_z) and phi = atan2(d_y, d_z), all in the camera frame (OpenCV: z forward).
+
+    The paper's heading angles are these camera-frame tangent angles, not the body-frame
+    (phi, theta) of its kinematic model and observer (theta = arccos d_x there, with x forward);
+    the two agree only to first order near the optical axis, so the observer is fed the direction
+    vector, rotated into the world frame, and never these angles.
+    """
     if not (np.isfinite(lead_boost) and lead_boost > 0):
         raise ValueError(f"lead_boost must be finite and positive, got {lead_boost}")
     boxes = np.asarray(boxes_xyxy, dtype=np.float64).reshape(-1, 4)

@@ -1,1 +1,1 @@
-"""The YOLOv8 lumen detector and SORT tracker service (publishes `lumens`); lands with issue #4."""
+"""The YOLOv8 lumen detector and SORT tracker service (publishes `lumens`)."""

@@ -1,14 +1,6 @@
 """INT8 post-training quantisation of the detector's ONNX export, calibrated on simulator frames.
 
-onnxruntime's static quantisation (QDQ, per-channel int8 weights, uint8 activations) halves the
-detector's time on one core of a CPU with VNNI (models/README.md). Its calibration sees frames of
-training trees only, half of them with the clinical artefacts, so that no evaluation seed is seen.
-
-YOLOv8's head is left in float: its last nodes concatenate box coordinates (0 to the input's size
-in px) and class scores (0 to 1) into one tensor, and one int8 scale over both rounds every score
-to zero. Quantised with it, the network detects nothing; without it, it finds the same lumens as
-in float (``tests/services/detector/test_shipped_weights.py``). Only the head's per-scale
-convolution branches (``cv2``: boxes, ``cv3``: classes) are quantised.
+See docs/decisions.md, "The detector's INT8 quantisation keeps YOLOv8's head in float".
 """
 
 from __future__ import annotations
@@ -26,7 +18,12 @@ HEAD_CONVOLUTIONS = ("/cv2.", "/cv3.")
 
 
 def head_nodes_kept_in_float(model) -> list[str]:
-    """The Detect head's nodes after its convolution branches: decoding, DFL and the concatenations."""
+    """The Detect head's nodes after its convolution branches: decoding, DFL and the concatenations.
+
+    They are left in float: the head's last nodes concatenate box coordinates (0 to the input's
+    size in px) and class scores (0 to 1) into one tensor, which one int8 scale cannot hold. Only
+    the head's per-scale convolution branches (``cv2``: boxes, ``cv3``: classes) are quantised.
+    """
     return [
         n.name for n in model.graph.node if HEAD in n.name and not any(c in n.name for c in HEAD_CONVOLUTIONS)
     ]
@@ -35,7 +32,13 @@ def head_nodes_kept_in_float(model) -> list[str]:
 def quantize_detector(
     onnx_in: str | Path, onnx_out: str | Path, images_bgr: Iterable[np.ndarray], imgsz: int
 ) -> Path:
-    """``onnx_in`` (float) as an int8 model at ``onnx_out``, calibrated on ``images_bgr``."""
+    """``onnx_in`` (float) as an int8 model at ``onnx_out``, calibrated on ``images_bgr``.
+
+    onnxruntime's static quantisation: QDQ, per-channel int8 weights, uint8 activations, the head's
+    last nodes in float (:func:`head_nodes_kept_in_float`). Its calibration (``bronchovo export``)
+    sees frames of training trees only, half of them with the clinical artefacts, so that no
+    evaluation seed is seen.
+    """
     import onnx
     from onnxruntime.quantization import CalibrationDataReader, QuantFormat, QuantType, quantize_static
     from onnxruntime.quantization.shape_inference import quant_pre_process

@@ -1,16 +1,6 @@
 """SORT: Simple Online and Realtime Tracking (Bewley et al., 2016), as the paper uses it.
 
-Each track is a constant-velocity Kalman filter on the box centre, area and
-aspect ratio, ``[u, v, s, r, u', v', s']``; detections are associated to the
-tracks' predictions by the Hungarian algorithm on IoU. A track is reported
-once it has ``min_hits`` consecutive hits (or from the first frames of a run),
-and is dropped after ``max_age`` frames without one, so an ID survives a short
-dropout. The ID counter belongs to the tracker instance, not to the module.
-
-One deliberate difference from the reference code: there, a track re-matched
-after a dropout must collect ``min_hits`` hits again before it is reported.
-Here a track that was confirmed once is reported as soon as it is matched
-again, so a lumen missed for a frame or two keeps its ID in the output too.
+The tracker is :class:`SortTracker`; its docstring says where it differs from the reference code.
 """
 
 from __future__ import annotations
@@ -101,7 +91,20 @@ class _TrackState:
 
 
 class SortTracker:
-    """``update(boxes, scores, classes) -> confirmed tracks``; call it every frame, even with none."""
+    """``update(boxes, scores, classes) -> confirmed tracks``; call it every frame, even with none.
+
+    Each track is a constant-velocity Kalman filter on the box centre, area and
+    aspect ratio, ``[u, v, s, r, u', v', s']``; detections are associated to the
+    tracks' predictions by the Hungarian algorithm on IoU. A track is reported
+    once it has ``min_hits`` consecutive hits (or from the first frames of a run),
+    and is dropped after ``max_age`` frames without one, so an ID survives a short
+    dropout. The ID counter belongs to the tracker instance, not to the module.
+
+    One deliberate difference from the reference code: there, a track re-matched
+    after a dropout must collect ``min_hits`` hits again before it is reported.
+    Here a track that was confirmed once is reported as soon as it is matched
+    again, so a lumen missed for a frame or two keeps its ID in the output too.
+    """
 
     def __init__(self, params: SortParams = SortParams()) -> None:
         self.params = params

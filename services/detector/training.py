@@ -1,16 +1,7 @@
 """Training the lumen detector: the paper's two stages, from scratch, offline.
 
-1. Supervised: YOLOv8n from its architecture file (no COCO weights can be
-   fetched here) on labelled simulator frames.
-2. Semi-supervised bootstrapping: the stage-1 model labels unlabelled frames
-   (simulator frames whose labels are withheld, or a user's own real frames)
-   above a confidence threshold, and the model is fine-tuned on a weighted
-   mixture of real labels and pseudo-labels (the labelled images listed
-   ``label_weight`` times as often).
-
-Everything in ultralytics that would go to the network (fonts for plots, the
-AMP check's weights, hub) stays off the code path: ``plots=False``,
-``amp=False``, a settings folder of our own, and a local architecture file.
+The two stages are :func:`train_two_stage`'s; :func:`offline_ultralytics` keeps ultralytics off the
+network.
 """
 
 from __future__ import annotations
@@ -58,7 +49,12 @@ FINETUNE: _Finetune = {"lr0": 0.0005, "warmup_epochs": 0.0}
 
 
 def offline_ultralytics(threads: int) -> None:
-    """Keep ultralytics off the network and to the given number of threads."""
+    """Keep ultralytics off the network and to the given number of threads.
+
+    Everything in ultralytics that would go to the network (fonts for plots, the
+    AMP check's weights, hub) stays off the code path: ``plots=False``,
+    ``amp=False``, a settings folder of our own, and a local architecture file.
+    """
     os.environ.setdefault("YOLO_CONFIG_DIR", str(Path(tempfile.gettempdir()) / "bronchovo-ultralytics"))
     os.environ["YOLO_OFFLINE"] = "1"
     import torch
@@ -226,7 +222,16 @@ def train_two_stage(
 ) -> TwoStageResult:
     """Stage 1 on labels (or given stage-1 weights); stage 2, when an unlabelled folder is given,
     on labels plus pseudo-labels. With ``init``, stage 1 fine-tunes those weights (the fine-tune's
-    learning rate, no warm-up) instead of training from scratch."""
+    learning rate, no warm-up) instead of training from scratch.
+
+    1. Supervised: YOLOv8n from its architecture file (no COCO weights can be
+       fetched here) on labelled simulator frames.
+    2. Semi-supervised bootstrapping: the stage-1 model labels unlabelled frames
+       (simulator frames whose labels are withheld, or a user's own real frames)
+       above a confidence threshold, and the model is fine-tuned on a weighted
+       mixture of real labels and pseudo-labels (the labelled images listed
+       ``label_weight`` times as often).
+    """
     runs = Path(runs)
     if unlabelled_dir is not None and not Path(unlabelled_dir).is_dir():
         raise ConfigError(f"unlabelled folder not found: {unlabelled_dir}")

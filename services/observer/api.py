@@ -1,16 +1,6 @@
 """The observer's REST API: the live fused pose, the trajectory so far, and the pipeline's health.
 
-``create_app`` knows nothing of Zenoh: it reads the fused states from a
-:class:`TrajectoryLog` and the pipeline's health from
-a callable, so tests can serve it from memory and the service from the bus.
-
-With a ``token``, every data endpoint (/pose, /trajectory, /health) answers 401 unless the
-request carries ``Authorization: Bearer <token>``; the OpenAPI document (/openapi.json) stays
-open and declares the scheme.
-
-Orientation: the fused state's ``R_world_cam``: the VO's camera orientation
-while it tracks, and its last one while it does not (see
-``services/observer/core.py``).
+The app is :func:`create_app`.
 """
 
 from __future__ import annotations
@@ -178,7 +168,18 @@ def create_app(
     live: LiveFeed | None = None,
 ) -> FastAPI:
     """The REST app; with ``token`` set, /pose, /trajectory and /health need it as a bearer token.
-    With ``live``, also the live page (``/live``, and ``/`` redirects to it) and its frames."""
+    With ``live``, also the live page (``/live``, and ``/`` redirects to it) and its frames.
+
+    It knows nothing of Zenoh: it reads the fused states from a :class:`TrajectoryLog` and the
+    pipeline's health from a callable, so tests can serve it from memory and the service from the bus.
+
+    With a ``token``, every data endpoint (/pose, /trajectory, /health) answers 401 unless the
+    request carries ``Authorization: Bearer <token>``; the OpenAPI document (/openapi.json) stays
+    open and declares the scheme.
+
+    The pose's orientation is the fused state's ``R_world_cam``: the VO's camera orientation while
+    it tracks, and its last one while it does not (see ``services/observer/core.py``).
+    """
     app = FastAPI(
         title="bronchovo observer",
         version="1",

@@ -2,10 +2,7 @@
 restarted observer (kill -9, the launcher or compose brings it back) goes on from where it was instead
 of from the VO's position, which with gains that trust the VO little is tens of mm away.
 
-The file is msgpack: ``{"schema", "saved_unix_s", "core": ObserverCore.snapshot()}``. It is written to
-a temporary name beside it and renamed over it, so a reader never sees half a file, however the
-writer dies. Whether a checkpoint belongs to the run that resumes is decided by the observer's core
-on the first message it gets (same stamps, seqs that go on); here only its age is judged.
+The file's format is on :func:`save`.
 """
 
 from __future__ import annotations
@@ -36,6 +33,12 @@ def default_path(prefix: str, scope: str, listen: list[str] | tuple[str, ...] = 
 
 
 def save(path: Path, core_snapshot: dict, now_unix_s: float | None = None) -> None:
+    """Write the checkpoint at ``path``.
+
+    The file is msgpack: ``{"schema", "saved_unix_s", "core": ObserverCore.snapshot()}``. It is
+    written to a temporary name beside it and renamed over it, so a reader never sees half a file,
+    however the writer dies.
+    """
     record = {
         "schema": SCHEMA,
         "saved_unix_s": time.time() if now_unix_s is None else now_unix_s,
@@ -48,7 +51,11 @@ def save(path: Path, core_snapshot: dict, now_unix_s: float | None = None) -> No
 
 
 def load(path: Path, max_age_s: float = MAX_AGE_S, now_unix_s: float | None = None) -> dict | None:
-    """The core snapshot of a fresh checkpoint; None (and why, in the log) when there is none to use."""
+    """The core snapshot of a fresh checkpoint; None (and why, in the log) when there is none to use.
+
+    Whether a checkpoint belongs to the run that resumes is decided by the observer's core on the
+    first message it gets (same stamps, seqs that go on); here only its age is judged.
+    """
     try:
         record = msgpack.unpackb(path.read_bytes(), raw=False)
     except FileNotFoundError:

@@ -1,53 +1,9 @@
 """The paper's high-gain observer ("State Estimation via High-Gain Observer"), as a pure estimator.
 
-It fuses a drifting VO position ``p_m`` (mm, world frame), a vanishing-point
-forward direction ``d_m`` (unit, world frame) and a scaled looming speed cue
-``v_tilde ~ kappa v`` into the tip state: position ``p_hat``, forward angles
-``(phi, theta)`` of ``d_hat = [cos th, sin th cos ph, sin th sin ph]``,
-insertion speed ``v_hat`` (mm/s) and the cue's unknown scale ``kappa_hat``.
-Any measurement may be absent on a step; its innovation is then skipped.
-
-The orientation law, and why it is not the one printed
-------------------------------------------------------
-The paper prints ``[phi, theta]' = alpha_o J^T e_d`` with ``e_d = d_hat x d_m``
-and calls it gradient descent on ``V_o = 1 - d_hat^T d_m``. It is not. The
-gradient of ``V_o`` in the angles is ``-J^T d_m``, so descent is
-``eta' = alpha_o J^T d_m``; because ``J^T d_hat = 0`` this equals
-``alpha_o J^T (d_m - (d_hat^T d_m) d_hat)``, the projection of ``d_m`` onto
-the tangent plane at ``d_hat``, whose norm is sin(misalignment) as the paper
-says of ``e_d``. ``d_hat x d_m`` has the same norm but is that tangent
-vector turned by 90 degrees about ``d_hat``: for a small error ``d_m = d_hat + delta``
-(``delta`` tangent) it gives ``J^T (d_hat x delta)``, a step perpendicular to
-the error, so the printed law makes the estimate circle the measurement
-instead of converging (tests/services/observer/test_estimator.py shows it from
-a 60 degree error). ``orientation_law="printed"`` keeps the printed one for that
-comparison only.
-
-Two readings of "gradient descent on ``V_o``" follow. ``"gradient"`` descends in
-the angles, ``eta' = alpha_o J^T d_m``, which moves ``d_hat`` at
-``alpha_o J J^T``: the phi column of ``J`` has norm sin(theta), so the azimuth
-corrects at ``alpha_o sin^2 theta`` and not at all at ``theta = 0``. That pole is
-the world x axis, the trachea's direction, where every run starts: from a 90
-degree azimuth error at theta = 0.1 the gradient law runs into the pole and
-parks 5.7 degrees off for good (tests/services/observer/test_estimator.py).
-``"geodesic"`` descends on the sphere itself (the Riemannian gradient of
-``V_o``: ``d_hat`` turns toward ``d_m`` along the great circle, at
-``alpha_o * angle``), the same direction and, for small errors, the same rate
-as the angle gradient away from the pole, with no pole at all. It is the
-default, so the ``paper`` preset is the paper's gains with the descent its
-text describes; ``"gradient"`` stays selectable for comparison.
-
-Discretisation (the paper: "forward-Euler updates, clamp angle and speed
-increments, and low-pass filter the error terms"): each step integrates the
-laws over the time since the previous step (at most ``max_gap_substeps`` dt of
-it; a repeated stamp integrates nothing) in Euler substeps of at most the
-nominal ``dt``; ``e_p``, the orientation error and ``r_v`` pass through a
-first-order low-pass of time constant ``error_lpf_tau_s``; the angle and speed
-increments of a substep are clamped. The paper gives none of these numbers;
-they are in :class:`ObserverGains`, chosen by ``bronchovo bench observer``.
-
-This module imports only the standard library and numpy, and works in Python
-floats, because it runs once per frame on the cart PC (see
+:class:`HighGainObserver` fuses the VO position, the vanishing-point direction and the looming
+speed cue into the tip state; :class:`ObserverGains` holds its gains and the orientation law (see
+docs/decisions.md, "The observer's orientation law: descent on the sphere, not the printed one").
+Only the standard library and numpy, in Python floats: it runs once per frame on the cart PC (see
 ``bronchovo bench observer`` for its cost per step).
 """
 
@@ -65,7 +21,34 @@ OrientationLaw = Literal["gradient", "printed", "geodesic"]
 
 @dataclasses.dataclass(frozen=True)
 class ObserverGains:
-    """Gains and discretisation settings. Defaults: the paper's gains."""
+    """Gains and discretisation settings. Defaults: the paper's gains.
+
+    The orientation law, and why it is not the one printed. The paper prints
+    ``[phi, theta]' = alpha_o J^T e_d`` with ``e_d = d_hat x d_m`` and calls it gradient descent
+    on ``V_o = 1 - d_hat^T d_m``. It is not. The gradient of ``V_o`` in the angles is
+    ``-J^T d_m``, so descent is ``eta' = alpha_o J^T d_m``; because ``J^T d_hat = 0`` this equals
+    ``alpha_o J^T (d_m - (d_hat^T d_m) d_hat)``, the projection of ``d_m`` onto the tangent plane
+    at ``d_hat``, whose norm is sin(misalignment) as the paper says of ``e_d``. ``d_hat x d_m``
+    has the same norm but is that tangent vector turned by 90 degrees about ``d_hat``: for a small
+    error ``d_m = d_hat + delta`` (``delta`` tangent) it gives ``J^T (d_hat x delta)``, a step
+    perpendicular to the error, so the printed law makes the estimate circle the measurement
+    instead of converging. ``orientation_law="printed"`` keeps the printed one for that
+    comparison only.
+
+    Two readings of "gradient descent on ``V_o``" follow. ``"gradient"`` descends in the angles,
+    ``eta' = alpha_o J^T d_m``, which moves ``d_hat`` at ``alpha_o J J^T``: the phi column of
+    ``J`` has norm sin(theta), so the azimuth corrects at ``alpha_o sin^2 theta`` and not at all
+    at ``theta = 0``. That pole is the world x axis, the trachea's direction, where every run
+    starts. ``"geodesic"`` descends on the sphere itself (the Riemannian gradient of ``V_o``:
+    ``d_hat`` turns toward ``d_m`` along the great circle, at ``alpha_o * angle``), the same
+    direction and, for small errors, the same rate as the angle gradient away from the pole, with
+    no pole at all. It is the default, so the ``paper`` preset is the paper's gains with the
+    descent its text describes; ``"gradient"`` stays selectable for comparison.
+
+    The discretisation settings (``error_lpf_tau_s`` and below) are not in the paper, which says
+    only "forward-Euler updates, clamp angle and speed increments, and low-pass filter the error
+    terms"; they were chosen by ``bronchovo bench observer`` (see :class:`HighGainObserver`).
+    """
 
     alpha_o: float = 15.0  # orientation gain, 1/s
     alpha_p: float = 8.0  # position (cross-track) gain, 1/s
@@ -81,7 +64,7 @@ class ObserverGains:
     max_angle_step_rad: float = 0.2  # clamp on |delta phi|, |delta theta| per substep
     max_speed_step_mm_s: float = 5.0  # clamp on |delta v_hat| per substep
     max_gap_substeps: int = 40  # a gap longer than this many dt is integrated as only this long
-    # The descent on the sphere (module doc): the angle gradient has a pole where every run starts.
+    # The descent on the sphere (class doc): the angle gradient has a pole where every run starts.
     orientation_law: OrientationLaw = "geodesic"
 
     def __post_init__(self) -> None:
@@ -156,6 +139,21 @@ def _unit3(v) -> tuple[float, float, float]:
 
 class HighGainObserver:
     """``update(t, p_m=None, d_m=None, v_tilde=None) -> ObserverState``; one call per frame.
+
+    It fuses a drifting VO position ``p_m`` (mm, world frame), a vanishing-point forward
+    direction ``d_m`` (unit, world frame) and a scaled looming speed cue ``v_tilde ~ kappa v``
+    into the tip state: position ``p_hat``, forward angles ``(phi, theta)`` of
+    ``d_hat = [cos th, sin th cos ph, sin th sin ph]``, insertion speed ``v_hat`` (mm/s) and the
+    cue's unknown scale ``kappa_hat``. Any measurement may be absent on a step; its innovation is
+    then skipped.
+
+    Discretisation (the paper: "forward-Euler updates, clamp angle and speed increments, and
+    low-pass filter the error terms"): each step integrates the laws over the time since the
+    previous step (at most ``max_gap_substeps`` dt of it; a repeated stamp integrates nothing) in
+    Euler substeps of at most the nominal ``dt``; ``e_p``, the orientation error and ``r_v`` pass
+    through a first-order low-pass of time constant ``error_lpf_tau_s``; the angle and speed
+    increments of a substep are clamped. The paper gives none of these numbers; they are in
+    :class:`ObserverGains`, chosen by ``bronchovo bench observer``.
 
     The first call with a ``d_m`` initialises the angles from it (the paper's
     ``theta = arccos d_x``, ``phi = atan2(d_z, d_y)``); until then the

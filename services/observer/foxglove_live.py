@@ -2,10 +2,6 @@
 happen by foxglove-sdk's WebSocket server, so that a Foxglove user sees in a running procedure what
 they see in a recording, on the same topics and schemas (docs/foxglove_layout.json lays them out).
 
-The server keeps at most ``BACKLOG`` messages per client and drops the oldest beyond it: a slow
-client sees gaps, never a stall of the observer. The airway map's scene is logged again every
-``SCENE_EVERY_S``, so that a client that connects later gets it too.
-
 Display only: the truth is shown when a source publishes it (the simulator), and goes nowhere else.
 """
 
@@ -32,7 +28,12 @@ class FoxgloveCounters:
 
 
 class FoxgloveLive:
-    """``update(message)`` logs its Foxglove views on the live server; ``close()`` stops it."""
+    """``update(message)`` logs its Foxglove views on the live server; ``close()`` stops it.
+
+    The server keeps at most ``BACKLOG`` messages per client and drops the oldest beyond it: a slow
+    client sees gaps, never a stall of the observer. The airway map's scene is logged again every
+    ``SCENE_EVERY_S``, so that a client that connects later gets it too.
+    """
 
     NAME = "foxglove"
     STREAMS = STREAMS

@@ -1,21 +1,7 @@
 """What the live page shows, kept by the observer: the newest frame as JPEG, with the lumens and the
 vanishing point of the same frame and the newest fused state, for any number of web clients.
 
-The feed is latest-only. A client is sent the newest frame whenever it is ready for one, so a slow
-client sees fewer frames rather than older ones, and it never holds up the observer: the bus thread
-only replaces a reference and wakes the waiting clients (``LiveCounters.skipped`` counts the frames
-a client never got, and ``/health`` shows it). JPEG frames are passed on as they arrived, so the
-observer decodes no image; a BGR8 frame is encoded when it is first sent, once for every client, so
-frames nobody is sent (no page open, or a slow one) cost no encoding.
-
-"Newest" is the newest frame whose lumens and heading have come: the detector and the depth
-service are a few tens of ms behind the frame, and boxes drawn on a frame they are not of would
-mislead. A frame waits for them only while it is among the last ``FRAME_MEMORY``; with no detector
-or depth service running, frames go out with what there is.
-
-Each message to a client is one binary WebSocket message: a 4-byte big-endian length, a JSON header
-of that length (seq, stamp_ns, size, lumen boxes with their SORT ids, the vanishing point in px, the
-newest fused state as ``GET /pose`` gives it), then the JPEG bytes.
+:class:`LiveFeed` keeps it; how a client is fed, and what each message holds, is on the class.
 """
 
 from __future__ import annotations
@@ -98,7 +84,15 @@ def _json_scalar(value):
 
 class LiveFeed:
     """``update(message)`` from the bus thread; ``packet()`` and ``wait_newer()`` from the web
-    server's event loop."""
+    server's event loop.
+
+    The feed is latest-only. A client is sent the newest frame whenever it is ready for one, so a slow
+    client sees fewer frames rather than older ones, and it never holds up the observer: the bus thread
+    only replaces a reference and wakes the waiting clients (``LiveCounters.skipped`` counts the frames
+    a client never got, and ``/health`` shows it). JPEG frames are passed on as they arrived, so the
+    observer decodes no image; a BGR8 frame is encoded when it is first sent, once for every client, so
+    frames nobody is sent (no page open, or a slow one) cost no encoding.
+    """
 
     NAME = "live"
     # The VO's pose and the truth (a simulator's) are drawn beside the fused one; nothing else.
@@ -185,7 +179,13 @@ class LiveFeed:
     # --- the web side ---------------------------------------------------------------------------
 
     def newest(self) -> LiveFrame | None:
-        """The newest recent frame with its lumens and heading, else with its lumens, else any."""
+        """The newest recent frame with its lumens and heading, else with its lumens, else any.
+
+        "Newest" is the newest frame whose lumens and heading have come: the detector and the depth
+        service are a few tens of ms behind the frame, and boxes drawn on a frame they are not of would
+        mislead. A frame waits for them only while it is among the last ``FRAME_MEMORY``; with no detector
+        or depth service running, frames go out with what there is.
+        """
         with self._lock:
             for ready in (
                 lambda f: f.key in self._lumens and f.key in self._vp,
@@ -198,7 +198,12 @@ class LiveFeed:
             return None
 
     def packet(self, frame: LiveFrame) -> bytes:
-        """The frame as one WebSocket message: length, JSON header, JPEG (empty if it would not encode)."""
+        """The frame as one WebSocket message: length, JSON header, JPEG (empty if it would not encode).
+
+        Each message to a client is one binary WebSocket message: a 4-byte big-endian length, a JSON header
+        of that length (seq, stamp_ns, size, lumen boxes with their SORT ids, the vanishing point in px, the
+        newest fused state as ``GET /pose`` gives it), then the JPEG bytes.
+        """
         jpeg = self._jpeg(frame) or b""
         with self._lock:
             header = {

@@ -1,69 +1,9 @@
 """The map-aided estimator: where the tip is in the pre-operative airway map, as a particle filter.
 
 A pure core (numpy and scipy only) in the pattern of :mod:`services.observer.estimator`:
-``MapLocaliser.update(t_s, T_world_cam_vo, d_cam, rays_cam, track_ids, ray_weights,
-speed_mm_s, vo_inliers) -> MapEstimate`` once per frame. It never sees the truth: its inputs are
-the VO's pose (drifting, unknown scale), the vanishing-point heading and the lumens'
-rays of the same frame, and the looming cue's metric insertion speed.
-
-Hypotheses (PANS-style, Tian et al. 2024). Each particle is a tip
-
-- on a branch ``b`` at arc length ``s`` (mm) along its centreline, moving at
-  ``v`` (mm/s, along the airway; kept so that a blackout spreads the cloud as
-  the operator's speed would, not as a random walk);
-- off the centreline by ``o`` (mm, map frame, perpendicular to the local tangent);
-- with its own registration ``R_map_world``, the rotation from the VO's world to
-  the map. The camera's orientation in the map is ``R_map_world R_world_cam(VO)``,
-  so the VO's frame-to-frame rotation carries each hypothesis exactly and its
-  drift (and the roll about the trachea that nobody knows at the start) is what
-  the particles' spread of ``R_map_world`` covers.
-
-Motion. By the looming speed (the VO's translation has no metric scale), divided by each
-particle's own scale ``kappa`` of the cue (the depth network's scale is off by 0.6x to 1.7x
-on the sim; the map's carinas observe it), along the particle's camera axis in the map (the
-tip moves along its axis, the paper's ``p' = v d``; the VO's translation direction, rotated by
-``R_map_world``, is the ``motion_direction="vo"`` option and was noisier). The part across the
-airway moves ``o``. When the looming cue is missing each particle's speed relaxes toward the
-cue's recent mean (``speed_memory_s``). Past the point where a branch's children start (before
-its end, as in a CT's centreline) a particle goes into one of its children, drawn
-with a probability that favours the child whose direction the measured heading points
-along, so the cloud splits over the children and the measurements decide; backing out
-of a branch's start it goes back to the parent. A particle in a child that has not yet
-passed its parent's end is reported in the parent.
-
-Weights, each a robust likelihood (a floor, so one wrong detection never wipes out
-the truth):
-
-(a) the heading: the measured vanishing direction, rotated into the map with the
-    particle's orientation, against the direction the particle would see: its
-    branch's far end, or, near a bifurcation, the weighted mean of the children's
-    openings that the measured rays are read as (the heading is the same mean of the
-    rays, so a missed opening must not pull the prediction). This anchors the
-    orientation the VO lets drift;
-(b) the lumens: each measured ray against the nearest predicted opening, and their
-    number against the number predicted (two children near a carina, one far lumen
-    in mid-branch); a track id that the filter has tied to one child (while both
-    openings were seen, the consensus matched it) votes for that child once the
-    scope is in it: the child entered is the one whose lumen the scope went into;
-(c) the wall: a hypothesis outside the lumen is pushed back to the wall, as the real
-    wall stops the real tip.
-
-Relocalisation: when no measurement has come for ``blind_after_s``, the particles
-coast on their own speeds (so they spread), and when measurements come back a share
-of them is re-drawn around the last confident estimate and along its neighbouring
-branches (parent, siblings, children, grandchildren); the same happens when the
-measurements fit the particles much worse than they have been fitting (the
-short-term mean likelihood falls well below the long-term one, as in augmented MCL).
-
-Breathing moves the airway and the tip together, so the camera's view of the airway
-does not change with it; the map (the CT, one breath-hold) does not move. Scored in
-the map frame, there is nothing to undo; the likelihood widths (rays to within about
-8 degrees, the wall a soft limit) leave room for a map that differs from the airway
-by a few mm, as a deformed airway does.
-
-Conventions: mm, rad, s; the camera is OpenCV's (z forward); ``T_map_cam`` maps
-camera coordinates into the map; the VO's world is the paper's frame, x along the
-scope at the start (``VoPose.T_world_cam``).
+:class:`MapLocaliser` (``update(...) -> MapEstimate`` once per frame) and its tunables,
+:class:`MapLocaliserConfig` (see docs/decisions.md, "Map localiser: each particle its own cue scale,
+moved along its camera axis").
 """
 
 from __future__ import annotations
@@ -562,7 +502,72 @@ def _rng_from_state(d: dict) -> np.random.Generator:
 
 
 class MapLocaliser:
-    """``update(...) -> MapEstimate`` once per frame: a particle filter over the airway map (module doc)."""
+    """``update(...) -> MapEstimate`` once per frame: a particle filter over the airway map.
+
+    ``update(t_s, T_world_cam_vo, d_cam, rays_cam, track_ids, ray_weights, speed_mm_s, vo_inliers)``
+    never sees the truth: its inputs are the VO's pose (drifting, unknown scale), the
+    vanishing-point heading and the lumens' rays of the same frame, and the looming cue's metric
+    insertion speed.
+
+    Hypotheses (PANS-style, Tian et al. 2024). Each particle is a tip
+
+    - on a branch ``b`` at arc length ``s`` (mm) along its centreline, moving at
+      ``v`` (mm/s, along the airway; kept so that a blackout spreads the cloud as
+      the operator's speed would, not as a random walk);
+    - off the centreline by ``o`` (mm, map frame, perpendicular to the local tangent);
+    - with its own registration ``R_map_world``, the rotation from the VO's world to
+      the map. The camera's orientation in the map is ``R_map_world R_world_cam(VO)``,
+      so the VO's frame-to-frame rotation carries each hypothesis exactly and its
+      drift (and the roll about the trachea that nobody knows at the start) is what
+      the particles' spread of ``R_map_world`` covers.
+
+    Motion. By the looming speed (the VO's translation has no metric scale), divided by each
+    particle's own scale ``kappa`` of the cue (the depth network's scale is off, see
+    ``kappa_sigma_log``; the map's carinas observe it), along the particle's camera axis in the map
+    (the tip moves along its axis, the paper's ``p' = v d``; the VO's translation direction, rotated
+    by ``R_map_world``, is the ``motion_direction="vo"`` option and was noisier). The part across the
+    airway moves ``o``. When the looming cue is missing each particle's speed relaxes toward the
+    cue's recent mean (``speed_memory_s``). Past the point where a branch's children start (before
+    its end, as in a CT's centreline) a particle goes into one of its children, drawn
+    with a probability that favours the child whose direction the measured heading points
+    along, so the cloud splits over the children and the measurements decide; backing out
+    of a branch's start it goes back to the parent. A particle in a child that has not yet
+    passed its parent's end is reported in the parent.
+
+    Weights, each a robust likelihood (a floor, so one wrong detection never wipes out
+    the truth):
+
+    (a) the heading: the measured vanishing direction, rotated into the map with the
+        particle's orientation, against the direction the particle would see: its
+        branch's far end, or, near a bifurcation, the weighted mean of the children's
+        openings that the measured rays are read as (the heading is the same mean of the
+        rays, so a missed opening must not pull the prediction). This anchors the
+        orientation the VO lets drift;
+    (b) the lumens: each measured ray against the nearest predicted opening, and their
+        number against the number predicted (two children near a carina, one far lumen
+        in mid-branch); a track id that the filter has tied to one child (while both
+        openings were seen, the consensus matched it) votes for that child once the
+        scope is in it: the child entered is the one whose lumen the scope went into;
+    (c) the wall: a hypothesis outside the lumen is pushed back to the wall, as the real
+        wall stops the real tip.
+
+    Relocalisation: when no measurement has come for ``blind_after_s``, the particles
+    coast on their own speeds (so they spread), and when measurements come back a share
+    of them is re-drawn around the last confident estimate and along its neighbouring
+    branches (parent, siblings, children, grandchildren); the same happens when the
+    measurements fit the particles much worse than they have been fitting (the
+    short-term mean likelihood falls well below the long-term one, as in augmented MCL).
+
+    Breathing moves the airway and the tip together, so the camera's view of the airway
+    does not change with it; the map (the CT, one breath-hold) does not move. Scored in
+    the map frame, there is nothing to undo; the likelihood widths (rays to within about
+    8 degrees, the wall a soft limit) leave room for a map that differs from the airway
+    by a few mm, as a deformed airway does.
+
+    Conventions: mm, rad, s; the camera is OpenCV's (z forward); ``T_map_cam`` maps
+    camera coordinates into the map; the VO's world is the paper's frame, x along the
+    scope at the start (``VoPose.T_world_cam``).
+    """
 
     def __init__(
         self,
@@ -1064,7 +1069,7 @@ class MapLocaliser:
         c, n, rng = self.config, self.config.n_particles, self.rng
         w = np.exp(self.logw)
         # Groups: branch x the half of the roll (about the registration's x axis) the particle holds,
-        # so both mirror-image readings of a symmetric carina live on (see the module doc).
+        # so both mirror-image readings of a symmetric carina live on (see the class doc).
         R_rel = np.einsum("ji,njk->nik", self.registration.T_map_world[:3, :3], self.R)
         half = (np.abs(np.arctan2(R_rel[:, 2, 1], R_rel[:, 1, 1])) > math.pi / 2).astype(np.int64)
         if not c.group_by_roll:

@@ -1,25 +1,7 @@
 """From a video processor's frame to the scope's image: crop, deinterlace, undistort, field of view, mask.
 
-What a capture device delivers is not what the stages need. In order, per frame:
-
-1. ``--roi X,Y,W,H``: the part of the frame that holds the processor's output (a side-by-side
-   recording, a capture card that adds a border);
-2. deinterlacing, for PAL/NTSC sources whose two fields were taken 20 ms apart (combing on motion);
-3. undistortion, when the intrinsics carry distortion coefficients: every stage then sees a pinhole
-   image with the published K (one remap here instead of a distortion model in each stage);
-4. the field of view (``--fov auto|none|FILE``): found from the first frames, the frame cropped to
-   its bounding box, the intrinsics shifted with the crop; a view with more valid pixels than
-   ``--max-side`` squared (a 1080p processor's view is ~1000 px across) is scaled down, the
-   intrinsics with it;
-5. the overlays: burnt-in graphics on the image, found as static pixels while the scene moves.
-
-The result is the image, its K, the crop in pixels of the frame as received (``roi_xywh``; after
-undistortion, whose output has the received size) and the valid-pixel mask, which the Frame carries
-to every stage. ``auto`` finds the field of view from the first ``warmup_frames`` frames: a file's
-are read ahead (:meth:`FramePrep.prime`); a camera's are held (a fraction of a second), then
-released in order, each with its own capture stamp.
-The field of view is found again when the frame size changes, or when the black around it lights
-up (another processor, another layout).
+What a capture device delivers is not what the stages need; :class:`FramePrep` makes one into
+the other, step by step.
 """
 
 from __future__ import annotations
@@ -125,6 +107,27 @@ class FramePrep:
     ``intrinsics`` are the camera's at the size after ``--roi`` (None: a typical scope, placed on
     the field of view's crop). ``token`` is the caller's (its stamp and truth), handed back with
     the image; while the field of view is being found, frames are held and come back later.
+
+    In order, per frame:
+
+    1. ``--roi X,Y,W,H``: the part of the frame that holds the processor's output (a side-by-side
+       recording, a capture card that adds a border);
+    2. deinterlacing, for PAL/NTSC sources whose two fields were taken 20 ms apart (combing on motion);
+    3. undistortion, when the intrinsics carry distortion coefficients: every stage then sees a pinhole
+       image with the published K (one remap here instead of a distortion model in each stage);
+    4. the field of view (``--fov auto|none|FILE``): found from the first frames, the frame cropped to
+       its bounding box, the intrinsics shifted with the crop; a view with more valid pixels than
+       ``--max-side`` squared (a 1080p processor's view is ~1000 px across) is scaled down, the
+       intrinsics with it;
+    5. the overlays: burnt-in graphics on the image, found as static pixels while the scene moves.
+
+    The result is the image, its K, the crop in pixels of the frame as received (``roi_xywh``; after
+    undistortion, whose output has the received size) and the valid-pixel mask, which the Frame carries
+    to every stage. ``auto`` finds the field of view from the first ``warmup_frames`` frames: a file's
+    are read ahead (:meth:`FramePrep.prime`); a camera's are held (a fraction of a second), then
+    released in order, each with its own capture stamp.
+    The field of view is found again when the frame size changes, or when the black around it lights
+    up (another processor, another layout).
     """
 
     def __init__(self, config: FramePrepConfig) -> None:

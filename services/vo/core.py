@@ -1,35 +1,6 @@
 """The VO service's pure steps: a frame gives a VO pose and a looming cue; depth maps are kept to help both.
 
-Depth maps come from the depth service a few frames late, so neither step
-waits for one: the VO (which scales its map by depth) and the looming cue
-(which needs the depth of the earlier frame of its pair) each use the newest
-depth map at or before the previous frame's seq, if it is at most
-``DEPTH_LAG`` frames older; otherwise they do without. Never the current
-frame's own map: whether it has arrived is a matter of timing, and the same
-frames must give the same poses live and offline. A depth map of another size
-than the frames is not used (``depth_size_mismatch``).
-
-Frames out of order (each counted in :class:`VoCounters`). The service
-publishes one pose per frame it is handed, so a frame that is not stepped
-still gets one:
-
-- a *duplicate* (the seq and stamp of the last frame) is not stepped again:
-  its pose is the last one, republished, with no looming cue;
-- a *late* frame (an older seq of this run) is not stepped, since the map has
-  moved on: its pose is the current one, ``lost`` (no estimate for that frame);
-- a frame far from the run (more than ``RESTART_SEQS`` seqs either way), or at
-  an older seq but stamped later (a restarted source), is *held* like a late
-  one. If the next frame continues from it, a new run has begun: behind, the
-  VO and the looming cue start over at the origin (``restarts``); ahead, the
-  VO starts a new map where it is and the cue a new pair (``jumps``); if not,
-  the held frame was ``stale``. One stray frame
-  therefore costs nothing, and a restarted source one frame;
-- a newer frame stamped at or before the last one (``stamp_backwards``) is
-  stepped, but gives no looming cue: its dt, the stamp difference, is not > 0.
-
-An estimate that is not finite or not a rigid pose, or a looming cue that is
-not finite, is not published (``invalid``): the VO starts a new map at its
-last good pose, and the cue is published as not valid.
+Which depth map each step uses, and what happens to frames out of order: see :class:`VoCore`.
 """
 
 from __future__ import annotations
@@ -82,7 +53,39 @@ class VoCounters:
 
 
 class VoCore:
-    """``update_frame(frame) -> (VoPose, Looming | None)``; ``update_depth(depth)`` keeps it for later."""
+    """``update_frame(frame) -> (VoPose, Looming | None)``; ``update_depth(depth)`` keeps it for later.
+
+    Depth maps come from the depth service a few frames late, so neither step
+    waits for one: the VO (which scales its map by depth) and the looming cue
+    (which needs the depth of the earlier frame of its pair) each use the newest
+    depth map at or before the previous frame's seq, if it is at most
+    ``DEPTH_LAG`` frames older; otherwise they do without. Never the current
+    frame's own map: whether it has arrived is a matter of timing, and the same
+    frames must give the same poses live and offline. A depth map of another size
+    than the frames is not used (``depth_size_mismatch``).
+
+    Frames out of order (each counted in :class:`VoCounters`). The service
+    publishes one pose per frame it is handed, so a frame that is not stepped
+    still gets one:
+
+    - a *duplicate* (the seq and stamp of the last frame) is not stepped again:
+      its pose is the last one, republished, with no looming cue;
+    - a *late* frame (an older seq of this run) is not stepped, since the map has
+      moved on: its pose is the current one, ``lost`` (no estimate for that frame);
+    - a frame far from the run (more than ``RESTART_SEQS`` seqs either way), or at
+      an older seq but stamped later (a restarted source), is *held* like a late
+      one. If the next frame continues from it, a new run has begun: behind, the
+      VO and the looming cue start over at the origin (``restarts``); ahead, the
+      VO starts a new map where it is and the cue a new pair (``jumps``); if not,
+      the held frame was ``stale``. One stray frame
+      therefore costs nothing, and a restarted source one frame;
+    - a newer frame stamped at or before the last one (``stamp_backwards``) is
+      stepped, but gives no looming cue: its dt, the stamp difference, is not > 0.
+
+    An estimate that is not finite or not a rigid pose, or a looming cue that is
+    not finite, is not published (``invalid``): the VO starts a new map at its
+    last good pose, and the cue is published as not valid.
+    """
 
     def __init__(
         self,

@@ -1,19 +1,8 @@
 """Feature backends of the VO: find a keyframe's features again in a later frame.
 
-Every backend has the same two calls. ``match(gray)`` finds the current
-reference (keyframe) features in ``gray`` and returns which reference feature
-went where; ``promote()`` makes the frame of the last ``match`` the new
-reference, with the matched features first and in match order, so a caller can
-carry per-feature state (3D points) across keyframes by position.
-
-- ``orb``: ORB (FAST + rBRIEF), Hamming brute force with Lowe's ratio test, as
-  ORB-SLAM2 matches;
-- ``sift``: SIFT with L2 brute force and the ratio test;
-- ``flow``: Shi-Tomasi corners tracked frame to frame by pyramidal KLT, with a
-  forward-backward check; each promotion tops the set up with new corners.
-
-A learned matcher (LoFTR, as the paper's VO uses) is not offered: its weights
-cannot be downloaded here, and a matcher without trained weights would be a fake.
+:func:`make_matcher` gives one by name (``orb``, ``sift`` or ``flow``). A learned matcher (LoFTR, as
+the paper's VO uses) is not offered: its weights cannot be downloaded here, and a matcher without
+trained weights would be a fake.
 """
 
 from __future__ import annotations
@@ -255,6 +244,20 @@ class FlowMatcher:
 
 
 def make_matcher(backend: str) -> DescriptorMatcher | FlowMatcher:
+    """The feature backend of that name.
+
+    Every backend has the same two calls. ``match(gray)`` finds the current
+    reference (keyframe) features in ``gray`` and returns which reference feature
+    went where; ``promote()`` makes the frame of the last ``match`` the new
+    reference, with the matched features first and in match order, so a caller can
+    carry per-feature state (3D points) across keyframes by position.
+
+    - ``orb``: ORB (FAST + rBRIEF), Hamming brute force with Lowe's ratio test, as
+      ORB-SLAM2 matches;
+    - ``sift``: SIFT with L2 brute force and the ratio test;
+    - ``flow``: Shi-Tomasi corners tracked frame to frame by pyramidal KLT, with a
+      forward-backward check; each promotion tops the set up with new corners.
+    """
     if backend == "flow":
         return FlowMatcher()
     if backend in ("orb", "sift"):

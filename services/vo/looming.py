@@ -1,35 +1,8 @@
 """Looming: the insertion-speed cue from the radial expansion of features (the paper's orientation section).
 
-A feature at radial distance ``rho`` from the principal point, on a camera
-that translates along its optical axis at ``v_z``, moves outward at
-``rho_dot = rho * v_z / Z`` (Z its depth). The paper writes ``rho_dot ~ v_z / Z``
-and takes the median ``rho_dot`` over tracked features as its scaled speed
-cue; that is :attr:`LoomingCue.rho_dot_median` (px/s, > 0 on insertion). The
-factor ``rho`` it drops depends on where the features happen to lie, so two
-better-normalised cues are kept beside it:
-
-- ``rho_rate_median``: median of ``rho_dot / rho`` = ``v_z / Z`` (1/s), free of
-  the feature layout but still scaled by the unknown depth;
-- ``speed_mm_s``: ``v_z`` (mm/s), the depth-aware cue, with the depth Z0 of each
-  feature read from the depth service's map of the earlier frame; None without one.
-  By default (``speed_model="translation"``) it is the ``t_z`` of a robust fit of the
-  camera's whole translation to every feature's derotated flow (see
-  :meth:`LoomingEstimator._translation_speed`): close to a wall the sideways motion
-  makes radial flow of its own, which a model of pure insertion reads as speed.
-  ``speed_model="radial"`` is that model: the median of ``rho_dot * Z0 / rho1``, exact
-  for pure insertion (``rho_dot * Z0 / rho0`` would read ``v_z * Z0 / Z1``). (A plain
-  least-squares fit of the motion field was tried first and tracked speed far worse,
-  r 0.25 against 0.89 on seed 0: features whose depth is wrong pull it; the robust
-  loss, like the median, discounts them.)
-
-All three come out better when the camera's rotation between the frames is
-removed first: rotation adds flow with a radial part that has nothing to do
-with insertion, and the operator's tremor makes plenty. With a depth map the
-rotation comes from PnP on the back-projected features (see
-``_rotation_from_depth``); without one, from the VO's poses if the caller
-passes them; otherwise the flow is used as it is.
-
-``bronchovo bench vo`` measures how well each tracks the true insertion speed.
+:class:`LoomingEstimator` gives a :class:`LoomingCue` per frame pair; ``bronchovo bench vo`` measures
+how well each of its cues tracks the true insertion speed (see docs/decisions.md, "Looming speed: a
+robust fit of the camera's translation").
 """
 
 from __future__ import annotations
@@ -47,6 +20,28 @@ from shared.fov import on_valid_pixels
 
 @dataclasses.dataclass(frozen=True)
 class LoomingCue:
+    """The speed cues between two frames.
+
+    A feature at radial distance ``rho`` from the principal point, on a camera
+    that translates along its optical axis at ``v_z``, moves outward at
+    ``rho_dot = rho * v_z / Z`` (Z its depth). The paper writes ``rho_dot ~ v_z / Z``
+    and takes the median ``rho_dot`` over tracked features as its scaled speed
+    cue; that is ``rho_dot_median`` (px/s, > 0 on insertion). The
+    factor ``rho`` it drops depends on where the features happen to lie, so two
+    better-normalised cues are kept beside it:
+
+    - ``rho_rate_median``: median of ``rho_dot / rho`` = ``v_z / Z`` (1/s), free of
+      the feature layout but still scaled by the unknown depth;
+    - ``speed_mm_s``: ``v_z`` (mm/s), the depth-aware cue, with the depth Z0 of each
+      feature read from the depth service's map of the earlier frame; None without one.
+      By default (``speed_model="translation"``) it is the ``t_z`` of a robust fit of the
+      camera's whole translation to every feature's derotated flow (see
+      :meth:`LoomingEstimator._translation_speed`): close to a wall the sideways motion
+      makes radial flow of its own, which a model of pure insertion reads as speed.
+      ``speed_model="radial"`` is that model: the median of ``rho_dot * Z0 / rho1``, exact
+      for pure insertion (``rho_dot * Z0 / rho0`` would read ``v_z * Z0 / Z1``).
+    """
+
     rho_dot_median: float  # px/s
     rho_rate_median: float  # 1/s
     speed_mm_s: float | None
@@ -99,6 +94,13 @@ class LoomingConfig:
 
 class LoomingEstimator:
     """``update(gray, t_s, depth_mm=None) -> LoomingCue | None``: the cue between this frame and the last.
+
+    All three cues come out better when the camera's rotation between the frames is
+    removed first: rotation adds flow with a radial part that has nothing to do
+    with insertion, and the operator's tremor makes plenty. With a depth map the
+    rotation comes from PnP on the back-projected features (see
+    ``_rotation_from_depth``); without one, from the VO's poses if the caller
+    passes them; otherwise the flow is used as it is.
 
     ``depth_mm`` is the depth map of the *previous* frame (where the features were found), if known.
     ``tracks``, features already tracked from the previous frame to this one on this same local

@@ -3,25 +3,7 @@
 The scope passes the same carinas again and again: it backs out of a leaf
 along the airway it came in by, looking the same way, and advances again past
 the carina it backed out to. The VO knows none of this, so its drift grows
-with the path. The loop closer keeps the VO's *raw* poses and publishes
-corrected ones:
-
-- every ``place_every_s``, once the VO has moved ``place_every_mm`` or turned
-  ``place_every_deg`` since the last place, the frame becomes a place: a node
-  of the pose graph at its raw pose, linked to the previous place by the VO's
-  relative pose (an *odometry* edge, its sigma growing with the step; across
-  a VO loss, where the VO only holds its pose, a loose one);
-- each new place is recognised against the places at least ``min_age_s``
-  older (:mod:`services.vo.places`); a recognition adds a *loop* edge, the
-  measured pose of the new place in the old one;
-- the graph (:mod:`services.vo.pose_graph`) is solved after each loop edge,
-  and the correction ``C = T_solved(newest) T_raw(newest)^-1`` is applied to
-  every pose from then on: ``T_published = C T_raw``. Causal: a pose is
-  corrected by what came before it only, and the poses already published
-  stay as they were.
-
-Only the published pose changes; the VO's own map and its raw poses are left
-alone, so a closure cannot break its tracking.
+with the path; :class:`LoopCloser` corrects the poses it publishes by the revisits it recognises.
 """
 
 from __future__ import annotations
@@ -88,7 +70,27 @@ class LoopCounters:
 
 
 class LoopCloser:
-    """``correct(seq, t_s, gray, T_world_cam_raw, tracking) -> T_world_cam``; ``add_depth(seq, depth)``."""
+    """``correct(seq, t_s, gray, T_world_cam_raw, tracking) -> T_world_cam``; ``add_depth(seq, depth)``.
+
+    It keeps the VO's *raw* poses and publishes corrected ones:
+
+    - every ``place_every_s``, once the VO has moved ``place_every_mm`` or turned
+      ``place_every_deg`` since the last place, the frame becomes a place: a node
+      of the pose graph at its raw pose, linked to the previous place by the VO's
+      relative pose (an *odometry* edge, its sigma growing with the step; across
+      a VO loss, where the VO only holds its pose, a loose one);
+    - each new place is recognised against the places at least ``min_age_s``
+      older (:mod:`services.vo.places`); a recognition adds a *loop* edge, the
+      measured pose of the new place in the old one;
+    - the graph (:mod:`services.vo.pose_graph`) is solved after each loop edge,
+      and the correction ``C = T_solved(newest) T_raw(newest)^-1`` is applied to
+      every pose from then on: ``T_published = C T_raw``. Causal: a pose is
+      corrected by what came before it only, and the poses already published
+      stay as they were.
+
+    Only the published pose changes; the VO's own map and its raw poses are left
+    alone, so a closure cannot break its tracking.
+    """
 
     def __init__(self, K: np.ndarray, config: LoopConfig | None = None) -> None:
         self.config = config or LoopConfig()

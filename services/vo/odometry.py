@@ -1,28 +1,5 @@
 """Monocular keyframe VO: essential matrix to start a map, PnP against it to track, triangulation to grow it.
 
-One map lives from an initialisation to a loss. Initialisation waits until the
-features of the first keyframe have moved far enough (``init_parallax_px``),
-then takes the relative pose from an essential matrix (RANSAC) and
-``recoverPose`` and triangulates the inliers. Every later frame is located by
-PnP (RANSAC) against those 3D points, so its translation has the map's scale
-and no per-frame scale has to be guessed. When the features have moved
-``keyframe_parallax_px`` from the keyframe, or PnP is down to
-``keyframe_min_inliers`` with at least ``init_parallax_px`` of parallax to
-triangulate from, the frame becomes the next keyframe: the points that are still
-inliers are carried over and new ones are triangulated between the two
-keyframe poses, in the same scale.
-
-Scale: a monocular map has none of its own. With a depth map of the frame
-(the depth service's estimate, never the truth; in the service, the newest one
-at most a few frames old, so insertion biases it by a percent or so) the first map is scaled so the
-triangulated depths match it, which puts the trajectory in millimetres; without
-one the first baseline is the unit. At each keyframe the map is pulled towards the
-depth map's scale again (``depth_scale_gain`` of the way, in log scale:
-triangulation alone lets the scale random-walk, and it runs away where the
-airway is long and the features far). After a loss, a new map starts at the last
-good pose, scaled by depth again or, failing that, by the last map's mean
-keyframe baseline, so the trajectory stays continuous.
-
 The world frame is the paper's: the first camera's body frame, x forward
 (``T_world_cam0 = [R_BODY_CAM | 0]``).
 """
@@ -96,7 +73,31 @@ def _pose_from_rt(R: np.ndarray, t: np.ndarray) -> np.ndarray:
 
 
 class MonocularVO:
-    """``update(gray, depth_mm=None) -> VoEstimate``, one call per frame."""
+    """``update(gray, depth_mm=None) -> VoEstimate``, one call per frame.
+
+    One map lives from an initialisation to a loss. Initialisation waits until the
+    features of the first keyframe have moved far enough (``init_parallax_px``),
+    then takes the relative pose from an essential matrix (RANSAC) and
+    ``recoverPose`` and triangulates the inliers. Every later frame is located by
+    PnP (RANSAC) against those 3D points, so its translation has the map's scale
+    and no per-frame scale has to be guessed. When the features have moved
+    ``keyframe_parallax_px`` from the keyframe, or PnP is down to
+    ``keyframe_min_inliers`` with at least ``init_parallax_px`` of parallax to
+    triangulate from, the frame becomes the next keyframe: the points that are still
+    inliers are carried over and new ones are triangulated between the two
+    keyframe poses, in the same scale.
+
+    Scale: a monocular map has none of its own. With a depth map of the frame
+    (the depth service's estimate, never the truth; in the service, the newest one
+    at most a few frames old, so insertion biases it by a percent or so) the first map is scaled so the
+    triangulated depths match it, which puts the trajectory in millimetres; without
+    one the first baseline is the unit. At each keyframe the map is pulled towards the
+    depth map's scale again (``depth_scale_gain`` of the way, in log scale:
+    triangulation alone lets the scale random-walk, and it runs away where the
+    airway is long and the features far). After a loss, a new map starts at the last
+    good pose, scaled by depth again or, failing that, by the last map's mean
+    keyframe baseline, so the trajectory stays continuous.
+    """
 
     def __init__(
         self, K: np.ndarray, config: VoConfig | None = None, T_world_start: np.ndarray | None = None

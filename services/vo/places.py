@@ -1,30 +1,7 @@
 """Place recognition for loop closure: has the scope been here before, and where was it then?
 
-A *place* is a keyframe kept for good: a small thumbnail of the frame (its
-global descriptor), its corners on the image's local contrast, and, once its
-own depth map arrives, their 3D points in its camera. A query frame is
-compared with the older places in two steps:
-
-1. **Shortlist** by the thumbnail (16x16 grey, zero mean, unit norm; the dot
-   product). At this size it sees the lumens' layout and the shading, not the
-   texture: two views of one carina from nearly one pose look alike, and a
-   carina of another airway usually does not.
-2. **Verify** each shortlisted place geometrically: its corners are tracked
-   into the query by pyramidal KLT (forward-backward checked) and the query's
-   pose against the place's 3D points is found by PnP with RANSAC. A place is
-   recognised when at least ``min_inliers`` points agree, within
-   ``max_offset_mm`` and ``max_turn_deg`` of the place (a revisit is near and
-   looks the same way; a larger offset would be a match across the airway).
-
-Why KLT rather than descriptors: on the simulator's smooth, vessel-textured walls SIFT found 13
-ratio-test matches between two views 0.5 mm and 2 degrees apart, and no revisit of seed 100 reached
-15 PnP inliers; KLT on local contrast closed 15 of the 24 revisiting keyframes of one retraction,
-and of 1,500 random pairs of views more than 15 mm apart none reached 20 inliers (experiments on
-tuning seed 100, in the issue note). Its limit is the same as its strength: it only recognises
-views taken from nearly the same pose, which is what a retraction and a re-advance give.
-
-No learned weights: a global descriptor network (NetVLAD and its kin) would have to be trained on
-the simulator, and a thumbnail shortlist with a geometric check is what the verification needs.
+:class:`PlaceRecognizer` makes places (:class:`Place`) of frames and recognises a query among them
+(see docs/decisions.md, "Place recognition: KLT on local contrast, not descriptors").
 """
 
 from __future__ import annotations
@@ -54,6 +31,10 @@ class PlaceConfig:
 
 @dataclasses.dataclass(eq=False)  # a place is itself: two with the same arrays are still two places
 class Place:
+    """A keyframe kept for good: a small thumbnail of the frame (its global descriptor), its corners
+    on the image's local contrast, and, once its own depth map arrives, their 3D points in its camera.
+    """
+
     seq: int
     t_s: float
     thumbnail: np.ndarray  # (THUMBNAIL_PX**2,) float32, zero mean, unit norm
@@ -80,7 +61,24 @@ def thumbnail(gray: np.ndarray, mask: np.ndarray | None) -> np.ndarray:
 
 
 class PlaceRecognizer:
-    """``make_place(...)`` from a frame; ``set_depth(place, depth)``; ``recognise(query, places)``."""
+    """``make_place(...)`` from a frame; ``set_depth(place, depth)``; ``recognise(query, places)``.
+
+    A query frame is compared with the older places in two steps:
+
+    1. **Shortlist** by the thumbnail (16x16 grey, zero mean, unit norm; the dot
+       product). At this size it sees the lumens' layout and the shading, not the
+       texture: two views of one carina from nearly one pose look alike, and a
+       carina of another airway usually does not.
+    2. **Verify** each shortlisted place geometrically: its corners are tracked
+       into the query by pyramidal KLT (forward-backward checked) and the query's
+       pose against the place's 3D points is found by PnP with RANSAC. A place is
+       recognised when at least ``min_inliers`` points agree, within
+       ``max_offset_mm`` and ``max_turn_deg`` of the place (a revisit is near and
+       looks the same way; a larger offset would be a match across the airway).
+
+    KLT's limit is the same as its strength: it only recognises views taken from nearly the same
+    pose, which is what a retraction and a re-advance give.
+    """
 
     def __init__(self, K: np.ndarray, config: PlaceConfig | None = None) -> None:
         self.K = np.asarray(K, dtype=np.float64)

@@ -1,18 +1,6 @@
 """A small pose graph over GTSAM's iSAM2: keyframe poses linked by relative-pose edges, solved incrementally.
 
-Each node is a camera pose ``T_world_node``; each edge measures node j in node
-i's frame, ``T_i_j``, with standard deviations in millimetres and degrees. Node
-0 is held by a tight prior (the graph's frame is the first node's). Loop edges
-sit under a Cauchy loss, so one wrong loop bends the graph little instead of
-tearing it. iSAM2 relinearises only what a new edge touches: a graph that gains
-one node and one edge a step costs about the same at its thousandth node as at
-its tenth, and a loop edge is absorbed in one update instead of a full solve.
-
-GTSAM, not a hand-written solver: a first try with SciPy's ``least_squares``
-(sparse Jacobian, trust region with LSMR) took 1.6 s for a 215-node chain with
-one loop and had not converged after 50 evaluations; a long chain is badly
-conditioned for a first-order method, and iSAM2's sparse Cholesky is what such
-graphs are solved with.
+See docs/decisions.md, "Pose graph: GTSAM's iSAM2, not a hand-written solver".
 """
 
 from __future__ import annotations
@@ -49,7 +37,16 @@ def _gtsam():
 
 
 class PoseGraph:
-    """``add_node(T) -> index``; ``add_edge(edge)``; ``solve()`` folds them in; ``pose(i)`` reads one."""
+    """``add_node(T) -> index``; ``add_edge(edge)``; ``solve()`` folds them in; ``pose(i)`` reads one.
+
+    Each node is a camera pose ``T_world_node``; each edge measures node j in node
+    i's frame, ``T_i_j``, with standard deviations in millimetres and degrees. Node
+    0 is held by a tight prior (the graph's frame is the first node's). Loop edges
+    sit under a Cauchy loss, so one wrong loop bends the graph little instead of
+    tearing it. iSAM2 relinearises only what a new edge touches: a graph that gains
+    one node and one edge a step costs about the same at its thousandth node as at
+    its tenth, and a loop edge is absorbed in one update instead of a full solve.
+    """
 
     def __init__(self) -> None:
         self._g = _gtsam()
