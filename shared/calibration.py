@@ -1,6 +1,6 @@
 """Camera calibration from views of a planar board, and undistortion to a pinhole image.
 
-``bronchovo calibrate`` (``bronchovo/calibrate.py``) reads a video or an image folder of a
+``bronchovo calibrate`` (``bronchovo/commands/calibrate.py``) reads a video or an image folder of a
 checkerboard (or a ChArUco board) filmed through the bronchoscope, finds the board's inner corners
 in each image, and fits OpenCV's standard (radial-tangential) or fisheye lens model. The source
 service then undistorts every frame with :class:`Undistorter`, so that the later stages see a

@@ -1,7 +1,7 @@
 """Every ``bronchovo`` verb, run as a user runs it with its smallest honest arguments, exits 0 and
 prints its figures. A smoke test, not a timing: no figure is held to a bound here.
 
-Each verb and sub-verb of ``bronchovo/cli.py`` and the test that runs it (a bare name is a test
+Each verb and sub-verb of ``bronchovo/commands/`` and the test that runs it (a bare name is a test
 of this module). ``test_every_verb_is_named_in_this_table`` fails on a verb missing from it.
 
 | verb | smoke test |

@@ -12,8 +12,8 @@ import cv2
 import numpy as np
 import pytest
 
-from bronchovo import calibrate as calibrate_verb
 from bronchovo.cli import build_parser
+from bronchovo.commands import calibrate as calibrate_verb
 from shared.calibration import (
     Board,
     BoardDetector,

@@ -35,7 +35,7 @@ def test_torch_and_onnx_give_the_same_boxes(frames):
 def test_the_int8_model_finds_the_float_models_lumens_again(frames):
     """Its head kept in float (services/detector/quantize.py), the int8 model loses almost nothing:
     quantised with it, the scores round to zero and it finds no lumen at all."""
-    from bronchovo.export import detection_agreement
+    from bronchovo.commands.export import detection_agreement
 
     params = DetectorParams(threads=1)
     agreement = detection_agreement(
