@@ -26,6 +26,9 @@ from shared.processes import free_ports
 from shared.recording import iter_recorded
 
 TARGETS = {"observer_cpu_delta": 0.05, "frames_shown": 0.95, "latency_p95_ms": 150.0}
+# Frames beyond the measured window for the run with the page: a browser starts in a second or two
+# idle and far later on a loaded machine, and the window opens at its first drawn frame.
+PAGE_START_S = 20.0
 
 
 def _wait_for_pose(port: int, timeout_s: float) -> bool:
@@ -47,9 +50,11 @@ class LiveClients:
     """A browser on the page, a slow WebSocket client and a ``/health`` poller, each in a thread of
     its own, for the run; with the API token when the environment names one."""
 
-    def __init__(self, port: int, slow_client_ms: float) -> None:
+    def __init__(self, port: int, slow_client_ms: float, window_s: float) -> None:
         self.port = port
         self.slow_client_ms = slow_client_ms
+        self.window_s = window_s
+        self.enough = threading.Event()  # the browser has drawn frames for window_s: the run may end
         self.browser: dict = {}
         self.slow: dict = {"frames": 0}
         self.health: dict = {}
@@ -89,6 +94,8 @@ class LiveClients:
                     drawn_fps = (len(stats["drawn_at"]) - 1) / span_s if span_s > 0 else 0.0
                     self.browser = {"shown": stats["shown"], "latencies_ms": stats["latencies"],
                                     "drawn_fps": drawn_fps, "seconds": span_s}  # fmt: skip
+                    if span_s >= self.window_s:
+                        self.enough.set()
             browser.close()
 
     async def _slow_client(self) -> None:
@@ -112,6 +119,8 @@ class LiveClients:
 def run_once(
     folder: Path, rate: float, duration_s: float, work_dir: Path, page: bool, slow_ms: float
 ) -> dict:
+    """One run of the pipeline; with the page it lasts until the browser has drawn ``duration_s`` of
+    frames (from its first one), or the frames run out, whenever the browser came up."""
     port = free_ports(1)[0]
     recording = work_dir / f"live_{'page' if page else 'none'}.mcap"
     observer_args = ("--http-port", str(port)) + (() if page else ("--no-live",))
@@ -126,19 +135,22 @@ def run_once(
             "--intrinsics",
             str(folder / "intrinsics.json"),
             "--max-frames",
-            str(int(duration_s * rate)),
+            str(int((duration_s + (PAGE_START_S if page else 0.0)) * rate)),
         ),  # fmt: skip
         service_args={"observer": observer_args},
     )
     sampler = ProcessSampler()
-    clients = LiveClients(port, slow_ms) if page else None
+    clients = LiveClients(port, slow_ms, duration_s) if page else None
 
     def started(pids):
         sampler.start(pids)
         if clients is not None:
             clients.start()
 
-    code = launcher.run(commands, None, str(work_dir / f"logs_{'page' if page else 'none'}"), started=started)
+    logs = str(work_dir / f"logs_{'page' if page else 'none'}")
+    code = launcher.run(
+        commands, None, logs, stop=None if clients is None else clients.enough, started=started
+    )
     if clients is not None:
         clients.stop()
     states = [
@@ -178,7 +190,7 @@ def main(rate: float, duration_s: float, slow_client_ms: float, json_path: str |
         print(f"bench live: {missing}")
         return 1
     with tempfile.TemporaryDirectory(prefix="bronchovo-live-") as tmp:
-        folder = prerender(SEED, duration_s, rate, "256x256", Path(tmp))
+        folder = prerender(SEED, duration_s + PAGE_START_S, rate, "256x256", Path(tmp))
         without = run_once(folder, rate, duration_s, Path(tmp), page=False, slow_ms=slow_client_ms)
         with_page = run_once(folder, rate, duration_s, Path(tmp), page=True, slow_ms=slow_client_ms)
     browser = with_page.get("browser") or {}
