@@ -118,8 +118,11 @@ def run_drill(
     settle_s: float = 3.0,
     timeout_s: float = 30.0,
     work_dir: Path | None = None,
+    restart: launcher.RestartPolicy | None = None,
 ) -> dict:
     """Start the pipeline, kill each victim in turn, return every figure (and the recordings).
+
+    ``restart``: the launcher's policy, ``bronchovo up``'s by default.
 
     The drill runs ``bronchovo up``'s launcher in a thread (restarts on), and watches two things that
     an operator would: the observer's ``GET /pose`` every 50 ms, and every service's liveliness token
@@ -153,7 +156,7 @@ def run_drill(
     supervisor = threading.Thread(
         target=launcher.run,
         args=(commands, None, str(work_dir / "logs"), stop),
-        kwargs={"started": pids.update, "restart": launcher.RestartPolicy(), "on_spawn": on_spawn},
+        kwargs={"started": pids.update, "restart": restart or launcher.RestartPolicy(), "on_spawn": on_spawn},
         daemon=True,
     )
     probe = PoseProbe(f"http://127.0.0.1:{http_port}")

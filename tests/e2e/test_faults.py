@@ -3,6 +3,7 @@
 import pytest
 
 from evaluation.fault_drill import VICTIMS, run_drill
+from shared.launcher import RestartPolicy
 
 pytestmark = pytest.mark.e2e
 
@@ -10,11 +11,16 @@ INPUTS = ("detector", "depth", "vo", "source")
 # degraded means an input unusable for more than stale_after_s (0.5 s); an outage must be longer than
 # this for /pose to have shown it (a VO without torch to import can be back in 0.6 s).
 SHOWS_DEGRADED_AFTER_S = 1.0
+# So every input stays down longer than that, the drill restarts a killed service after 1 s (the
+# launcher's default is 0.25 s, which a fast machine turns into an outage too short to show).
+RESTART = RestartPolicy(first_delay_s=SHOWS_DEGRADED_AFTER_S)
 
 
 @pytest.fixture(scope="module")
 def drill(tmp_path_factory):
-    return run_drill(VICTIMS, seed=0, settle_s=2.0, work_dir=tmp_path_factory.mktemp("faults"))
+    return run_drill(
+        VICTIMS, seed=0, settle_s=2.0, work_dir=tmp_path_factory.mktemp("faults"), restart=RESTART
+    )
 
 
 def _victim(drill, name):
