@@ -41,7 +41,7 @@ def trajectories_from_mcap(path: str | Path, estimate: str = "state") -> tuple[d
     Orientation of a fused state: the observer's forward axis has no roll (the
     paper's psi = 0), so the state carries ``R_world_cam``: the VO's orientation
     while it tracks, and its last one while it does not, as the VO holds it
-    (``services/observer/core.py``). RPE rotation scores that, so the fused RPE
+    (``services/observer/measurements.py``). RPE rotation scores that, so the fused RPE
     is the VO's own.
     """
     from shared.recording import iter_recorded

@@ -13,6 +13,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import logging
+import os
 import re
 from collections.abc import Iterator, Sequence
 from pathlib import Path
@@ -390,7 +391,7 @@ class AirwayMap:
     @classmethod
     def load(
         cls,
-        path: str | Path | Sequence[str | Path],
+        path: str | os.PathLike[str] | Sequence[str | os.PathLike[str]],
         surface: str | Path | tuple[np.ndarray, np.ndarray] | None = None,
         frame: str | None = None,
         merge_tol_mm: float = 1.0,
@@ -413,7 +414,7 @@ class AirwayMap:
         in LPS since 4.11). ``merge_tol_mm``: how close two paths' points must
         be to count as one branch (polylines only).
         """
-        if isinstance(path, (str, Path)):
+        if isinstance(path, (str, os.PathLike)):
             paths = [Path(path)]
         else:
             paths = [Path(p) for p in path]

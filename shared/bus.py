@@ -102,6 +102,11 @@ class Bus(abc.ABC):
         self._inboxes[name] = inbox
         return inbox
 
+    def _stream_inbox(self, stream: Stream, capacity: int | None) -> Inbox:
+        """A stream's inbox, as deep as its QoS says unless ``capacity`` is given."""
+        qos = QOS[stream]
+        return self._inbox(stream.value, capacity or qos.inbox, qos.latest_wins)
+
     def wait(self, timeout: float) -> bool:
         """Wait until any inbox of this bus may have something; True if woken."""
         woken = self._wake.wait(timeout)
@@ -338,8 +343,7 @@ class ZenohBus(Bus):
         self._declared.append(self.session.declare_subscriber(key, on_sample))
 
     def subscribe(self, stream: Stream, capacity: int | None = None) -> Inbox:
-        qos = QOS[stream]
-        inbox = self._inbox(stream.value, capacity or qos.inbox, qos.latest_wins)
+        inbox = self._stream_inbox(stream, capacity)
         self._subscribe_key(self.keys.stream(stream), inbox)
         return inbox
 

@@ -15,7 +15,6 @@ from shared.bus import Bus
 from shared.channels import Inbox, Received
 from shared.keys import KeySpace
 from shared.messages import Message, Stream
-from shared.streams import QOS
 
 
 class FakeBus(Bus):
@@ -23,6 +22,7 @@ class FakeBus(Bus):
         super().__init__(keys or KeySpace(), service)
         self.sent: dict[Stream, list[bytes]] = defaultdict(list)
         self._subscribers: dict[str, list[Inbox]] = defaultdict(list)
+        self.subscribed: list[Stream] = []  # in the order the service subscribed
 
     def publish_bytes(self, stream: Stream, payload: bytes) -> None:
         self.sent[stream].append(payload)
@@ -36,9 +36,9 @@ class FakeBus(Bus):
             inbox.push(item)
 
     def subscribe(self, stream: Stream, capacity: int | None = None) -> Inbox:
-        qos = QOS[stream]
-        inbox = self._inbox(stream.value, capacity or qos.inbox, qos.latest_wins)
+        inbox = self._stream_inbox(stream, capacity)
         self._subscribers[self.keys.stream(stream)].append(inbox)
+        self.subscribed.append(stream)
         return inbox
 
     def subscribe_everything(self, capacity: int) -> Inbox:

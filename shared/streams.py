@@ -117,10 +117,6 @@ def displays_of(service: str) -> tuple[Stream, ...]:
     )
 
 
-def outputs_of(service: str) -> tuple[Stream, ...]:
-    return tuple(spec.stream for spec in STREAM_TABLE if spec.producer == service)
-
-
 def start_order() -> tuple[str, ...]:
     """The services, each after every producer of what it consumes, so that subscribers are up
     before their publishers' first message; ties keep SERVICES' order."""

@@ -178,7 +178,7 @@ def create_app(
     open and declares the scheme.
 
     The pose's orientation is the fused state's ``R_world_cam``: the VO's camera orientation while
-    it tracks, and its last one while it does not (see ``services/observer/core.py``).
+    it tracks, and its last one while it does not (see ``services/observer/measurements.py``).
     """
     app = FastAPI(
         title="bronchovo observer",

@@ -39,7 +39,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from services.observer.estimator import HighGainObserver, ObserverGains, ObserverState
-from services.observer.join import INPUTS, JoinCounters, Joined, Released, SeqJoin
+from services.observer.join import INPUTS, JoinCounters, Joined, SeqJoin
 from services.observer.measurements import SpeedCue, measurements_of
 from shared.errors import MessageError
 from shared.geometry import R_BODY_CAM, R_world_body
@@ -77,7 +77,9 @@ class ObserverCore:
         self.clock = clock
         self._new_navigator = navigator
         self.counters = JoinCounters()
-        self.join = SeqJoin(self.config.join_timeout_s, self.counters)
+        self.join: SeqJoin[FusedState] = SeqJoin(
+            self.config.join_timeout_s, self.counters, step=self._step, new_run=self._start_estimate
+        )
         self.latest: FusedState | None = None
         self._offered: dict | None = None  # a checkpoint to take up at the first message, if it fits
         self.resumed = False  # whether this core went on from a checkpoint
@@ -154,8 +156,7 @@ class ObserverCore:
         self.observer.load_state_dict(snapshot["observer"])
         self._R_world_cam = rotation("R_world_cam")
         self._positioned = bool(snapshot["positioned"])
-        self.join.last_seq = int(snapshot["last_seq"])
-        self.join.last_stamp_ns = int(snapshot["last_stamp_ns"])
+        self.join.resume_at(int(snapshot["last_seq"]), int(snapshot["last_stamp_ns"]))
         last_stamp_s = snapshot["last_stamp_s"]
         self._last_stamp_s = None if last_stamp_s is None else float(last_stamp_s)
         self._time_offset_s = float(snapshot["time_offset_s"])
@@ -173,17 +174,11 @@ class ObserverCore:
         if self._offered is not None:
             snapshot, self._offered = self._offered, None
             self._take_up_offer(snapshot, message)
-        return self._step_all(self.join.offer(message, now_s))
+        return self.join.offer(message, now_s)
 
     def poll(self, now_s: float | None = None) -> list[FusedState]:
         """The fused states of every seq whose join is complete or timed out (and every older one)."""
-        return self._step_all(self.join.poll(self.clock() if now_s is None else now_s))
-
-    def _step_all(self, released: Released) -> list[FusedState]:
-        if released.new_run:
-            self._start_estimate()
-        states = (self._step(joined) for joined in released.joins)
-        return [state for state in states if state is not None]
+        return self.join.poll(self.clock() if now_s is None else now_s)
 
     def _observer_time(self, stamp_ns: int) -> float:
         """The step's time for the estimator: its stamp, less the source's clock jumps so far."""

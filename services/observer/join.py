@@ -31,8 +31,12 @@ from __future__ import annotations
 import collections
 import dataclasses
 import logging
+from collections.abc import Callable
+from typing import Generic, TypeVar
 
 from shared.messages import Heading, Looming, Message, VoPose
+
+Out = TypeVar("Out")
 
 log = logging.getLogger(__name__)
 
@@ -81,22 +85,26 @@ class Joined:
         return self.vo is not None and self.heading is not None and self.looming is not None
 
 
-@dataclasses.dataclass
-class Released:
-    """What one message or poll let go: the seqs to step, in order, and whether a new run began
-    first (the estimate must then start over before stepping them)."""
-
-    joins: list[Joined]
-    new_run: bool = False
-
-
 _FIELD = {VoPose: "vo", Heading: "heading", Looming: "looming"}
 
 
-class SeqJoin:
-    def __init__(self, join_timeout_s: float, counters: JoinCounters) -> None:
+class SeqJoin(Generic[Out]):
+    """Joins by seq and hands each ready seq to ``step``, in order, as it is released; ``new_run``
+    is called when the seqs begin again, before the new run's first step. ``offer`` and ``poll``
+    return what the steps returned (a step's None is left out). A step that raises stops the
+    release there: the seqs after it stay pending, for the next poll."""
+
+    def __init__(
+        self,
+        join_timeout_s: float,
+        counters: JoinCounters,
+        step: Callable[[Joined], Out | None],
+        new_run: Callable[[], None],
+    ) -> None:
         self.join_timeout_s = join_timeout_s
         self.counters = counters
+        self._step = step
+        self._new_run = new_run
         self._held: list[tuple[float, str, Message]] = []  # (arrival, input, message) of another run
         self.reset()
 
@@ -107,7 +115,11 @@ class SeqJoin:
         self.last_seq = -1
         self.last_stamp_ns = -1
 
-    def offer(self, message: Message, now_s: float) -> Released:
+    def resume_at(self, seq: int, stamp_ns: int) -> None:
+        """Go on after ``seq``, stamped ``stamp_ns``, as if it had been released (a checkpoint)."""
+        self.last_seq, self.last_stamp_ns = seq, stamp_ns
+
+    def offer(self, message: Message, now_s: float) -> list[Out]:
         """Take one VO pose, heading or looming message; release what is ready."""
         field = _FIELD[type(message)]
         if self._other_run(message):
@@ -115,7 +127,7 @@ class SeqJoin:
         self._accept(field, message, now_s)
         return self.poll(now_s)
 
-    def poll(self, now_s: float) -> Released:
+    def poll(self, now_s: float) -> list[Out]:
         """Release every seq whose join is complete or timed out (and every older one), in order."""
         ready = [
             s
@@ -125,7 +137,7 @@ class SeqJoin:
         if len(self._pending) > PENDING_MAX:
             ready.append(min(self._pending))
         self._expire_held(now_s)
-        return Released(self._release(up_to=max(ready)) if ready else [])
+        return self._release(up_to=max(ready)) if ready else []
 
     def _anchor(self) -> int | None:
         """The seq the run is at: the last release's, or before any the first one waiting."""
@@ -161,7 +173,7 @@ class SeqJoin:
             return
         setattr(pending, field, message)
 
-    def _hold(self, field: str, message: Message, now_s: float) -> Released:
+    def _hold(self, field: str, message: Message, now_s: float) -> list[Out]:
         """Keep a message of another run until more of that run confirms it (see the module doc)."""
         self._expire_held(now_s)
         self._held.append((now_s, field, message))
@@ -178,7 +190,7 @@ class SeqJoin:
         self._held.clear()
         first = min(m.seq for _, _, m in run)
         anchor = self._anchor()
-        released = Released([])
+        out: list[Out] = []
         if anchor is not None and first <= anchor:
             log.warning(
                 "observer: seq went back from %d to %d: a new run, so the estimate starts over",
@@ -187,26 +199,25 @@ class SeqJoin:
             )
             self.counters.restarts += 1
             self.reset()
-            released.new_run = True
+            self._new_run()
         else:
             log.warning(
                 "observer: seq jumped from %d to %d: the run goes on there", self.last_seq, message.seq
             )
             self.counters.jumps += 1
-            released.joins += self._release(up_to=first - 1)  # what the old run still had waiting comes first
+            out += self._release(up_to=first - 1)  # what the old run still had waiting comes first
             self.last_seq = max(self.last_seq, first - 1)
         for arrival_s, f, m in sorted(run, key=lambda h: h[2].seq):
             self._accept(f, m, arrival_s)
-        released.joins += self.poll(now_s).joins
-        return released
+        return out + self.poll(now_s)
 
     def _expire_held(self, now_s: float) -> None:
         kept = [h for h in self._held if now_s - h[0] < HOLD_S]
         self.counters.stale += len(self._held) - len(kept)
         self._held = kept
 
-    def _release(self, up_to: int) -> list[Joined]:
-        """Every pending seq up to ``up_to``, in order, marked as stepped."""
+    def _release(self, up_to: int) -> list[Out]:
+        """Step every pending seq up to ``up_to``, in order."""
         out = []
         for seq in sorted(s for s in self._pending if s <= up_to):
             joined = self._pending.pop(seq)
@@ -220,5 +231,7 @@ class SeqJoin:
             self._released[seq] = {f for f in INPUTS if getattr(joined, f) is not None}
             while len(self._released) > RELEASED_MEMORY:
                 self._released.popitem(last=False)
-            out.append(joined)
+            stepped = self._step(joined)
+            if stepped is not None:
+                out.append(stepped)
         return out

@@ -130,7 +130,7 @@ def verdict(stream: Stream, payload: bytes) -> Verdict:
 
 
 def expected_logged(n_bad: int) -> int:
-    """How many of n bad messages on one stream BusBase.decode logs (LOG_FIRST, then every LOG_EVERY-th)."""
+    """How many of n bad messages on one stream Bus.decode logs (LOG_FIRST, then every LOG_EVERY-th)."""
     return sum(1 for i in range(1, n_bad + 1) if i <= bus_module.LOG_FIRST or i % bus_module.LOG_EVERY == 0)
 
 

@@ -1,15 +1,20 @@
 """The stream table and what is derived from it: start order, the observer's inputs and displays, QoS."""
 
 import dataclasses
+import importlib
+import threading
+from types import SimpleNamespace
 
 import pytest
 import zenoh
 
+from services.observer import join
 from services.observer.foxglove_live import FoxgloveLive
 from services.observer.live import LiveFeed
 from services.observer.service import INPUT_STREAMS
 from shared import streams
 from shared.bus import publisher_options
+from shared.fake_bus import FakeBus
 from shared.launcher import PIPELINE_ORDER
 from shared.messages import MESSAGE_TYPES, Stream
 from shared.streams import QOS, SERVICES, STREAM_TABLE, STREAMS, StreamSpec
@@ -45,7 +50,9 @@ def test_a_cycle_in_the_table_is_refused(monkeypatch):
 
 
 def test_the_observer_estimates_from_its_inputs_and_shows_only_what_the_table_gives_it():
-    assert set(INPUT_STREAMS) == {Stream.VO, Stream.HEADING, Stream.LOOMING}
+    # The join takes exactly the table's inputs, message type by message type.
+    assert {MESSAGE_TYPES[s].__name__ for s in INPUT_STREAMS} == {c.__name__ for c in join._FIELD}
+    assert [join._FIELD[MESSAGE_TYPES[s]] for s in INPUT_STREAMS] == list(join.INPUTS)
     shown = set(streams.displays_of("observer"))
     for viewer in (LiveFeed, FoxgloveLive):
         assert set(viewer.STREAMS) <= shown, viewer
@@ -61,3 +68,14 @@ def test_qos_comes_from_the_table_and_keeps_its_meaning():
     with pytest.raises(TypeError):
         streams.StreamQos(True, "DATA", False, True, 2)  # keyword fields only
     assert all(dataclasses.is_dataclass(q) for q in QOS.values())
+
+
+@pytest.mark.parametrize("service", ["detector", "depth", "vo"])
+def test_each_perception_service_subscribes_to_what_the_table_says_it_consumes(service):
+    """The adapters name their subscriptions; this holds them to the table (a stub core: the loop
+    is stopped before it steps)."""
+    run = importlib.import_module(f"services.{service}.service").run
+    bus, stop = FakeBus(service), threading.Event()
+    stop.set()
+    run(bus, SimpleNamespace(counters={}, loop_config=None), stop)
+    assert set(bus.subscribed) == set(streams.inputs_of(service))
