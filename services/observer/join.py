@@ -40,12 +40,10 @@ Out = TypeVar("Out")
 
 log = logging.getLogger(__name__)
 
-INPUTS = ("vo", "heading", "looming")
 PENDING_MAX = 256  # seqs waiting for their join; beyond this the oldest is released at once
 RESTART_SEQS = 64  # a message this many seqs from the last release belongs to another run
-CONFIRM_SEQS = (
-    3  # held seqs (near each other, stamped later) that confirm a new run; or two inputs of one seq
-)
+# Held seqs (near each other, stamped later) that confirm a new run; or two inputs of one seq.
+CONFIRM_SEQS = 3
 HOLD_S = 1.0  # wall time a held message waits for its run to be confirmed
 HOLD_MAX = 32  # held messages kept at most
 RELEASED_MEMORY = 2 * RESTART_SEQS  # released seqs whose inputs are remembered, to tell duplicates from late
@@ -85,7 +83,8 @@ class Joined:
         return self.vo is not None and self.heading is not None and self.looming is not None
 
 
-_FIELD = {VoPose: "vo", Heading: "heading", Looming: "looming"}
+_FIELD = {VoPose: "vo", Heading: "heading", Looming: "looming"}  # message type -> Joined field
+INPUTS = tuple(_FIELD.values())
 
 
 class SeqJoin(Generic[Out]):

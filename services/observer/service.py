@@ -66,10 +66,8 @@ def run(
     viewers: tuple[Viewer, ...] = (),
 ) -> None:
     wanted = {stream for viewer in viewers for stream in viewer.STREAMS}
-    if not wanted <= set(displays_of("observer")):
-        raise ValueError(
-            f"the stream table gives the observer no {sorted(wanted - set(displays_of('observer')))}"
-        )
+    if unlisted := wanted - set(displays_of("observer")):
+        raise ValueError(f"the stream table gives the observer no {sorted(unlisted)}")
     inboxes = {stream: bus.subscribe(stream) for stream in INPUT_STREAMS}
     # The observer's own output reaches the viewers as it is published, not over the bus.
     extra = sorted(wanted - set(inboxes) - {Stream.STATE}, key=lambda s: s.value)
