@@ -232,34 +232,52 @@ def write_preview(
     return out
 
 
-def bench_render(sizes: list[tuple[int, int]], frames: int, seed: int = 0) -> list[dict]:
-    """Render fps per size, pinned to one core, over a real fly-through's poses."""
+def bench_render(
+    sizes: list[tuple[int, int]], frames: int, seed: int = 0, ray_strides: tuple[int, ...] = (1,)
+) -> list[dict]:
+    """Render fps per size and ray stride, pinned to one core, over a real fly-through's poses; a
+    stride above 1 also gives its images' PSNR against the exact render's (same poses, same noise)."""
     if hasattr(os, "sched_setaffinity"):
         os.sched_setaffinity(0, {min(os.sched_getaffinity(0))})
     results = []
     for width, height in sizes:
-        sim = Simulation(
-            SimConfig(seed=seed, duration_s=max(frames / 10.0, 1.0), fps=10, width=width, height=height)
-        )
-        poses = sim.flight.T_world_cam
-        rng = np.random.default_rng(0)
-        sim.renderer.render(poses[0], rng)  # warm-up
-        t0 = time.perf_counter()
-        for i in range(1, len(poses)):
-            sim.renderer.render(poses[i], rng, poses[i - 1])
-        render_s = (time.perf_counter() - t0) / (len(poses) - 1)
-        t0 = time.perf_counter()
-        n = sum(1 for _ in sim.frames())
-        frame_s = (time.perf_counter() - t0) / n
-        results.append(
-            {
+        exact: list[np.ndarray] = []
+        for stride in ray_strides:
+            sim = Simulation(
+                SimConfig(
+                    seed=seed,
+                    duration_s=max(frames / 10.0, 1.0),
+                    fps=10,
+                    width=width,
+                    height=height,
+                    ray_stride=stride,
+                )
+            )
+            poses = sim.flight.T_world_cam
+            rng = np.random.default_rng(0)
+            images = [sim.renderer.render(poses[0], rng).image_bgr]  # also the warm-up
+            t0 = time.perf_counter()
+            for i in range(1, len(poses)):
+                images.append(sim.renderer.render(poses[i], rng, poses[i - 1]).image_bgr)
+            render_s = (time.perf_counter() - t0) / (len(poses) - 1)
+            t0 = time.perf_counter()
+            n = sum(1 for _ in sim.frames())
+            frame_s = (time.perf_counter() - t0) / n
+            row = {
                 "width": width,
                 "height": height,
+                "ray_stride": stride,
                 "frames": len(poses),
                 "render_fps": 1 / render_s,
                 "render_ms": render_s * 1e3,
                 "with_labels_fps": 1 / frame_s,
                 "triangles": sim.mesh.n_triangles,
             }
-        )
+            if stride == 1:
+                exact = images
+            elif exact:
+                row["psnr_db_vs_exact"] = float(
+                    np.mean([cv2.PSNR(a, b) for a, b in zip(exact, images, strict=True)])
+                )
+            results.append(row)
     return results

@@ -124,10 +124,14 @@ class RenderResult:
     branch: np.ndarray  # (H, W) int32, the branch each pixel sees; -1 where unknown
 
 
-def camera_rays(intrinsics: Intrinsics) -> np.ndarray:
-    """Unit ray directions in the camera frame, (H*W, 3), row-major, through the distortion model."""
-    w, h = intrinsics.width, intrinsics.height
-    u, v = np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64))
+def camera_rays(intrinsics: Intrinsics, stride: int = 1) -> np.ndarray:
+    """Unit ray directions in the camera frame, row-major, through the distortion model: one per pixel,
+    (H*W, 3), or with ``stride`` one per stride x stride block, through the block's centre."""
+    w, h = intrinsics.width // stride, intrinsics.height // stride
+    centre = (stride - 1) / 2
+    u, v = np.meshgrid(
+        np.arange(w, dtype=np.float64) * stride + centre, np.arange(h, dtype=np.float64) * stride + centre
+    )
     pixels = np.stack([u.ravel(), v.ravel()], axis=1)
     if intrinsics.dist and any(intrinsics.dist):
         normalized = cv2.undistortPoints(
@@ -213,12 +217,22 @@ class Renderer:
         intrinsics: Intrinsics,
         appearance: Appearance = Appearance(),
         texture_seed: int = 0,
+        ray_stride: int = 1,
     ) -> None:
+        if ray_stride < 1 or intrinsics.width % ray_stride or intrinsics.height % ray_stride:
+            raise ConfigError(
+                f"render: ray stride {ray_stride} must be >= 1 and divide the image size "
+                f"{intrinsics.width}x{intrinsics.height}"
+            )
         self.mesh = mesh
         self.intrinsics = intrinsics
         self.appearance = appearance
         self.caster = RayCaster(mesh)
-        self.rays_cam = camera_rays(intrinsics)
+        # One ray per ray_stride x ray_stride pixels: the shading is computed on that coarser grid and
+        # resized to the image (see render); 1 is one ray per pixel, the exact render.
+        self.ray_stride = ray_stride
+        self._grid = (intrinsics.height // ray_stride, intrinsics.width // ray_stride)
+        self.rays_cam = camera_rays(intrinsics, ray_stride)
         self.texture = wall_texture(texture_seed)
         # Every per-vertex attribute the shader needs, packed so one gather interpolates them
         # all; per-branch properties become per-vertex ones, so they blend across junctions.
@@ -274,6 +288,11 @@ class Renderer:
         t = hits.t
         branch = self.caster.nearest_vertex_value(self.mesh.branch, hits)
         radiance = self._shade(hits, dirs_world, T_world_cam[:3, 3])
+        if self.ray_stride > 1:
+            # Each ray sits at its block's centre, where a linear resize puts the coarse pixel, so the
+            # shading is interpolated between rays; exposure, vignetting, blur and noise are per pixel.
+            radiance = cv2.resize(radiance.reshape(*self._grid, 3), (w, h), interpolation=cv2.INTER_LINEAR)
+            radiance = radiance.reshape(-1, 3)
         linear = self._expose(radiance) * self._vignette.reshape(-1, 1)
         image = linear.reshape(h, w, 3)
         moved = previous_T_world_cam is not None
@@ -295,10 +314,14 @@ class Renderer:
             if moved:
                 motion = image_motion_px(intr.K, previous_T_world_cam, T_world_cam, median_depth)
             bgr = self._artefacts.apply(bgr, rng, motion)
-        depth = np.where(ok, t * self.rays_cam[:, 2], 0.0).reshape(h, w).astype(np.float32)
-        return RenderResult(
-            bgr, depth, t.reshape(h, w).astype(np.float32), branch.reshape(h, w).astype(np.int32)
-        )
+        depth = np.where(ok, t * self.rays_cam[:, 2], 0.0).reshape(self._grid).astype(np.float32)
+        ray = t.reshape(self._grid).astype(np.float32)
+        labels = branch.reshape(self._grid).astype(np.int32)
+        if self.ray_stride > 1:  # the truth is not interpolated: each block takes its ray's
+            depth, ray, labels = (
+                np.repeat(np.repeat(a, self.ray_stride, 0), self.ray_stride, 1) for a in (depth, ray, labels)
+            )
+        return RenderResult(bgr, depth, ray, labels)
 
     def _triplanar(self, points: np.ndarray, normal: np.ndarray) -> np.ndarray:
         """The wall texture projected along the three world axes and blended by the normal.
@@ -306,7 +329,7 @@ class Renderer:
         A solid mapping: continuous across junctions and on meshes without any
         centreline, where coordinates along and around a branch do not exist.
         """
-        shape = (self.intrinsics.height, self.intrinsics.width)
+        shape = self._grid
         scale = TEXTURE_PX / TEXTURE_TILE_MM
         weights = np.abs(normal) ** 4
         weights /= weights.sum(axis=1, keepdims=True) + 1e-12

@@ -44,6 +44,9 @@ class SimConfig:
     em_jitter_mm: float = 0.0  # EM-tracker noise on the recorded truth (about 0.5-1 mm)
     em_dropout: float = 0.0  # fraction of EM samples lost
     voxel_mm: float = 0.5
+    # One ray per ray_stride x ray_stride pixels, the shading resized to the image (sim.render.Renderer):
+    # 2 renders in about 40 % of the time, with less texture detail; 1, one ray a pixel, is exact.
+    ray_stride: int = 1
 
     def intrinsics(self) -> Intrinsics:
         f = self.fx_per_width * self.width
@@ -101,7 +104,13 @@ class Simulation:
         self.flight: FlyThrough = cached_fly_through(
             self.tree, config.seed * 1009 + 1, config.duration_s, config.fps, config.operator
         )
-        self.renderer = Renderer(self.mesh, self.intrinsics, self.appearance, texture_seed=config.seed)
+        self.renderer = Renderer(
+            self.mesh,
+            self.intrinsics,
+            self.appearance,
+            texture_seed=config.seed,
+            ray_stride=config.ray_stride,
+        )
         self._extent = float(np.max(self.mesh.vertices[:, 0]))
         self.labels = LumenLabelParams()
 

@@ -9,6 +9,8 @@ from shared.camera import parse_size
 from shared.errors import BronchovoError
 from sim.seeds import parse_seeds
 
+SIM_FPS_TARGET = 40  # issue #17: the simulator at >= 40 fps at 256x256 on one core
+
 
 def add_parser(sub) -> None:
     p = sub.add_parser("sim", help="the airway simulator")
@@ -49,6 +51,11 @@ def add_parser(sub) -> None:
     bench = verbs.add_parser("bench", help="render fps on one core", formatter_class=WITH_DEFAULTS)
     bench.add_argument("--sizes", default="256x256,480x480", help="comma-separated WxH")
     bench.add_argument("--frames", type=int, default=100, help="frames per size")
+    bench.add_argument(
+        "--ray-strides",
+        default="1,2",
+        help="comma-separated: 1 is the exact render, 2 the fast one (--sim-ray-stride)",
+    )
     add_json(bench, "also write the figures as JSON")
     tree = verbs.add_parser(
         "tree", help="statistics of a generated airway tree", formatter_class=WITH_DEFAULTS
@@ -99,17 +106,23 @@ def _bench(args) -> None:
     from sim import outputs
 
     sizes = [parse_size(s) for s in args.sizes.split(",")]
-    results = outputs.bench_render(sizes, args.frames)
+    strides = tuple(int(s) for s in args.ray_strides.split(","))
+    results = outputs.bench_render(sizes, args.frames, ray_strides=strides)
     print("sim bench: one core, a real fly-through's poses (seed 0)")
     for r in results:
+        psnr = f", PSNR {r['psnr_db_vs_exact']:.1f} dB against stride 1" if "psnr_db_vs_exact" in r else ""
         print(
-            f"  {r['width']}x{r['height']}: render {r['render_fps']:.1f} fps ({r['render_ms']:.1f} ms), "
-            f"with lumen labels {r['with_labels_fps']:.1f} fps, {r['triangles']} triangles"
+            f"  {r['width']}x{r['height']} ray stride {r['ray_stride']}: render {r['render_fps']:.1f} fps "
+            f"({r['render_ms']:.1f} ms), with lumen labels {r['with_labels_fps']:.1f} fps, "
+            f"{r['triangles']} triangles{psnr}"
         )
-    target = next((r for r in results if (r["width"], r["height"]) == (256, 256)), None)
-    if target:
-        verdict = "met" if target["render_fps"] >= 20 else "NOT met"
-        print(f"target (>= 20 fps at 256x256 on one core): {verdict}")
+    for r in results:
+        if (r["width"], r["height"]) == (256, 256):
+            verdict = "met" if r["render_fps"] >= SIM_FPS_TARGET else "NOT met"
+            print(
+                f"target (>= {SIM_FPS_TARGET} fps at 256x256 on one core), "
+                f"ray stride {r['ray_stride']}: {verdict}"
+            )
     if args.json:
         with open(args.json, "w") as f:
             json.dump(results, f, indent=2)

@@ -98,6 +98,13 @@ def build_parser():
     parser.add_argument("--sim-size", default="256x256", help="for sim: image size WxH")
     parser.add_argument("--sim-randomize", action="store_true", help="for sim: domain-randomised appearance")
     parser.add_argument(
+        "--sim-ray-stride",
+        type=int,
+        default=SimSourceOptions.ray_stride,
+        help="for sim: one ray per NxN pixels, the shading interpolated: 2 renders about 2.6x as fast, "
+        "with less texture detail (1: the exact render)",
+    )
+    parser.add_argument(
         "--wait-for", default="", help="comma-separated services to see alive before the first frame"
     )
     parser.add_argument("--wait-timeout", type=float, default=10.0, help="seconds to wait for them")
@@ -134,7 +141,13 @@ def make_run(args):
             prep=prep_config(args),
         ),
         replay_streams=parse_streams(args.replay_streams),
-        sim=SimSourceOptions(args.sim_duration, args.sim_fps, parse_size(args.sim_size), args.sim_randomize),
+        sim=SimSourceOptions(
+            args.sim_duration,
+            args.sim_fps,
+            parse_size(args.sim_size),
+            args.sim_randomize,
+            args.sim_ray_stride,
+        ),
         capture=CaptureOptions(parse_size(args.size) if args.size else None, args.fps, args.backend),
         wait_for=tuple(s for s in args.wait_for.split(",") if s),
         wait_timeout_s=args.wait_timeout,

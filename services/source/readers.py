@@ -147,14 +147,20 @@ def camera(index: int, options: CaptureOptions | None = None) -> Iterator[Captur
 
 
 def simulation(
-    seed: int, duration_s: float, fps: float, size: tuple[int, int], randomize: bool
+    seed: int, duration_s: float, fps: float, size: tuple[int, int], randomize: bool, ray_stride: int = 1
 ) -> Iterator[CapturedImage]:
     """A simulated fly-through: each frame with its exact pose and the simulator's intrinsics."""
     from sim.simulation import SimConfig, Simulation
 
     sim = Simulation(
         SimConfig(
-            seed=seed, duration_s=duration_s, fps=fps, width=size[0], height=size[1], randomize=randomize
+            seed=seed,
+            duration_s=duration_s,
+            fps=fps,
+            width=size[0],
+            height=size[1],
+            randomize=randomize,
+            ray_stride=ray_stride,
         )
     )
     return (

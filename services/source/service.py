@@ -28,6 +28,17 @@ class SimSourceOptions:
     fps: float = 10.0
     size: tuple[int, int] = (256, 256)
     randomize: bool = False
+    # 2 casts a quarter of the rays, for a live simulator at a camera's rate beside the pipeline; its
+    # frames lose the texture's finest detail, which the VO tracks (sim.render.Renderer's ray_stride and
+    # docs/decisions.md), so the exact render stays the default.
+    ray_stride: int = 1
+
+    def __post_init__(self) -> None:
+        if self.ray_stride < 1 or self.size[0] % self.ray_stride or self.size[1] % self.ray_stride:
+            raise ConfigError(
+                f"sim: ray stride {self.ray_stride} must be >= 1 and divide the image size "
+                f"{self.size[0]}x{self.size[1]}"
+            )
 
 
 @dataclasses.dataclass(frozen=True)
@@ -83,7 +94,7 @@ def open_reader(
     kind, arg = parse_spec(spec)
     if isinstance(arg, int):  # parse_spec's seed of sim or index of camera
         if kind == "sim":
-            return readers.simulation(arg, sim.duration_s, sim.fps, sim.size, sim.randomize)
+            return readers.simulation(arg, sim.duration_s, sim.fps, sim.size, sim.randomize, sim.ray_stride)
         return readers.camera(arg, capture or readers.CaptureOptions())
     if kind == "images":
         return readers.image_folder(arg, rate.fps if rate.mode == "fixed" else IMAGE_FOLDER_FPS)

@@ -127,10 +127,25 @@ def test_sim_bench_prints_render_fps_for_each_size(tmp_path):
         "sim", "bench", "--sizes", "64x64,48x32", "--frames", "2", "--json", str(tmp_path / "s.json")
     )
     for size in ("64x64", "48x32"):
-        assert re.search(rf"{size}: render {NUMBER} fps \({NUMBER} ms\), with lumen labels {NUMBER} fps", out)
+        for stride in (1, 2):
+            assert re.search(
+                rf"{size} ray stride {stride}: render {NUMBER} fps \({NUMBER} ms\), "
+                rf"with lumen labels {NUMBER} fps",
+                out,
+            )
+    assert re.search(rf"48x32 ray stride 2: .* PSNR {NUMBER} dB against stride 1", out)
+    assert re.search(r"target \(>= 40 fps at 256x256 on one core\)", out) is None  # no 256x256 row here
     rows = json.loads((tmp_path / "s.json").read_text())
-    assert [(r["width"], r["height"]) for r in rows] == [(64, 64), (48, 32)]
+    assert [(r["width"], r["height"], r["ray_stride"]) for r in rows] == [
+        (64, 64, 1),
+        (64, 64, 2),
+        (48, 32, 1),
+        (48, 32, 2),
+    ]
     assert all(finite(r["render_fps"], r["with_labels_fps"]) and r["triangles"] > 0 for r in rows)
+    assert all(
+        finite(r["psnr_db_vs_exact"]) and r["psnr_db_vs_exact"] > 20 for r in rows if r["ray_stride"] == 2
+    )
 
 
 def test_sim_tree_prints_the_statistics_of_a_generated_tree():

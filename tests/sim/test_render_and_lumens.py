@@ -135,3 +135,41 @@ def test_a_loaded_mesh_renders(tmp_path):
     assert render.image_bgr.mean() > 20
     boxes = lumen_boxes(render, None, None, 8.0)
     assert len(boxes) == 1 and boxes[0].branch_id == -1
+
+
+def test_a_strided_render_is_the_exact_one_interpolated(fork):
+    """Ray stride 2 (the live source's): a quarter of the rays, the shading resized to the image. The
+    frame stays close to the exact one and its truth maps are the exact truth at each block's ray."""
+    _tree, mesh = fork
+    T = T_world_cam_from_state(np.array([30.0, 0, 0]), 0.0, np.radians(8))
+    look = Appearance(blur=0.0)  # noise on: the same draws in both, so it cancels
+    exact = Renderer(mesh, INTR, look).render(T, np.random.default_rng(1))
+    strided_renderer = Renderer(mesh, INTR, look, ray_stride=2)
+    strided = strided_renderer.render(T, np.random.default_rng(1))
+    assert strided.image_bgr.shape == exact.image_bgr.shape and strided.depth_mm.shape == exact.depth_mm.shape
+    assert cv2.PSNR(exact.image_bgr, strided.image_bgr) > 30.0
+    assert not np.array_equal(exact.image_bgr, strided.image_bgr)  # it is not the exact render
+    # Each 2x2 block holds the depth along its centre's ray, the same in all four pixels.
+    hits, _dirs = strided_renderer.cast(T)
+    centre_depth = np.where(hits.hit, hits.t * strided_renderer.rays_cam[:, 2], 0.0).reshape(64, 64)
+    np.testing.assert_allclose(strided.depth_mm[::2, ::2], centre_depth, rtol=1e-6)
+    np.testing.assert_array_equal(strided.depth_mm[1::2, 1::2], strided.depth_mm[::2, ::2])
+    np.testing.assert_array_equal(strided.branch[::2, 1::2], strided.branch[::2, ::2])
+    close = np.abs(strided.depth_mm - exact.depth_mm) <= 0.05 * exact.depth_mm + 0.1
+    assert close.mean() > 0.9
+
+
+def test_a_ray_stride_that_does_not_divide_the_image_is_refused(fork):
+    _tree, mesh = fork
+    with pytest.raises(ConfigError, match="ray stride 3"):
+        Renderer(mesh, INTR, PLAIN, ray_stride=3)
+    with pytest.raises(ConfigError, match="ray stride 0"):
+        Renderer(mesh, INTR, PLAIN, ray_stride=0)
+
+
+def test_stride_one_rays_are_one_per_pixel_and_stride_two_rays_pass_through_block_centres():
+    one, two = camera_rays(INTR), camera_rays(INTR, 2)
+    assert one.shape == (128 * 128, 3) and two.shape == (64 * 64, 3)
+    # The ray of block (0, 0) goes through pixel (0.5, 0.5), half-way between the block's pixels.
+    x, y = two[0, :2] / two[0, 2]
+    assert x == pytest.approx((0.5 - INTR.cx) / INTR.fx) and y == pytest.approx((0.5 - INTR.cy) / INTR.fy)

@@ -92,3 +92,18 @@ def test_run_loops_and_stops_at_max_frames(tmp_path):
     )
     run(bus, config, threading.Event())
     assert [f.seq for f in bus.sent_messages(Stream.FRAME)] == [0, 1, 2, 3, 4]
+
+
+def test_the_live_simulator_renders_exactly_unless_told_and_refuses_a_ray_stride_that_does_not_fit():
+    from services.source.__main__ import build_parser
+    from services.source.service import SimSourceOptions
+
+    assert (
+        build_parser().parse_args(["--source", "sim:1"]).sim_ray_stride == SimSourceOptions().ray_stride == 1
+    )
+    assert build_parser().parse_args(["--source", "sim:1", "--sim-ray-stride", "2"]).sim_ray_stride == 2
+    with pytest.raises(ConfigError, match="ray stride 2 .* 255x256"):
+        SimSourceOptions(size=(255, 256), ray_stride=2)
+    with pytest.raises(ConfigError, match="ray stride 0"):
+        SimSourceOptions(ray_stride=0)
+    assert SimSourceOptions(size=(255, 256)).ray_stride == 1
