@@ -20,6 +20,8 @@ from pathlib import Path
 
 import numpy as np
 
+from shared.code_digest import code_digest
+
 log = logging.getLogger(__name__)
 
 FPS = 10.0
@@ -116,10 +118,12 @@ def _cache_key(seed: int, duration_s: float, external: bool, width: int, generat
     # so that a fresh clone of the same weights and code finds the recordings already made. The weights
     # only: a model card's text changes no output.
     weights = [models_dir() / n for n in sorted(os.listdir(models_dir())) if n.endswith(WEIGHT_SUFFIXES)]
-    files = weights + _perception_files()
-    for p in files:
+    for p in weights:
         if p.is_file():
             h.update(f"{p.name}:".encode() + hashlib.sha256(p.read_bytes()).digest())
+    for p in _perception_files():  # their code, not its comments or docstrings
+        if p.is_file():
+            h.update(f"{p.name}:".encode() + code_digest(p))
     return h.hexdigest()[:16]
 
 

@@ -16,11 +16,11 @@ import math
 import os
 import sys
 import zipfile
-from pathlib import Path
 
 import numpy as np
 
 from shared import geometry
+from shared.code_digest import code_digest
 from shared.geometry import (
     T_world_cam_from_state,
     angles_from_axis,
@@ -287,7 +287,7 @@ def _flight_key(tree: AirwayTree, seed: int, duration_s: float, fps: float, para
     # and what the route planner reads beside it: which branch is whose child, and the lobes.
     h.update(repr([(b.parent, b.lobe) for b in tree.branches]).encode())
     for module in (sys.modules[__name__], geometry, tree_module):
-        h.update(Path(module.__file__).read_bytes())
+        h.update(code_digest(module.__file__))
     return h.hexdigest()[:20]
 
 

@@ -76,3 +76,15 @@ def test_the_recording_cache_key_follows_the_weights_not_the_model_cards(tmp_pat
     assert bench_navigation._cache_key(300, 60.0, False, 256, 7) == key
     (tmp_path / "depth_unet.pt").write_bytes(b"other weights")
     assert bench_navigation._cache_key(300, 60.0, False, 256, 7) != key
+
+
+def test_the_recording_cache_key_follows_the_perception_code_not_its_docstrings(tmp_path, monkeypatch):
+    monkeypatch.setenv("BRONCHOVO_MODELS", str(tmp_path))
+    code = tmp_path / "stage.py"
+    code.write_text('def f(x):\n    """Doubles."""\n    return 2 * x\n')
+    monkeypatch.setattr(bench_navigation, "_perception_files", lambda: [code])
+    key = bench_navigation._cache_key(300, 60.0, False, 256, 7)
+    code.write_text('def f(x):\n    """Twice x, the documentation reworded."""\n    return 2 * x  # why\n')
+    assert bench_navigation._cache_key(300, 60.0, False, 256, 7) == key
+    code.write_text('def f(x):\n    """Doubles."""\n    return 3 * x\n')
+    assert bench_navigation._cache_key(300, 60.0, False, 256, 7) != key
