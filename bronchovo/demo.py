@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import collections
 import json
-import logging
 import threading
 import time
 from pathlib import Path
@@ -93,7 +92,6 @@ class RestWatcher:
         self._thread = threading.Thread(target=self._run, daemon=True)
 
     def start(self, _pids=None) -> None:
-        logging.getLogger("httpx").setLevel(logging.WARNING)  # one line per request is not progress
         self._thread.start()
 
     def _run(self) -> None:

@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import logging
 import signal
 import sys
 import threading
@@ -41,7 +40,6 @@ class PoseProbe:
         self._thread = threading.Thread(target=self._run, daemon=True)
 
     def start(self) -> None:
-        logging.getLogger("httpx").setLevel(logging.WARNING)
         self._thread.start()
 
     def _run(self) -> None:

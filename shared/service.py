@@ -27,6 +27,9 @@ LOG_FORMAT = "%(asctime)s %(levelname)s %(name)s: %(message)s"
 
 def setup_logging(level: str = "INFO") -> None:
     logging.basicConfig(level=getattr(logging, level.upper(), logging.INFO), format=LOG_FORMAT, force=True)
+    # httpx logs every request at INFO; the pollers of /pose and /health make several a second, and
+    # a line per request buried the progress (seen: bench startup).
+    logging.getLogger("httpx").setLevel(max(logging.WARNING, logging.getLogger().level))
 
 
 def service_parser(name: str, description: str | None) -> argparse.ArgumentParser:
