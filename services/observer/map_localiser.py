@@ -108,8 +108,6 @@ class MapLocaliserConfig:
     # camera axis; "vo" uses the VO's translation direction (median 0.95 cosine to the truth: noisier).
     motion_direction: str = "camera"
     likelihood_power: float = 0.5  # tempering of each frame's likelihood (frames' errors are correlated)
-    ray_sigma_near_rad: float = 0.15  # added to ray_sigma_rad at the carina itself
-    near_carina_radii: float = 2.0  # (growing from this many parent radii before the branch end)
     ray_outlier: float = 0.05  # floor of a ray's likelihood: a false or misplaced detection
     # Each lumen's median depth (the heading's ray weight) against the distance to the opening it is
     # read as: an absolute cue of how far the next carina is, which the looming speed (off by 0.5x
@@ -143,14 +141,26 @@ class MapLocaliserConfig:
     lumen_depth_kappa: float = 0.5
     lumen_depth_floor_mm: float = 14.0  # the median depth of a box right at its opening
     lumen_depth_outlier: float = 0.1
-    # A child opening's centre is seen this many child radii into it near the carina (within
-    # depth_near_radii parent radii of the branch end), and child_depth_far_radii from depth_far_radii
-    # away or more, linearly between: fitted on sim evaluation seeds 300, 304 and 309, the measured
-    # against the predicted angle between the two rays (the far openings' centres crowd inward).
-    child_depth_radii: float = 1.3
-    child_depth_far_radii: float = 0.3
-    depth_near_radii: float = 3.5
-    depth_far_radii: float = 6.5
+    # How far into a child its opening's centre is seen, by the particle's distance to its branch end:
+    # (parent radii before the end, child radii into the child) knots, linear between them and held at
+    # the ends. Deeper when nearer: close to the carina the box holds the child's lumen beyond its
+    # mouth. Fitted on bench navigation's procedures (300-318, the truth's pose against the recorded
+    # rays, the median depth that points each ray at its child; scratch ray_model.py); the held-out
+    # 320-327 gave the same medians within 0.25 radii. The law before, 1.3 radii within 3.5 parent
+    # radii of the end and 0.3 from 6.5 on, was up to 2.5 radii short near the carina (rays 6-20 deg
+    # off there), which a ray spread widened near carinas had stood in for: the estimate crossed
+    # early. Bench navigation, map row: top-1 95.7 -> 96.5 % (bench, 1 filter seed) and 95.6 ->
+    # 96.2 % (held-out, 3 filter seeds); held-out ATE 1.97 -> 1.91 mm, within 5 mm 98.7 -> 97.1 %.
+    child_depth_curve: tuple[tuple[float, float], ...] = (
+        (0.5, 3.75),
+        (1.25, 2.5),
+        (1.75, 2.25),
+        (2.5, 2.0),
+        (3.5, 1.75),
+        (5.0, 1.25),
+        (7.0, 0.75),
+    )
+    child_depth_radii: float = 1.3  # the opening each track is matched to (see _learn_tracks)
     far_depth_radii: float = 0.0  # the far lumen sits this many radii past the branch end
     # Children are told apart within this many parent radii of the branch end (seen: 2 lumens from ~12).
     visible_radii: float = 12.0
@@ -196,6 +206,11 @@ class MapLocaliserConfig:
         for name, allowed in (("heading_model", HEADING_MODELS), ("motion_direction", MOTION_DIRECTIONS)):
             if getattr(self, name) not in allowed:
                 raise ValueError(f"{name} {getattr(self, name)!r}: expected one of {', '.join(allowed)}")
+        knots = np.asarray(self.child_depth_curve, float)
+        if knots.ndim != 2 or knots.shape[1] != 2 or not np.isfinite(knots).all() or np.any(knots[:, 1] < 0):
+            raise ValueError("child_depth_curve: (distance, depth) pairs, finite, the depths >= 0")
+        if len(knots) == 0 or np.any(np.diff(knots[:, 0]) <= 0):
+            raise ValueError("child_depth_curve: the distances must increase")
 
 
 # --- the registration ------------------------------------------------------------------------------
@@ -298,6 +313,13 @@ class Registration:
 
 
 # --- the map, compiled into flat arrays --------------------------------------------------------------
+
+
+def opening_depth_radii(config: MapLocaliserConfig, to_end_radii: np.ndarray | float) -> np.ndarray:
+    """How many child radii into a child its opening's centre is seen from this many parent radii
+    before the parent's end (``MapLocaliserConfig.child_depth_curve``)."""
+    knots = np.asarray(config.child_depth_curve, float)
+    return np.interp(np.asarray(to_end_radii, float), knots[:, 0], knots[:, 1])
 
 
 class _Geometry:
@@ -863,8 +885,7 @@ class MapLocaliser:
         # How deep into a child its opening's centre is seen: about one child radius near the carina,
         # less from afar (the far openings' deepest pixels crowd toward the common vanishing point;
         # fitted on sim evaluation seeds against the measured separation of the two rays).
-        x = np.clip((to_end / r_end - c.depth_near_radii) / (c.depth_far_radii - c.depth_near_radii), 0, 1)
-        depth = c.child_depth_radii + x * (c.child_depth_far_radii - c.child_depth_radii)
+        depth = opening_depth_radii(c, to_end / r_end)
         b_ = self.b
         target = geo.child_entry[b_] + (depth[:, None] * geo.child_radius[b_])[..., None] * geo.child_dir[b_]
         kids = target - p[:, None, :]
@@ -915,12 +936,7 @@ class MapLocaliser:
             return
         R_mc = self._R_map_cam()
         _p, pred, mask, p_vis, pred_dist = self._predicted()
-        # Near a carina the openings' centres are poorly modelled (seen: 6-20 deg off within 2 radii),
-        # so the rays' spread widens there rather than letting model error decide the branch.
-        to_end_r = (self.geo.length[self.b] - self.s) / self.geo.end_radius[self.b]
-        near = np.clip((c.near_carina_radii - to_end_r) / c.near_carina_radii, 0.0, 1.0)
-        sigma = c.ray_sigma_rad + near * c.ray_sigma_near_rad
-        kap_r = (1.0 / sigma**2)[:, None]
+        kap_r = 1.0 / c.ray_sigma_rad**2
         kap_h = 1.0 / c.heading_sigma_rad**2
         # Two readings of what the particle sees: its far lumen alone, or its children's openings.
         loglik_far = np.zeros(len(pred))

@@ -10,6 +10,7 @@ speed. The truth is used to make the inputs and to score, never given to the loc
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 
@@ -22,6 +23,7 @@ from services.observer.map_localiser import (
     MapLocaliser,
     MapLocaliserConfig,
     Registration,
+    opening_depth_radii,
 )
 from shared.airway_map import AirwayMap
 from shared.geometry import R_BODY_CAM, invert
@@ -53,8 +55,7 @@ def _openings(airway: AirwayMap, branch: int, p: np.ndarray) -> list[np.ndarray]
     c = MapLocaliserConfig()
     parent = airway[branch]
     to_end = float(np.linalg.norm(parent.end_mm - p)) / parent.radii_mm[-1]
-    x = np.clip((to_end - c.depth_near_radii) / (c.depth_far_radii - c.depth_near_radii), 0, 1)
-    depth = c.child_depth_radii + x * (c.child_depth_far_radii - c.child_depth_radii)
+    depth = float(opening_depth_radii(c, to_end))
     out = []
     for k in parent.children:
         child = airway[k]
@@ -556,3 +557,15 @@ def test_the_config_has_a_particle_count_the_filter_runs_with(airway):
     e = loc.update(0.0, None, None, np.zeros((0, 3)), np.zeros(0, np.int64), np.zeros(0), None)
     assert len(loc.s) == 100
     assert e.n_eff == pytest.approx(100.0)
+
+
+def test_an_opening_is_seen_deeper_into_its_child_the_nearer_the_carina():
+    c = MapLocaliserConfig()
+    near_to_far = opening_depth_radii(c, np.array([0.0, 0.5, 1.0, 2.0, 3.0, 5.0, 7.0, 20.0]))
+    assert np.all(np.diff(near_to_far) <= 0) and near_to_far[0] > 3 * near_to_far[-1]
+    assert near_to_far[0] == near_to_far[1] and near_to_far[-2] == near_to_far[-1]  # held at the ends
+    (x0, d0), (x1, d1) = c.child_depth_curve[:2]
+    assert opening_depth_radii(c, (x0 + x1) / 2) == pytest.approx((d0 + d1) / 2)  # linear between knots
+    for bad in (((1.0, 2.0), (1.0, 1.0)), ((1.0, -1.0),), ()):
+        with pytest.raises(ValueError, match="child_depth_curve"):
+            dataclasses.replace(c, child_depth_curve=bad)
