@@ -160,7 +160,7 @@ class MapLocaliserConfig:
         (5.0, 1.25),
         (7.0, 0.75),
     )
-    child_depth_radii: float = 1.3  # the opening each track is matched to (see _learn_tracks)
+    child_depth_radii: float = 1.3  # the openings the "mix" heading model weights by their distance
     far_depth_radii: float = 0.0  # the far lumen sits this many radii past the branch end
     # Children are told apart within this many parent radii of the branch end (seen: 2 lumens from ~12).
     visible_radii: float = 12.0
@@ -1175,12 +1175,10 @@ class MapLocaliser:
             return
         w = np.exp(self.logw[sel])
         R_mc = self._R_map_cam()[sel]
-        p, _pred, _mask, _pv, _dist = self._predicted()
-        p = p[sel]
+        _p, pred, _mask, _pv, _dist = self._predicted()
         kids = geo.children[bi]
         kids = kids[kids >= 0]
-        targets = geo.child_target[bi, : len(kids)][None] - p[:, None, :]
-        targets /= np.linalg.norm(targets, axis=2, keepdims=True)
+        targets = pred[sel][:, 1 : 1 + len(kids)]  # the openings as the weights predict them
         rays_map = np.einsum("nij,mj->nmi", R_mc, rays)
         cos = np.einsum("nmi,nki->nmk", rays_map, targets)  # (n, M, K)
         votes = np.einsum("n,nmk->mk", w, (cos == cos.max(2, keepdims=True)).astype(float))
