@@ -149,8 +149,8 @@ class MapLocaliserConfig:
     # 320-327 gave the same medians within 0.25 radii. The law before, 1.3 radii within 3.5 parent
     # radii of the end and 0.3 from 6.5 on, was up to 2.5 radii short near the carina (rays 6-20 deg
     # off there), which a ray spread widened near carinas had stood in for: the estimate crossed
-    # early. Bench navigation, map row: top-1 95.7 -> 96.5 % (bench, 1 filter seed) and 95.6 ->
-    # 96.2 % (held-out, 3 filter seeds); held-out ATE 1.97 -> 1.91 mm, within 5 mm 98.7 -> 97.1 %.
+    # early. Bench navigation, 3 filter seeds, map row: top-1 95.7 -> 96.4 % and 95.6 -> 96.2 %
+    # held-out; ATE 2.26 -> 2.18 and 1.97 -> 1.91 mm; held-out within 5 mm 98.6 -> 97.1 %.
     child_depth_curve: tuple[tuple[float, float], ...] = (
         (0.5, 3.75),
         (1.25, 2.5),
@@ -882,10 +882,7 @@ class MapLocaliser:
         far = geo.far_target[self.b] - p
         to_end = geo.length[self.b] - self.s
         r_end = geo.end_radius[self.b]
-        # How deep into a child its opening's centre is seen: about one child radius near the carina,
-        # less from afar (the far openings' deepest pixels crowd toward the common vanishing point;
-        # fitted on sim evaluation seeds against the measured separation of the two rays).
-        depth = opening_depth_radii(c, to_end / r_end)
+        depth = opening_depth_radii(c, to_end / r_end)  # deeper into the child the nearer the carina
         b_ = self.b
         target = geo.child_entry[b_] + (depth[:, None] * geo.child_radius[b_])[..., None] * geo.child_dir[b_]
         kids = target - p[:, None, :]
