@@ -33,9 +33,34 @@ def _summary(values: list[float]) -> dict[str, float]:
     }
 
 
+# The tip's airway radius bins (mm) for the network's scale: the looming cue and the VO take their
+# metric scale from it, so a scale that changes as the airway narrows drifts them distally.
+RADIUS_BINS_MM = (0.0, 2.5, 4.5, 6.5, float("inf"))
+
+
+def _scale_by_radius(ratios: list[tuple[float, float]]) -> dict:
+    """Per radius bin, the median of the frames' median predicted/true depth, and the spread
+    (largest bin over smallest) of those medians."""
+    a = np.asarray(ratios, dtype=np.float64).reshape(-1, 2)
+    bins = []
+    for lo, hi in zip(RADIUS_BINS_MM[:-1], RADIUS_BINS_MM[1:], strict=True):
+        sel = (a[:, 0] >= lo) & (a[:, 0] < hi)
+        median = float(np.median(a[sel, 1])) if sel.any() else None
+        bins.append(
+            {
+                "radius_mm": [lo, hi if np.isfinite(hi) else None],
+                "frames": int(sel.sum()),
+                "median_ratio": median,
+            }
+        )
+    medians = [b["median_ratio"] for b in bins if b["median_ratio"] is not None]
+    return {"bins": bins, "spread": max(medians) / min(medians) if medians else None}
+
+
 def bench_depth(seeds: list[int], duration_s: float, every: int, json_path: str | None) -> int:
     """``bronchovo bench depth``: the depth U-Net against the photometric fallback on
-    test seeds, AbsRel, RMSE and delta < 1.25, metric and median-scaled.
+    test seeds, AbsRel, RMSE and delta < 1.25, metric and median-scaled; and the network's metric
+    scale (median predicted/true depth) by the tip's airway radius, which should not depend on it.
     """
     estimate_depth = load_depth_estimator(default_weights("depth"), threads=2)
     rows: dict[str, list[dict]] = {
@@ -43,10 +68,15 @@ def bench_depth(seeds: list[int], duration_s: float, every: int, json_path: str 
         "network_median_scaled": [],
         "photometric_median_scaled": [],
     }
+    ratios: list[tuple[float, float]] = []  # (the tip's airway radius mm, median predicted/true)
     for seed in seeds:
         sim = Simulation(SimConfig(seed=seed, duration_s=duration_s, randomize=True))
         for frame in sim.frames(step=every):
             pred = estimate_depth(frame.image_bgr)
+            seen = (frame.depth_mm > 0) & np.isfinite(pred) & (pred > 0)
+            if sim.tree is not None and seen.any():
+                radius = _place(sim.tree, frame.branch, frame.T_airway_cam[:3, 3])[2]
+                ratios.append((radius, float(np.median(pred[seen] / frame.depth_mm[seen]))))
             rows["network_metric"].append(depth_metrics(pred, frame.depth_mm, median_scaled=False))
             rows["network_median_scaled"].append(depth_metrics(pred, frame.depth_mm, median_scaled=True))
             photo = photometric_depth_mm(frame.image_bgr)
@@ -58,8 +88,21 @@ def bench_depth(seeds: list[int], duration_s: float, every: int, json_path: str 
     print(f"{'':<28}{'AbsRel':>8}{'RMSE mm':>10}{'d<1.25':>8}")
     for name, m in result.items():
         print(f"{name:<28}{m['abs_rel']:>8.3f}{m['rmse_mm']:>10.2f}{m['delta_1_25']:>8.3f}")
+    scale = _scale_by_radius(ratios)
+    cells = [
+        f"{b['radius_mm'][0]:g}-{b['radius_mm'][1]:g} mm"
+        if b["radius_mm"][1] is not None
+        else f">= {b['radius_mm'][0]:g} mm"
+        for b in scale["bins"]
+    ]
+    print("network scale (median predicted/true depth) by the tip's airway radius:")
+    for cell, b in zip(cells, scale["bins"], strict=True):
+        ratio = "-" if b["median_ratio"] is None else f"{b['median_ratio']:.2f}"
+        print(f"  {cell:<12} {ratio:>5} ({b['frames']} frames)")
+    if scale["spread"] is not None:
+        print(f"  spread (largest over smallest): {scale['spread']:.2f}x")
     if json_path:
-        Path(json_path).write_text(json.dumps(result, indent=2))
+        Path(json_path).write_text(json.dumps(result | {"scale_by_radius": scale}, indent=2))
     return 0
 
 

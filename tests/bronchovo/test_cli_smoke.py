@@ -339,9 +339,17 @@ def test_bench_depth_prints_the_error_of_network_and_photometric_depth(tmp_path)
         "--json", str(tmp_path / "d.json"),
     )  # fmt: skip
     result = json.loads((tmp_path / "d.json").read_text())
+    scale = result.pop("scale_by_radius")
     for name, m in result.items():
         assert re.search(rf"^{name} +{NUMBER} +{NUMBER} +{NUMBER}$", out, re.MULTILINE)
         assert m["frames"] == 1 and finite(m["abs_rel"], m["rmse_mm"], m["delta_1_25"])
+    # The one frame lands in one radius bin; the others say they have none.
+    assert sum(b["frames"] for b in scale["bins"]) == 1 and scale["spread"] == 1.0
+    (ratio,) = [b["median_ratio"] for b in scale["bins"] if b["frames"]]
+    assert finite(ratio) and ratio > 0
+    assert re.search(
+        rf"network scale .* by the tip's airway radius:\n(  .* ({NUMBER}|-) \(\d+ frames\)\n){{4}}", out
+    )
 
 
 def test_bench_heading_prints_each_pipelines_angle_to_the_airway(tmp_path):

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from evaluation.bench_accuracy_perception import at_carina, heading_situation, path_branches
+from evaluation.bench_accuracy_perception import _scale_by_radius, at_carina, heading_situation, path_branches
 from sim.tree import AirwayTree, Branch
 
 
@@ -55,3 +55,13 @@ def test_a_carina_takes_the_child_entered_next_not_one_visited_before(tree):
     # Into the right child, back out to the carina, then into the left one.
     branches = [0, 1, 1, 0, 0, 2]
     assert path_branches(tree, branches, [True, False, False, True, True, False]) == [1, 1, 1, 2, 2, 2]
+
+
+def test_the_depth_scale_is_binned_by_the_tips_airway_radius_and_its_spread_is_largest_over_smallest():
+    scale = _scale_by_radius([(1.5, 1.4), (2.0, 1.2), (2.4, 1.3), (7.0, 0.9), (9.0, 1.1)])
+    by_bin = {tuple(b["radius_mm"]): b for b in scale["bins"]}
+    assert by_bin[(0.0, 2.5)]["frames"] == 3 and by_bin[(0.0, 2.5)]["median_ratio"] == 1.3
+    assert by_bin[(6.5, None)]["frames"] == 2 and by_bin[(6.5, None)]["median_ratio"] == 1.0
+    assert by_bin[(2.5, 4.5)] == {"radius_mm": [2.5, 4.5], "frames": 0, "median_ratio": None}
+    assert scale["spread"] == 1.3
+    assert _scale_by_radius([]) == {"bins": _scale_by_radius([])["bins"], "spread": None}
