@@ -74,7 +74,7 @@ def bench_depth(seeds: list[int], duration_s: float, every: int, json_path: str 
         for frame in sim.frames(step=every):
             pred = estimate_depth(frame.image_bgr)
             seen = (frame.depth_mm > 0) & np.isfinite(pred) & (pred > 0)
-            if sim.tree is not None and seen.any():
+            if seen.any():
                 radius = _place(sim.tree, frame.branch, frame.T_airway_cam[:3, 3])[2]
                 ratios.append((radius, float(np.median(pred[seen] / frame.depth_mm[seen]))))
             rows["network_metric"].append(depth_metrics(pred, frame.depth_mm, median_scaled=False))
@@ -89,14 +89,10 @@ def bench_depth(seeds: list[int], duration_s: float, every: int, json_path: str 
     for name, m in result.items():
         print(f"{name:<28}{m['abs_rel']:>8.3f}{m['rmse_mm']:>10.2f}{m['delta_1_25']:>8.3f}")
     scale = _scale_by_radius(ratios)
-    cells = [
-        f"{b['radius_mm'][0]:g}-{b['radius_mm'][1]:g} mm"
-        if b["radius_mm"][1] is not None
-        else f">= {b['radius_mm'][0]:g} mm"
-        for b in scale["bins"]
-    ]
     print("network scale (median predicted/true depth) by the tip's airway radius:")
-    for cell, b in zip(cells, scale["bins"], strict=True):
+    for b in scale["bins"]:
+        lo, hi = b["radius_mm"]
+        cell = f">= {lo:g} mm" if hi is None else f"{lo:g}-{hi:g} mm"
         ratio = "-" if b["median_ratio"] is None else f"{b['median_ratio']:.2f}"
         print(f"  {cell:<12} {ratio:>5} ({b['frames']} frames)")
     if scale["spread"] is not None:

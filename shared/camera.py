@@ -130,6 +130,12 @@ def parse_size(text: str) -> tuple[int, int]:
     return width, height
 
 
+def check_ray_stride(stride: int, width: int, height: int) -> None:
+    """A renderer's ray stride (one ray per stride x stride pixels) must tile the image exactly."""
+    if stride < 1 or width % stride or height % stride:
+        raise ConfigError(f"ray stride {stride} must be >= 1 and divide the image size {width}x{height}")
+
+
 def resolve_intrinsics(path: str | None, width: int, height: int) -> Intrinsics:
     """The calibration in ``path`` scaled to the image size, or a typical bronchoscope guess."""
     if path:

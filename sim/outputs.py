@@ -236,7 +236,8 @@ def bench_render(
     sizes: list[tuple[int, int]], frames: int, seed: int = 0, ray_strides: tuple[int, ...] = (1,)
 ) -> list[dict]:
     """Render fps per size and ray stride, pinned to one core, over a real fly-through's poses; a
-    stride above 1 also gives its images' PSNR against the exact render's (same poses, same noise)."""
+    stride above 1 that comes after stride 1 in ``ray_strides`` also gives its images' PSNR against
+    the exact render's (same poses, same noise)."""
     if hasattr(os, "sched_setaffinity"):
         os.sched_setaffinity(0, {min(os.sched_getaffinity(0))})
     results = []

@@ -11,7 +11,7 @@ import dataclasses
 import cv2
 import numpy as np
 
-from shared.camera import Intrinsics
+from shared.camera import Intrinsics, check_ray_stride
 from shared.errors import ConfigError
 from sim.appearance import ArtefactParams, Artefacts, image_motion_px, random_artefacts
 from sim.mesh import AirwayMesh
@@ -219,11 +219,7 @@ class Renderer:
         texture_seed: int = 0,
         ray_stride: int = 1,
     ) -> None:
-        if ray_stride < 1 or intrinsics.width % ray_stride or intrinsics.height % ray_stride:
-            raise ConfigError(
-                f"render: ray stride {ray_stride} must be >= 1 and divide the image size "
-                f"{intrinsics.width}x{intrinsics.height}"
-            )
+        check_ray_stride(ray_stride, intrinsics.width, intrinsics.height)
         self.mesh = mesh
         self.intrinsics = intrinsics
         self.appearance = appearance

@@ -12,6 +12,7 @@ from services.source import readers
 from services.source.core import FrameSource, FrameSourceConfig
 from services.source.pacing import Pacer, Rate
 from shared.bus import Bus
+from shared.camera import check_ray_stride
 from shared.errors import ConfigError, MessageError
 from shared.messages import Stream
 
@@ -34,11 +35,7 @@ class SimSourceOptions:
     ray_stride: int = 1
 
     def __post_init__(self) -> None:
-        if self.ray_stride < 1 or self.size[0] % self.ray_stride or self.size[1] % self.ray_stride:
-            raise ConfigError(
-                f"sim: ray stride {self.ray_stride} must be >= 1 and divide the image size "
-                f"{self.size[0]}x{self.size[1]}"
-            )
+        check_ray_stride(self.ray_stride, *self.size)  # now, not once the simulator is built
 
 
 @dataclasses.dataclass(frozen=True)
