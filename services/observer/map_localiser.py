@@ -370,8 +370,7 @@ class _Geometry:
         self.end_radius = self.rad[last]
         self.start_radius = self.rad[self.offset]
         # The child's arc length nearest its parent's end (a child starts a little before its
-        # parent's end): where the child's opening is modelled from, and the point past which a
-        # particle in the child is reported in it rather than in the parent.
+        # parent's end): where the child's opening is modelled from.
         self.entry_s = np.zeros(n)
         for i in range(n):
             p = self.parent[i]
@@ -554,7 +553,7 @@ class MapLocaliser:
     with a probability that favours the child whose direction the measured heading points
     along, so the cloud splits over the children and the measurements decide; backing out
     of a branch's start it goes back to the parent. A particle in a child that has not yet
-    passed its parent's end is reported in the parent.
+    become deeper in its own tube than in its parent's is reported in the parent.
 
     Weights, each a robust likelihood (a floor, so one wrong detection never wipes out
     the truth):
@@ -1194,9 +1193,7 @@ class MapLocaliser:
     def _estimate(self, t_s: float, recent: bool) -> MapEstimate:
         c, geo = self.config, self.geo
         w = np.exp(self.logw)
-        # A particle in a child but not yet past its parent's end (see _Geometry.split_s) is reported
-        # in the parent: the carina, where the airway divides, lies beyond the parent's end.
-        before_end = (geo.parent[self.b] >= 0) & (self.s < geo.entry_s[self.b])
+        before_end = self._in_parent_tube()
         rb = np.where(before_end, geo.parent[self.b], self.b)
         rs = np.where(before_end, geo.exit_s[self.b] + self.s, self.s)
         mass = np.clip(np.bincount(rb, weights=w, minlength=geo.n) / max(w.sum(), 1e-300), 0.0, 1.0)
@@ -1235,6 +1232,37 @@ class MapLocaliser:
             status,
             self.n_eff,
         )
+
+    def _in_parent_tube(self) -> np.ndarray:
+        """Which particles, though already moved into a child (see _Geometry.split_s), are reported
+        in its parent: those still deeper inside the parent's tube than the child's
+        (:meth:`AirwayMap.tube_distance`), the map's own partition of the lumen into branches.
+
+        The earlier rule reported a particle in the child from the parent's centreline end on. But
+        the parent's lumen reaches further: a child becomes the deeper tube about the radii's
+        difference past that end (0.84 mm median, 0.3 to 1.9 mm at the 10th and 90th percentiles, on
+        the 16 simulated bench navigation procedures). So even particles at the true pose were
+        reported a carina early on 1.66 % of the frames. The simulator labels its truth the same
+        way (``sim.lumens.branch_at``); a CT's labelled segmentation draws its boundaries between
+        the same tubes.
+        """
+        geo = self.geo
+        parent = geo.parent[self.b]
+        # Only near a child's start can the parent's tube still hold the particle; past two parent
+        # radii beyond the parent's end the child's tube is always the deeper one.
+        near = (parent >= 0) & (self.s < geo.entry_s[self.b] + 2.0 * geo.end_radius[np.maximum(parent, 0)])
+        out = np.zeros(len(self.b), bool)
+        idx = np.flatnonzero(near)
+        if not len(idx):
+            return out
+        centre, _tan, _rad = geo.at(self.b[idx], self.s[idx])
+        pos = centre + self.o[idx]
+        for i in np.unique(self.b[idx]):
+            sel = self.b[idx] == i
+            own = self.airway.tube_distance(int(geo.ids[i]), pos[sel])
+            par = self.airway.tube_distance(int(geo.ids[geo.parent[i]]), pos[sel])
+            out[idx[sel]] = par < own
+        return out
 
     def registration_estimate(self) -> Registration:
         """The registration as the filter has refined it: the particles' weighted mean ``R_map_world``

@@ -27,6 +27,7 @@ from services.observer.map_localiser import (
 )
 from shared.airway_map import AirwayMap
 from shared.geometry import R_BODY_CAM, invert
+from sim.lumens import branch_at
 from sim.tree import generate_tree
 
 FPS = 10.0
@@ -226,9 +227,13 @@ def test_a_child_that_starts_further_on_is_not_entered_before_its_start():
     assert entered == {1, 2}  # past both starts the heading's child takes most, the floor some
 
 
-def test_a_cloud_in_a_child_short_of_its_parents_end_is_reported_in_the_parent(airway):
-    """Between where a child starts and where its parent ends the airway has not yet divided, so the
-    estimate names the parent there, with its distance along the parent, and the child past it."""
+def test_a_cloud_in_a_child_is_reported_in_the_parent_while_deeper_inside_the_parents_tube():
+    """Between where a child starts and a little past its parent's end the lumen is still the
+    parent's, so the estimate names the parent there, with its distance along the parent, and the
+    child once the child's tube is the deeper one: the same partition the simulator labels its
+    truth with (``sim.lumens.branch_at``), on and off the centreline."""
+    tree = generate_tree(7)
+    airway = AirwayMap.from_tree(tree)
     n = 50
     loc = MapLocaliser(airway, MapLocaliserConfig(n_particles=n), seed=0)
     geo = loc.geo
@@ -240,10 +245,21 @@ def test_a_cloud_in_a_child_short_of_its_parents_end_is_reported_in_the_parent(a
     short = loc._estimate(0.0, recent=True)
     assert short.branch_id == airway.root
     assert geo.split_s[trachea] < short.s_mm < geo.length[trachea]
-    loc.s = np.full(n, geo.entry_s[child] + 1.0)
-    past = loc._estimate(0.0, recent=True)
-    assert past.branch_id == int(geo.ids[child])
-    assert past.s_mm == pytest.approx(geo.entry_s[child] + 1.0)
+    past_end = []
+    for s in geo.entry_s[child] + np.linspace(-1.0, 3.0, 17):
+        for offset in (0.0, 1.5):
+            loc.s = np.full(n, s)
+            centre, tan, _r = geo.at(np.array([child]), np.array([s]))
+            side = np.cross(tan[0], [0.0, 0.0, 1.0])
+            loc.o = np.tile(offset * side / np.linalg.norm(side), (n, 1))
+            est = loc._estimate(0.0, recent=True)
+            expected = branch_at(tree, centre[0] + loc.o[0])
+            assert est.branch_id == expected, (s - geo.entry_s[child], offset)
+            past_end.append((s - geo.entry_s[child], expected))
+    # Both sides of the boundary were tried, and somewhere the parent holds past its centreline's
+    # end (where the earlier rule named the child).
+    assert {airway.root, int(geo.ids[child])} <= {e for _d, e in past_end}
+    assert any(d >= 0.0 and e == airway.root for d, e in past_end)
 
 
 def test_a_lumen_depth_off_its_model_costs_the_same_either_way_in_log(airway):
