@@ -113,13 +113,33 @@ def prerender(seed: int, duration_s: float, fps: float, size: str, work_dir: Pat
     return write_sequence(config, work_dir / "prerendered", progress=False)
 
 
+def source_command(
+    rate_fps: float, duration_s: float, size: str, seed: int, folder: Path | None, ray_stride: int = 1
+) -> tuple[str, tuple[str, ...]]:
+    """The source's ``--source`` and its own flags: the pre-rendered frames in ``folder``, or, with
+    no folder, the simulator rendering live at ``ray_stride``."""
+    if folder is None:
+        live = ("--sim-duration", f"{duration_s:g}", "--sim-size", size, "--sim-ray-stride", str(ray_stride))
+        return f"sim:{seed}", live
+    frames = str(int(duration_s * rate_fps))
+    replay = ("--intrinsics", str(folder / "intrinsics.json"), "--max-frames", frames)
+    return f"images:{folder / 'frames'}", replay
+
+
 def measure(
-    rate_fps: float, duration_s: float, size: str, seed: int, work_dir: Path, folder: Path | None
+    rate_fps: float,
+    duration_s: float,
+    size: str,
+    seed: int,
+    work_dir: Path,
+    folder: Path | None,
+    ray_stride: int = 1,
 ) -> dict:
     """One rate: the live pipeline run for ``duration_s`` and what it sustained.
 
     The source replays simulator frames rendered once beforehand (``folder``, so it costs what
-    reading a camera would), or, with no folder, renders them live in the source process. It
+    reading a camera would), or, with no folder, renders them live in the source process, casting
+    one ray per ``ray_stride`` x ``ray_stride`` pixels (the source's ``--sim-ray-stride``). It
     measures the sustained fused-state rate; the latency from the frame's capture stamp to each
     stage's output as the recorder received it (lumens, depth, heading, vo, looming, and state,
     which is end to end); each process's CPU (cores, averaged) and peak memory; and the messages
@@ -128,13 +148,7 @@ def measure(
     """
     recording = work_dir / f"speed_{rate_fps:g}.mcap"
     http_port = free_ports(1)[0]
-    if folder is None:  # the simulator renders live, in the source process
-        source = f"sim:{seed}"
-        source_args = ("--sim-duration", f"{duration_s:g}", "--sim-size", size)
-    else:
-        frames = str(int(duration_s * rate_fps))
-        source = f"images:{folder / 'frames'}"
-        source_args = ("--intrinsics", str(folder / "intrinsics.json"), "--max-frames", frames)
+    source, source_args = source_command(rate_fps, duration_s, size, seed, folder, ray_stride)
     commands = launcher.plan(
         source,
         None,
@@ -191,6 +205,7 @@ def main(
     p95_target_ms: float,
     live_sim: bool,
     json_path: str | None,
+    ray_stride: int = 1,
 ) -> int:
     """The sweep: :func:`measure` at each rate, stopping at the first rate that does not hold.
 
@@ -204,11 +219,12 @@ def main(
     with tempfile.TemporaryDirectory(prefix="bronchovo-speed-") as tmp:
         folder = None if live_sim else prerender(SEED, duration_s, max(rates), size, Path(tmp))
         if live_sim:
-            print("source: the simulator rendering live (it costs the source process about a core)")
+            render = "exact" if ray_stride == 1 else f"one ray per {ray_stride}x{ray_stride} pixels"
+            print(f"source: the simulator rendering live, {render} (it costs the source process a core)")
         else:
             print(f"source: {int(duration_s * max(rates))} pre-rendered simulator frames read from disk")
         for rate in rates:
-            r = measure(rate, duration_s, size, seed=SEED, work_dir=Path(tmp), folder=folder)
+            r = measure(rate, duration_s, size, SEED, Path(tmp), folder, ray_stride)
             e2e = r["latency_ms"]["state"]
             r["holds"] = r["fused_fps"] >= HOLD_FRACTION * rate and e2e.get("p95", np.inf) <= p95_target_ms
             results.append(r)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import sys
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -168,6 +169,12 @@ def _speed_arguments(p) -> None:
     _size(p, "256x256")
     p.add_argument("--p95-ms", type=float, default=150.0, help="end-to-end p95 latency target")
     p.add_argument("--live-sim", action="store_true", help="render the simulator live in the source")
+    p.add_argument(
+        "--sim-ray-stride",
+        type=int,
+        default=1,
+        help="with --live-sim: the source's --sim-ray-stride (2: the fast render; 1: the exact one)",
+    )
     add_json(p)
 
 
@@ -175,7 +182,13 @@ def _speed(args) -> int:
     from evaluation.bench_speed import main
 
     rates = [float(r) for r in args.rates.split(",")]
-    return main(rates, args.duration, args.size, args.p95_ms, args.live_sim, args.json)
+    if args.sim_ray_stride != 1 and not args.live_sim:
+        print(
+            "--sim-ray-stride needs --live-sim (pre-rendered frames are read, not rendered)",
+            file=sys.stderr,
+        )
+        return 2
+    return main(rates, args.duration, args.size, args.p95_ms, args.live_sim, args.json, args.sim_ray_stride)
 
 
 def _startup_arguments(p) -> None:
