@@ -111,8 +111,12 @@ class MapLocaliserConfig:
     ray_outlier: float = 0.05  # floor of a ray's likelihood: a false or misplaced detection
     # Each lumen's median depth (the heading's ray weight) against the distance to the opening it is
     # read as: an absolute cue of how far the next carina is, which the looming speed (off by 0.5x
-    # to 1.3x by sequence on the sim) and the rays' directions cannot give.
-    lumen_depth_power: float = 1.0
+    # to 1.3x by sequence on the sim) and the rays' directions cannot give. At 1.0 it had been
+    # balancing the branch report's early naming of the child (see MapLocaliser._in_parent_tube);
+    # with that gone, half the weight fits better. Bench navigation's 9 procedures, 3 filter seeds,
+    # top-1 / ATE: 0.4: 96.6 % / 2.29 mm; 0.5: 97.1 % / 2.15; 0.65: 96.8 % / 2.19; 0.8: 96.9 % /
+    # 2.18; 1.0: 96.8 % / 2.18 (2 seeds). Without it (0) the estimate lags: 94.8 % / 3.64 mm.
+    lumen_depth_power: float = 0.5
     # (MAD 0.15 on the fit.) Chosen on bench navigation's 9 procedures and seeds 320-323: 0.25 either
     # way lost more carinas; 0.5 either way lost one of 320-323 by reading a deep view as far away.
     # A box reading deeper than its model once cost less (sigma 0.7) than one reading shallower, for
