@@ -271,24 +271,6 @@ class AirwayMap:
             dist[lo : lo + step] = np.linalg.norm(q - a[j] - tj[:, None] * d[j], axis=1)
         return branch, s, dist
 
-    def tube_distance(self, branch_id: int, points_mm: np.ndarray) -> np.ndarray:
-        """Signed distance (N,) of points to one branch's tube, negative inside: the distance to its
-        centreline minus the radius at the nearest centreline point, so past either end the tube is
-        closed by a sphere. A point belongs to the branch it is deepest inside (the most negative
-        distance); near a bifurcation that is still the parent until the child's lumen is deeper
-        than the parent's end, about the radii's difference past it."""
-        b = self.branches[branch_id]
-        q = np.asarray(points_mm, dtype=np.float64).reshape(-1, 3)
-        a, d = b.points_mm[:-1], np.diff(b.points_mm, axis=0)
-        len2 = np.maximum(np.einsum("mk,mk->m", d, d), 1e-24)
-        t = np.clip(((q[:, None, :] - a[None]) * d[None]).sum(-1) / len2, 0.0, 1.0)  # (N, M)
-        gap = np.linalg.norm(q[:, None, :] - a[None] - t[..., None] * d[None], axis=-1)
-        j = np.argmin(gap, axis=1)
-        rows = np.arange(len(q))
-        tj = t[rows, j]
-        radius = b.radii_mm[j] + tj * (b.radii_mm[j + 1] - b.radii_mm[j])
-        return gap[rows, j] - radius
-
     # --- building -----------------------------------------------------------------------------
 
     @classmethod

@@ -112,10 +112,12 @@ class MapLocaliserConfig:
     # Each lumen's median depth (the heading's ray weight) against the distance to the opening it is
     # read as: an absolute cue of how far the next carina is, which the looming speed (off by 0.5x
     # to 1.3x by sequence on the sim) and the rays' directions cannot give. At 1.0 it had been
-    # balancing the branch report's early naming of the child (see MapLocaliser._in_parent_tube);
+    # balancing the branch report's early naming of the child (see MapLocaliser._before_bend);
     # with that gone, half the weight fits better. Bench navigation's 9 procedures, 3 filter seeds,
-    # top-1 / ATE: 0.4: 96.6 % / 2.29 mm; 0.5: 97.1 % / 2.15; 0.65: 96.8 % / 2.19; 0.8: 96.9 % /
-    # 2.18; 1.0: 96.8 % / 2.18 (2 seeds). Without it (0) the estimate lags: 94.8 % / 3.64 mm.
+    # top-1 / ATE with the report by the branch's tube (a rule in between, since replaced): 0.4:
+    # 96.6 % / 2.29 mm; 0.5: 97.1 % / 2.15; 0.65: 96.8 % / 2.19; 0.8: 96.9 % / 2.18; 1.0: 96.8 % /
+    # 2.18 (2 seeds); without it (0) the estimate lags: 94.8 % / 3.64 mm. With the bend rule, 1.0
+    # against 0.5: 96.3 and 96.6 % (held-out 320-327: 96.2 and 96.3 %).
     lumen_depth_power: float = 0.5
     # (MAD 0.15 on the fit.) Chosen on bench navigation's 9 procedures and seeds 320-323: 0.25 either
     # way lost more carinas; 0.5 either way lost one of 320-323 by reading a deep view as far away.
@@ -409,6 +411,20 @@ class _Geometry:
             if p >= 0:
                 split_point = self.at(np.array([p]), np.array([self.exit_s[i]]))[0][0]
                 self.split_entry_s[i] = float(np.clip(self._project(i, split_point), 0.0, self.length[i]))
+        # The report's boundary between a parent and each child: the plane through the parent's end
+        # that bisects the bend from the parent's last direction to the child's first one beyond
+        # that end (see MapLocaliser._before_bend); its normal points into the child.
+        self.bend_normal = np.zeros((n, 3))
+        for i in range(n):
+            p = self.parent[i]
+            if p < 0:
+                continue
+            a, c = self.offset[i], self.count[i]
+            k = min(int(np.searchsorted(self.arc[a : a + c], self.entry_s[i], side="right")), c - 1)
+            out = self.pts[a + k] - self.end[p]
+            out = out / max(float(np.linalg.norm(out)), 1e-9)
+            normal = self.tan[last[p]] + out
+            self.bend_normal[i] = normal / max(float(np.linalg.norm(normal)), 1e-9)
         # What a particle sees: each child's opening (a point some radii into the child) and,
         # without children in view, its own branch's far lumen.
         self.child_target = np.zeros((n, kmax, 3))
@@ -557,7 +573,7 @@ class MapLocaliser:
     with a probability that favours the child whose direction the measured heading points
     along, so the cloud splits over the children and the measurements decide; backing out
     of a branch's start it goes back to the parent. A particle in a child that has not yet
-    become deeper in its own tube than in its parent's is reported in the parent.
+    passed the plane bisecting the centreline's bend at its parent's end is reported in the parent.
 
     Weights, each a robust likelihood (a floor, so one wrong detection never wipes out
     the truth):
@@ -1197,7 +1213,7 @@ class MapLocaliser:
     def _estimate(self, t_s: float, recent: bool) -> MapEstimate:
         c, geo = self.config, self.geo
         w = np.exp(self.logw)
-        before_end = self._in_parent_tube()
+        before_end = self._before_bend()
         rb = np.where(before_end, geo.parent[self.b], self.b)
         rs = np.where(before_end, geo.exit_s[self.b] + self.s, self.s)
         mass = np.clip(np.bincount(rb, weights=w, minlength=geo.n) / max(w.sum(), 1e-300), 0.0, 1.0)
@@ -1237,35 +1253,30 @@ class MapLocaliser:
             self.n_eff,
         )
 
-    def _in_parent_tube(self) -> np.ndarray:
+    def _before_bend(self) -> np.ndarray:
         """Which particles, though already moved into a child (see _Geometry.split_s), are reported
-        in its parent: those still deeper inside the parent's tube than the child's
-        (:meth:`AirwayMap.tube_distance`), the map's own partition of the lumen into branches.
+        in its parent: those not yet past the plane through the parent's end that bisects the
+        centreline's bend there (_Geometry.bend_normal). So a point is in the branch of the
+        centreline segment it is nearest, with each child's centreline taken from its parent's end,
+        as the branches of a centreline tree meet; that is also how the simulator labels its truth
+        (by the nearest point of the route through the branches' ends, sim/trajectory.py).
 
-        The earlier rule reported a particle in the child from the parent's centreline end on. But
-        the parent's lumen reaches further: a child becomes the deeper tube about the radii's
-        difference past that end (0.84 mm median, 0.3 to 1.9 mm at the 10th and 90th percentiles, on
-        the 16 simulated bench navigation procedures). So even particles at the true pose were
-        reported a carina early on 1.66 % of the frames. The simulator labels its truth the same
-        way (``sim.lumens.branch_at``); a CT's labelled segmentation draws its boundaries between
-        the same tubes.
+        Two rules before this one named the child early or late at the true pose. The child's arc
+        length past its parent's end (its centreline starts before that end, off the parent's axis)
+        disagreed with the truth on 4.4 % of the frames near a carina, on the 16 simulated bench
+        navigation procedures; the deeper tube (the distance to a branch's centreline less its
+        radius) on 4.8 %; the bisecting plane on 0.1 % (scratch rule_floor4.py).
         """
         geo = self.geo
         parent = geo.parent[self.b]
-        # Only near a child's start can the parent's tube still hold the particle; past two parent
-        # radii beyond the parent's end the child's tube is always the deeper one.
+        # Only near a child's start can a particle be short of the plane.
         near = (parent >= 0) & (self.s < geo.entry_s[self.b] + 2.0 * geo.end_radius[np.maximum(parent, 0)])
         out = np.zeros(len(self.b), bool)
         idx = np.flatnonzero(near)
-        if not len(idx):
-            return out
-        centre, _tan, _rad = geo.at(self.b[idx], self.s[idx])
-        pos = centre + self.o[idx]
-        for i in np.unique(self.b[idx]):
-            sel = self.b[idx] == i
-            own = self.airway.tube_distance(int(geo.ids[i]), pos[sel])
-            par = self.airway.tube_distance(int(geo.ids[geo.parent[i]]), pos[sel])
-            out[idx[sel]] = par < own
+        if len(idx):
+            centre, _tan, _rad = geo.at(self.b[idx], self.s[idx])
+            past = centre + self.o[idx] - geo.end[parent[idx]]
+            out[idx] = np.einsum("ij,ij->i", past, geo.bend_normal[self.b[idx]]) <= 0.0
         return out
 
     def registration_estimate(self) -> Registration:

@@ -555,15 +555,3 @@ def test_the_constructor_refuses_branches_that_do_not_form_one_tree(airway):
         b = branches[1]
         branches[1] = type(b)(b.id, b.parent, (), b.points_mm, b.radii_mm, b.label, b.lobe, b.generation)
         AirwayMap(branches, frame="sim", source="x")
-
-
-def test_the_tube_distance_is_negative_inside_and_capped_by_a_sphere_past_the_end():
-    airway = AirwayMap.from_tree(generate_tree(7))
-    b = airway[airway.root]
-    mid, tan, r = airway.point_at(b.id, b.length_mm / 2)
-    side = np.cross(tan, [0.0, 0.0, 1.0])
-    side /= np.linalg.norm(side)
-    d = airway.tube_distance(b.id, np.array([mid, mid + 2 * r * side, b.end_mm + 3.0 * tan]))
-    assert d[0] == pytest.approx(-r)
-    assert d[1] == pytest.approx(r)
-    assert d[2] == pytest.approx(3.0 - b.radii_mm[-1])

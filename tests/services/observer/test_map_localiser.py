@@ -27,7 +27,7 @@ from services.observer.map_localiser import (
 )
 from shared.airway_map import AirwayMap
 from shared.geometry import R_BODY_CAM, invert
-from sim.lumens import branch_at
+from sim.trajectory import Route
 from sim.tree import generate_tree
 
 FPS = 10.0
@@ -227,11 +227,12 @@ def test_a_child_that_starts_further_on_is_not_entered_before_its_start():
     assert entered == {1, 2}  # past both starts the heading's child takes most, the floor some
 
 
-def test_a_cloud_in_a_child_is_reported_in_the_parent_while_deeper_inside_the_parents_tube():
-    """Between where a child starts and a little past its parent's end the lumen is still the
-    parent's, so the estimate names the parent there, with its distance along the parent, and the
-    child once the child's tube is the deeper one: the same partition the simulator labels its
-    truth with (``sim.lumens.branch_at``), on and off the centreline."""
+def test_a_cloud_in_a_child_is_reported_in_the_parent_until_past_the_bend_at_the_parents_end():
+    """Between where a child starts and its parent's end the airway has not yet divided, so the
+    estimate names the parent there, with its distance along the parent; it names the child once
+    past the plane bisecting the centreline's bend at the parent's end. That is the branch of the
+    nearest point on the route through the branches' ends, which is how the simulator labels its
+    truth (``sim.trajectory.Route``), on and off the centreline and on both sides of the bend."""
     tree = generate_tree(7)
     airway = AirwayMap.from_tree(tree)
     n = 50
@@ -245,21 +246,31 @@ def test_a_cloud_in_a_child_is_reported_in_the_parent_while_deeper_inside_the_pa
     short = loc._estimate(0.0, recent=True)
     assert short.branch_id == airway.root
     assert geo.split_s[trachea] < short.s_mm < geo.length[trachea]
-    past_end = []
-    for s in geo.entry_s[child] + np.linspace(-1.0, 3.0, 17):
-        for offset in (0.0, 1.5):
+
+    leaf = int(geo.ids[child])
+    while tree[leaf].children:
+        leaf = tree[leaf].children[0]
+    route = Route(tree, leaf)
+    vertex_s = route.s[1]  # the trachea's end on the route
+    seen = []
+    for s in geo.entry_s[child] + np.linspace(-1.5, 3.0, 19):
+        centre, tan, _r = geo.at(np.array([child]), np.array([s]))
+        side = np.cross(tan[0], [0.0, 0.0, 1.0])
+        side /= np.linalg.norm(side)
+        for offset in (0.0, 2.0, -2.0):
+            point = centre[0] + offset * side
+            s_route = route.project(point, vertex_s)
+            if abs(s_route - vertex_s) < 0.3:  # the route's own projection is sampled every 0.25 mm
+                continue
+            truth = int(route.owners[min(len(route.owners) - 1, np.searchsorted(route.s, s_route))])
             loc.s = np.full(n, s)
-            centre, tan, _r = geo.at(np.array([child]), np.array([s]))
-            side = np.cross(tan[0], [0.0, 0.0, 1.0])
-            loc.o = np.tile(offset * side / np.linalg.norm(side), (n, 1))
-            est = loc._estimate(0.0, recent=True)
-            expected = branch_at(tree, centre[0] + loc.o[0])
-            assert est.branch_id == expected, (s - geo.entry_s[child], offset)
-            past_end.append((s - geo.entry_s[child], expected))
-    # Both sides of the boundary were tried, and somewhere the parent holds past its centreline's
-    # end (where the earlier rule named the child).
-    assert {airway.root, int(geo.ids[child])} <= {e for _d, e in past_end}
-    assert any(d >= 0.0 and e == airway.root for d, e in past_end)
+            loc.o = np.tile(point - centre[0], (n, 1))
+            assert loc._estimate(0.0, recent=True).branch_id == truth, (s - geo.entry_s[child], offset)
+            seen.append((s - geo.entry_s[child], truth))
+    # Both sides of the boundary were tried, and it is not where the child's arc length passes the
+    # parent's end (the rule before, which named the child early).
+    assert {airway.root, int(geo.ids[child])} <= {t for _d, t in seen}
+    assert any(d >= 0.0 and t == airway.root for d, t in seen)
 
 
 def test_a_lumen_depth_off_its_model_costs_the_same_either_way_in_log(airway):
