@@ -458,11 +458,22 @@ class Heading(Message):
         "track_ids; absent when no lumen gave a ray",
         default=None,
     )
+    half_angles_rad: np.ndarray | None = spec(
+        Optional(Array(("float64",), (None,))),
+        "N angular half-extents of the lumens' boxes, rad, matching rays (half the angle between the "
+        "rays through the midpoints of opposite sides, the wider pair): with the airway map's radius, "
+        "how far each opening is; absent from producers before it",
+        default=None,
+    )
 
     def __post_init__(self) -> None:
         n = len(self.rays_cam)
         check(len(self.weights) == n, "weights", f"{len(self.weights)} weights for {n} rays")
         check(len(self.track_ids) == n, "track_ids", f"{len(self.track_ids)} ids for {n} rays")
+        if self.half_angles_rad is not None:
+            check(
+                len(self.half_angles_rad) == n, "half_angles_rad", f"{len(self.half_angles_rad)} for {n} rays"
+            )
         if self.lead_track_id is not None:
             check(self.lead_track_id in self.track_ids, "lead_track_id", "must be one of track_ids")
         if self.valid:

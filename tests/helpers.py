@@ -113,6 +113,7 @@ def every_message(seed: int = 0) -> list[Message]:
             rng.uniform(0.1, 1, n),
             np.arange(n, dtype=np.int64),
             n - 1,
+            rng.uniform(0.05, 0.5, n),
         ),
         Heading(
             5,
@@ -142,7 +143,8 @@ def example(cls: type[M], seed: int = 0, **fields: object) -> M:
     ``fields`` are the values given (``None`` matched by identity).
 
     The first of each type is the one with its optional parts filled: a BGR8 Frame, a FLOAT16 DepthMap,
-    a valid Heading (with d_world and a lead track), a FusedState with a map. The others:
+    a valid Heading (with d_world, a lead track and the boxes' half-angles), a FusedState with a map.
+    The others:
     ``example(Frame, encoding=FrameEncoding.JPEG)``, ``example(DepthMap, encoding=DepthEncoding.UINT16)``,
     ``example(Heading, valid=False)``, ``example(FusedState, map=None)``.
     """

@@ -137,4 +137,5 @@ class DepthCore:
             np.array([r.weight for r in h.rays]),
             np.array([r.track_id for r in h.rays], dtype=np.int64),
             h.lead_track_id,
+            np.array([r.half_angle_rad for r in h.rays]),
         )

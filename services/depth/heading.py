@@ -20,6 +20,7 @@ class LumenRay:
     centre_uv: tuple[float, float]  # refined centre, px
     ray_cam: np.ndarray  # unit ray, camera frame
     weight: float  # 1 / (eps + median depth in the box), 1/mm
+    half_angle_rad: float = float("nan")  # the box's angular half-extent (box_half_angle)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -71,8 +72,29 @@ def lumen_ray(
     u, v = c1 + cols.mean(), r1 + rows.mean()
     ray = np.linalg.solve(K, np.array([u, v, 1.0]))
     return LumenRay(
-        track_id, (float(u), float(v)), ray / np.linalg.norm(ray), 1.0 / (eps_mm + float(np.median(values)))
+        track_id,
+        (float(u), float(v)),
+        ray / np.linalg.norm(ray),
+        1.0 / (eps_mm + float(np.median(values))),
+        box_half_angle(box_xyxy, K),
     )
+
+
+def box_half_angle(box_xyxy: np.ndarray, K: np.ndarray) -> float:
+    """Half the angle a box spans, rad: between the rays through the midpoints of its left and right
+    sides, or of its top and bottom, whichever is wider.
+
+    An opening of radius r at distance D spans about atan(r / D) whichever way it is seen from
+    (seen obliquely it narrows across, not along, its longer side), so with the map's radius the
+    box's size tells how far the opening is, without the depth network's scale.
+    """
+    x1, y1, x2, y2 = np.asarray(box_xyxy, dtype=np.float64)
+    xm, ym = (x1 + x2) / 2, (y1 + y2) / 2
+    ends = np.linalg.solve(K, np.array([[x1, ym, 1.0], [x2, ym, 1.0], [xm, y1, 1.0], [xm, y2, 1.0]]).T).T
+    ends /= np.linalg.norm(ends, axis=1, keepdims=True)
+    across = float(np.arccos(np.clip(ends[0] @ ends[1], -1.0, 1.0)))
+    down = float(np.arccos(np.clip(ends[2] @ ends[3], -1.0, 1.0)))
+    return max(across, down) / 2
 
 
 def lead_lumen(rays: tuple[LumenRay, ...]) -> LumenRay | None:

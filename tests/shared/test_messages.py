@@ -244,6 +244,16 @@ def test_a_heading_from_before_the_lead_field_still_reads_and_a_lead_must_be_one
     assert _error(Heading, raw).field == "lead_track_id"
 
 
+def test_a_heading_from_before_the_boxes_half_angles_still_reads_and_they_must_match_the_rays():
+    heading = example(Heading)
+    assert heading.half_angles_rad is not None and len(heading.half_angles_rad) == len(heading.rays_cam)
+    raw = msgpack.unpackb(heading.to_msgpack())
+    del raw["half_angles_rad"]  # a recording made before Heading carried them
+    assert Heading.from_msgpack(msgpack.packb(raw)).half_angles_rad is None
+    raw["half_angles_rad"] = codec.Array(("float64",), (None,)).encode(np.ones(len(heading.rays_cam) + 1))
+    assert _error(Heading, raw).field == "half_angles_rad"
+
+
 def test_a_fused_state_from_before_the_map_field_still_reads_and_has_no_map():
     with_map, plain = example(FusedState), example(FusedState, map=None)
     raw = msgpack.unpackb(plain.to_msgpack())

@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from services.depth.heading import lead_lumen, lumen_ray, vanishing_heading
+from services.depth.heading import box_half_angle, lead_lumen, lumen_ray, vanishing_heading
 from shared.camera import Intrinsics
 from shared.geometry import T_world_cam_from_state
 from sim.lumens import lumen_boxes
@@ -25,6 +25,19 @@ def test_the_refined_centre_is_the_centroid_of_the_deepest_fifth():
     expected = np.linalg.solve(INTR.K, [80, 40, 1.0])
     assert np.allclose(ray.ray_cam, expected / np.linalg.norm(expected), atol=5e-3)
     assert ray.weight == pytest.approx(1 / (1e-3 + np.median(depth[20:60, 60:100])))
+
+
+def test_a_boxs_half_angle_is_that_of_its_wider_side_and_an_opening_twice_as_far_spans_half():
+    # A box centred on the axis, 40 px wide and 20 high: atan(20 / f) across.
+    centred = box_half_angle(np.array([43.5, 53.5, 83.5, 73.5]), INTR.K)
+    assert centred == pytest.approx(np.arctan(20 / 120.0), rel=1e-9)
+    # An opening of radius 3 mm at 10 and at 20 mm, imaged by the pinhole: about half the angle.
+    r = [box_half_angle(np.array([63.5 - 120 * 3 / d, 60, 63.5 + 120 * 3 / d, 67]), INTR.K) for d in (10, 20)]
+    assert r[0] == pytest.approx(np.arctan(3 / 10), rel=1e-9)
+    assert r[1] / r[0] == pytest.approx(np.arctan(3 / 20) / np.arctan(3 / 10), rel=1e-9)
+    depth = _blob_depth()
+    ray = lumen_ray(depth, np.array([60, 20, 100, 60]), INTR.K)
+    assert ray.half_angle_rad == box_half_angle(np.array([60, 20, 100, 60]), INTR.K)
 
 
 def test_closer_lumens_weigh_more_and_the_mean_is_weighted():
