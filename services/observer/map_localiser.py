@@ -166,6 +166,31 @@ class MapLocaliserConfig:
         (5.0, 1.25),
         (7.0, 0.75),
     )
+    # Each lumen box's angular half-extent (Heading.half_angles_rad) against atan(r / D), with r the
+    # map's radius of the opening the ray is read as and D the distance to where the particle sees
+    # it (child_depth_curve): the distance to the carina without the depth network's scale, which
+    # reads narrow airways deeper than wide ones. The box holds more than the opening's mouth, by a
+    # factor that depends on how near the carina is (knots as in child_depth_curve: parent radii
+    # before the end, measured over predicted), fitted at the truth's pose on bench navigation's
+    # procedures 300-318 (scratch size_calib.py; within about 0.06 in log, MAD, against 0.15 for the
+    # boxes' median depths). Off by default: on bench navigation's procedures it named the child
+    # late, top-1 96.5 -> 95.1 % (power 1, 3 procedures, 2 filter seeds) and 96.2 -> 95.1 % (power
+    # 0.5, sigma 0.3, 5 procedures). Near the carina its likelihood along the airway peaks 1.5 mm
+    # behind the truth (the rays' and heading's 0.5 mm behind), so the size must first be modelled
+    # where the tip has just entered a child and still sees its parent's carina.
+    box_size_power: float = 0.0
+    box_size_sigma_log: float = 0.15
+    box_size_outlier: float = 0.1  # a box cut by the image's edge, or two lumens in one box
+    box_size_curve: tuple[tuple[float, float], ...] = (
+        (0.75, 1.35),
+        (1.25, 1.25),
+        (1.75, 1.38),
+        (2.5, 1.39),
+        (3.5, 1.34),
+        (5.0, 1.13),
+        (7.0, 1.15),
+        (10.0, 1.17),
+    )
     child_depth_radii: float = 1.3  # the openings the "mix" heading model weights by their distance
     far_depth_radii: float = 0.0  # the far lumen sits this many radii past the branch end
     # Children are told apart within this many parent radii of the branch end (seen: 2 lumens from ~12).
@@ -212,11 +237,14 @@ class MapLocaliserConfig:
         for name, allowed in (("heading_model", HEADING_MODELS), ("motion_direction", MOTION_DIRECTIONS)):
             if getattr(self, name) not in allowed:
                 raise ValueError(f"{name} {getattr(self, name)!r}: expected one of {', '.join(allowed)}")
-        knots = np.asarray(self.child_depth_curve, float)
-        if knots.ndim != 2 or knots.shape[1] != 2 or not np.isfinite(knots).all() or np.any(knots[:, 1] < 0):
-            raise ValueError("child_depth_curve: (distance, depth) pairs, finite, the depths >= 0")
-        if len(knots) == 0 or np.any(np.diff(knots[:, 0]) <= 0):
-            raise ValueError("child_depth_curve: the distances must increase")
+        for name, positive in (("child_depth_curve", False), ("box_size_curve", True)):
+            knots = np.asarray(getattr(self, name), float)
+            if knots.ndim != 2 or knots.shape[1] != 2 or not np.isfinite(knots).all():
+                raise ValueError(f"{name}: (distance, value) pairs, finite")
+            if np.any(knots[:, 1] <= 0) if positive else np.any(knots[:, 1] < 0):
+                raise ValueError(f"{name}: the values must be {'> 0' if positive else '>= 0'}")
+            if len(knots) == 0 or np.any(np.diff(knots[:, 0]) <= 0):
+                raise ValueError(f"{name}: the distances must increase")
 
 
 # --- the registration ------------------------------------------------------------------------------
@@ -325,6 +353,13 @@ def opening_depth_radii(config: MapLocaliserConfig, to_end_radii: np.ndarray | f
     """How many child radii into a child its opening's centre is seen from this many parent radii
     before the parent's end (``MapLocaliserConfig.child_depth_curve``)."""
     knots = np.asarray(config.child_depth_curve, float)
+    return np.interp(np.asarray(to_end_radii, float), knots[:, 0], knots[:, 1])
+
+
+def box_size_gain(config: MapLocaliserConfig, to_end_radii: np.ndarray | float) -> np.ndarray:
+    """How much larger a lumen's box is than its opening's atan(r / D), this many parent radii before
+    the parent's end (``MapLocaliserConfig.box_size_curve``)."""
+    knots = np.asarray(config.box_size_curve, float)
     return np.interp(np.asarray(to_end_radii, float), knots[:, 0], knots[:, 1])
 
 
@@ -686,11 +721,14 @@ class MapLocaliser:
         ray_weights: np.ndarray,
         speed_mm_s: float | None,
         vo_inliers: int | None = None,
+        ray_half_angles: np.ndarray | None = None,
     ) -> MapEstimate:
         """One frame: propagate by the VO and the looming speed, weight by the heading, lumens and wall.
 
         ``vo_inliers``: the VO's RANSAC inliers on this step (``VoPose.n_inliers``), None when unknown;
         a step on few of them counts as a gap for the orientation (see ``vo_weak_inliers``).
+        ``ray_half_angles``: each lumen box's angular half-extent (``Heading.half_angles_rad``), None
+        when the producer gives none (see ``box_size_power``).
         """
         c = self.config
         t_s = float(t_s)
@@ -704,7 +742,7 @@ class MapLocaliser:
         if d is not None:
             nrm = np.linalg.norm(d)
             d = d / nrm if nrm > 1e-9 and d[2] > 0 else None
-        rays, ids, weights = self._clean_rays(rays_cam, track_ids, ray_weights)
+        rays, ids, weights, sizes = self._clean_rays(rays_cam, track_ids, ray_weights, ray_half_angles)
         speed = None
         if speed_mm_s is not None and math.isfinite(float(speed_mm_s)) and abs(float(speed_mm_s)) < 200.0:
             speed = float(speed_mm_s)
@@ -727,7 +765,7 @@ class MapLocaliser:
                     self._turn_toward_heading(d, c.heading_reset_after_gap, c.heading_reset_after_gap_max_rad)
                 else:
                     self._turn_toward_heading(d, c.heading_reset_per_s * dt, c.heading_reset_max_rad)
-            self._weight(dt, d, rays, ids, weights)
+            self._weight(dt, d, rays, ids, weights, sizes)
         elif gap > c.blind_after_s:
             self.blind = True
         self._clamp_to_wall()
@@ -739,22 +777,28 @@ class MapLocaliser:
         return estimate
 
     @staticmethod
-    def _clean_rays(rays_cam, track_ids, ray_weights) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def _clean_rays(
+        rays_cam, track_ids, ray_weights, half_angles=None
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         try:
             rays = np.asarray(rays_cam, dtype=np.float64).reshape(-1, 3)
             ids = np.asarray(track_ids, dtype=np.int64).reshape(-1)
             w = np.asarray(ray_weights, dtype=np.float64).reshape(-1)
+            size = np.asarray(half_angles if half_angles is not None else [], dtype=np.float64).reshape(-1)
         except (ValueError, TypeError):
-            return np.zeros((0, 3)), np.zeros(0, np.int64), np.zeros(0)
+            return np.zeros((0, 3)), np.zeros(0, np.int64), np.zeros(0), np.zeros(0)
         if len(ids) != len(rays):
             ids = np.full(len(rays), -1, np.int64)
         if len(w) != len(rays):  # no weights: no lumen depths (NaN), the rays still count
             w = np.full(len(rays), np.nan)
+        if len(size) != len(rays):  # no sizes: no size term, the rays still count
+            size = np.full(len(rays), np.nan)
+        size = np.where(np.isfinite(size) & (size > 0) & (size < math.pi / 2), size, np.nan)
         norm = np.linalg.norm(rays, axis=1)
         ok = np.isfinite(rays).all(1) & (norm > 1e-9)
         rays = rays[ok] / norm[ok, None]
         ok2 = rays[:, 2] > 0  # a ray through the image looks forward
-        return rays[ok2], ids[ok][ok2], w[ok][ok2]
+        return rays[ok2], ids[ok][ok2], w[ok][ok2], size[ok][ok2]
 
     def _propagate(
         self, dt: float, T_vo: np.ndarray | None, d: np.ndarray | None, speed: float | None
@@ -945,7 +989,13 @@ class MapLocaliser:
         self.R[idx] = turn @ self.R[idx]  # turned in the map, about the particle's own camera centre
 
     def _weight(
-        self, dt: float, d: np.ndarray | None, rays: np.ndarray, ids: np.ndarray, ray_weights: np.ndarray
+        self,
+        dt: float,
+        d: np.ndarray | None,
+        rays: np.ndarray,
+        ids: np.ndarray,
+        ray_weights: np.ndarray,
+        sizes: np.ndarray,
     ) -> None:
         c = self.config
         if d is None and len(rays) == 0:
@@ -981,6 +1031,13 @@ class MapLocaliser:
                 temper_d = c.lumen_depth_power / math.sqrt(m)
                 loglik_far += temper_d * self._depth_loglik(seen, far_dist)
                 loglik_kids += temper_d * self._depth_loglik(seen, kid_dist)
+            if c.box_size_power > 0 and np.isfinite(sizes).any():
+                expected = self._box_half_angles(pred_dist)
+                far_size = np.broadcast_to(expected[:, :1], kid_slot.shape)
+                kid_size = np.take_along_axis(expected, kid_slot, 1)
+                temper_s = c.box_size_power / math.sqrt(m)
+                loglik_far += temper_s * self._size_loglik(sizes, far_size)
+                loglik_kids += temper_s * self._size_loglik(sizes, kid_size)
             loglik_far += math.log(self._count_p(m, 1))
             count_kids = np.array([self._count_p(m, k) for k in range(self.geo.kmax + 1)])
             loglik_kids += np.log(count_kids[np.maximum(n_kids, 1)])
@@ -1039,6 +1096,23 @@ class MapLocaliser:
         r = np.log(seen_mm)[None, :] - np.log(model) - c.lumen_depth_kappa * self.log_kappa[:, None]
         z = r / c.lumen_depth_sigma_log
         lik = (1 - c.lumen_depth_outlier) * np.exp(-0.5 * z * z) + c.lumen_depth_outlier
+        return np.where(np.isnan(z), 0.0, np.log(lik)).sum(1)
+
+    def _box_half_angles(self, pred_dist: np.ndarray) -> np.ndarray:
+        """(N, K+1) the half-angle each particle expects a box to span: its far lumen (its branch's end
+        radius) and each child's opening (the child's start radius), at the distances it sees them."""
+        geo = self.geo
+        radius = np.concatenate([geo.end_radius[self.b][:, None], geo.child_radius[self.b]], axis=1)
+        to_end = (geo.length[self.b] - self.s) / geo.end_radius[self.b]
+        gain = box_size_gain(self.config, to_end)[:, None]
+        return gain * np.arctan(radius / np.maximum(pred_dist, 1e-3))
+
+    def _size_loglik(self, seen_rad: np.ndarray, expected_rad: np.ndarray) -> np.ndarray:
+        """Sum over lumens of the robust log-likelihood of each box's half-angle given the expected
+        one (N, M) -> (N,), log-normal: symmetric in log, like the lumen depths."""
+        c = self.config
+        z = (np.log(seen_rad)[None, :] - np.log(expected_rad)) / c.box_size_sigma_log
+        lik = (1 - c.box_size_outlier) * np.exp(-0.5 * z * z) + c.box_size_outlier
         return np.where(np.isnan(z), 0.0, np.log(lik)).sum(1)
 
     def _count_p(self, m: int, k: int) -> float:

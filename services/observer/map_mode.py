@@ -101,7 +101,8 @@ class MapNavigator:
         weights = heading.weights if heading is not None else np.zeros(0)
         speed = getattr(looming, speed_cue) if looming is not None and looming.valid else None
         inliers = None if tracked is None else tracked.n_inliers
-        estimate = self.localiser.update(t_s, T_vo, d_cam, rays, ids, weights, speed, inliers)
+        sizes = heading.half_angles_rad if heading is not None else None
+        estimate = self.localiser.update(t_s, T_vo, d_cam, rays, ids, weights, speed, inliers, sizes)
         return self.map_pose(estimate)
 
     def map_pose(self, e: MapEstimate) -> MapPose:
