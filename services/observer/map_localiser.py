@@ -1024,20 +1024,24 @@ class MapLocaliser:
             temper = c.ray_power / math.sqrt(m)  # m rays of one frame are not m independent looks
             loglik_far += temper * np.log((1 - floor) * np.exp(kap_r * (cos_far - 1)) + floor).sum(1)
             loglik_kids += temper * np.log((1 - floor) * np.exp(kap_r * (cos_kids - 1)) + floor).sum(1)
+            # Per-lumen cues of how far each opening is: (power, the measurement's log-likelihood
+            # given what a particle expects, what it expects per slot (N, K+1)).
+            distance_cues = []
             if c.lumen_depth_power > 0:
                 seen = self._lumen_depths(ray_weights)
-                far_dist = np.broadcast_to(pred_dist[:, :1], kid_slot.shape)
-                kid_dist = np.take_along_axis(pred_dist, kid_slot, 1)
-                temper_d = c.lumen_depth_power / math.sqrt(m)
-                loglik_far += temper_d * self._depth_loglik(seen, far_dist)
-                loglik_kids += temper_d * self._depth_loglik(seen, kid_dist)
+                distance_cues.append((c.lumen_depth_power, lambda e: self._depth_loglik(seen, e), pred_dist))
             if c.box_size_power > 0 and np.isfinite(sizes).any():
-                expected = self._box_half_angles(pred_dist)
-                far_size = np.broadcast_to(expected[:, :1], kid_slot.shape)
-                kid_size = np.take_along_axis(expected, kid_slot, 1)
-                temper_s = c.box_size_power / math.sqrt(m)
-                loglik_far += temper_s * self._size_loglik(sizes, far_size)
-                loglik_kids += temper_s * self._size_loglik(sizes, kid_size)
+                distance_cues.append(
+                    (
+                        c.box_size_power,
+                        lambda e: self._size_loglik(sizes, e),
+                        self._box_half_angles(pred_dist),
+                    )
+                )
+            for power, loglik_of, per_slot in distance_cues:
+                temper_d = power / math.sqrt(m)
+                loglik_far += temper_d * loglik_of(np.broadcast_to(per_slot[:, :1], kid_slot.shape))
+                loglik_kids += temper_d * loglik_of(np.take_along_axis(per_slot, kid_slot, 1))
             loglik_far += math.log(self._count_p(m, 1))
             count_kids = np.array([self._count_p(m, k) for k in range(self.geo.kmax + 1)])
             loglik_kids += np.log(count_kids[np.maximum(n_kids, 1)])
