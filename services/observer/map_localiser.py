@@ -352,15 +352,19 @@ class Registration:
 def opening_depth_radii(config: MapLocaliserConfig, to_end_radii: np.ndarray | float) -> np.ndarray:
     """How many child radii into a child its opening's centre is seen from this many parent radii
     before the parent's end (``MapLocaliserConfig.child_depth_curve``)."""
-    knots = np.asarray(config.child_depth_curve, float)
-    return np.interp(np.asarray(to_end_radii, float), knots[:, 0], knots[:, 1])
+    return _on_curve(config.child_depth_curve, to_end_radii)
 
 
 def box_size_gain(config: MapLocaliserConfig, to_end_radii: np.ndarray | float) -> np.ndarray:
     """How much larger a lumen's box is than its opening's atan(r / D), this many parent radii before
     the parent's end (``MapLocaliserConfig.box_size_curve``)."""
-    knots = np.asarray(config.box_size_curve, float)
-    return np.interp(np.asarray(to_end_radii, float), knots[:, 0], knots[:, 1])
+    return _on_curve(config.box_size_curve, to_end_radii)
+
+
+def _on_curve(knots: tuple[tuple[float, float], ...], x: np.ndarray | float) -> np.ndarray:
+    """A config curve's (x, value) knots, linear between them and held at the ends."""
+    k = np.asarray(knots, float)
+    return np.interp(np.asarray(x, float), k[:, 0], k[:, 1])
 
 
 class _Geometry:
