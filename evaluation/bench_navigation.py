@@ -254,11 +254,17 @@ def decoded(rec: Recorded):
     ]
 
 
-def blackout_mask(n: int, fps: float = FPS, blackout_s: float = BLACKOUT_S) -> np.ndarray:
-    """Frames with no measurement: ``blackout_s`` in the middle of the run."""
+# Where each filter seed's blackout is centred, as a share of the run (cycled): one place in the
+# middle passed on every run while blackouts at a quarter and three quarters of the same procedures
+# failed one in ten (scratch relocpos.py), so each filter seed blacks out somewhere else.
+BLACKOUT_AT = (0.5, 0.25, 0.75)
+
+
+def blackout_mask(n: int, fps: float = FPS, blackout_s: float = BLACKOUT_S, at: float = 0.5) -> np.ndarray:
+    """Frames with no measurement: ``blackout_s`` centred at ``at`` of the run."""
     mask = np.zeros(n, bool)
     k = int(round(blackout_s * fps))
-    start = max(0, n // 2 - k // 2)
+    start = min(max(0, int(round(at * n)) - k // 2), max(0, n - k))
     mask[start : start + k] = True
     return mask
 
@@ -425,7 +431,9 @@ def evaluate(rec: Recorded, config=None, filter_seeds: int = 1) -> dict:
     (breathing included), is reported beside it. Branch accuracy per frame: top-1
     and top-3 (the VO and observer rows have one answer, the branch of the nearest
     centreline point). Relocalisation: a second run of each estimator in which no
-    measurement reaches it for ``BLACKOUT_S`` in the middle of the run; the time
+    measurement reaches it for ``BLACKOUT_S`` in the middle of the run (a map row's
+    filter seed k at ``BLACKOUT_AT[k]`` of it instead: the middle, a quarter, three
+    quarters, and the worst is reported); the time
     from the blackout's end until the estimate is within 10 mm of the truth and on
     the right branch (for the ``vo`` row the VO's cached pose carries on unseeing,
     so it has no figure). fps: one core, the estimator's own update alone
@@ -478,8 +486,9 @@ def evaluate(rec: Recorded, config=None, filter_seeds: int = 1) -> dict:
             T_map, tops, map_s = run_map(rec, airway, messages, config=cfg, seed=seed)
             fps = float(1.0 / max(map_s.mean(), 1e-9))
             runs.append(_scores(T_map, rec, tops, truth_branch, airway) | {"fps": fps})
-            T_map_b, tops_b, _ = run_map(rec, airway, messages, blackout, config=cfg, seed=seed)
-            relocs.append(relocalisation_s(T_map_b, tops_b, rec, truth_branch, blackout))
+            seed_blackout = blackout_mask(len(messages), at=BLACKOUT_AT[k % len(BLACKOUT_AT)])
+            T_map_b, tops_b, _ = run_map(rec, airway, messages, seed_blackout, config=cfg, seed=seed)
+            relocs.append(relocalisation_s(T_map_b, tops_b, rec, truth_branch, seed_blackout))
         rows[row] = {key: float(np.mean([r[key] for r in runs])) for key in runs[0]}
         rows[row]["relocalise_s"] = None if None in relocs else float(max(relocs))
         rows[row]["ate_mm_runs"] = [r["ate_mm"] for r in runs]
@@ -622,8 +631,10 @@ def main(
         "(`T_airway_cam`); world ATE is against `T_world_cam` (breathing included). fps: one core, "
         "each estimator's own update only (the map navigator's `step`; the observer core's `update` "
         "calls; the VO core's `update_frame`), perception not counted. relocalise: seconds after a "
-        f"{BLACKOUT_S:g} s blackout (no measurements) until within 10 mm on the right branch; the mean "
-        f"row gives the worst. Map rows: the mean of {filter_seeds} filter seed(s) per procedure "
+        f"{BLACKOUT_S:g} s blackout (no measurements) until within 10 mm on the right branch, the worst "
+        "of the map rows' filter seeds, each blacked out at its own place (centred at "
+        f"{', '.join(f'{a:g}' for a in BLACKOUT_AT[:filter_seeds])} of the run; the observer's at 0.5); "
+        f"the mean row gives the worst. Map rows: the mean of {filter_seeds} filter seed(s) per procedure "
         "(`--filter-seeds`). A wrong top-1 branch is early (already below the true branch), late "
         "(still above it) or off the path (JSON: `branch_early`, `branch_late`, `branch_off_path`)."
         "\n\n" + table(per_sequence, mean)

@@ -60,6 +60,19 @@ def test_a_wrong_branch_is_told_early_late_or_off_the_path():
     assert misses == pytest.approx({"branch_early": 2 / 8, "branch_late": 1 / 8, "branch_off_path": 2 / 8})
 
 
+def test_each_blackout_lasts_its_seconds_where_it_is_centred_and_stays_in_the_run():
+    from evaluation.bench_navigation import BLACKOUT_S, FPS, blackout_mask
+
+    n, k = 600, int(round(BLACKOUT_S * FPS))
+    for at in (0.25, 0.5, 0.75):
+        mask = blackout_mask(n, at=at)
+        on = np.flatnonzero(mask)
+        assert mask.sum() == k and on[-1] - on[0] == k - 1  # one run of frames
+        assert abs(on.mean() - at * n) <= 1.0
+    assert blackout_mask(n, at=1.0)[-1] and blackout_mask(n, at=1.0).sum() == k
+    assert blackout_mask(n, at=0.0)[0] and blackout_mask(n, at=0.0).sum() == k
+
+
 def test_seed_ranges_parse_as_the_cli_gives_them():
     assert bench_navigation.parse_seeds("3-5") == [3, 4, 5]
     assert bench_navigation.parse_seeds("7,9") == [7, 9]
