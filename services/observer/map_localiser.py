@@ -361,6 +361,18 @@ def box_size_gain(config: MapLocaliserConfig, to_end_radii: np.ndarray | float) 
     return _on_curve(config.box_size_curve, to_end_radii)
 
 
+def _shortest_turns(
+    frm: np.ndarray, to: np.ndarray, max_rad: float = math.pi, share: float = 1.0
+) -> np.ndarray:
+    """The rotations (N,3,3) that take each unit vector of ``frm`` onto ``to`` about their common
+    normal, or ``share`` of the way; a pair further apart than ``max_rad`` is left unturned."""
+    axis = np.cross(frm, to)
+    sin = np.linalg.norm(axis, axis=1)
+    ang = np.arctan2(sin, np.einsum("ij,ij->i", frm, to))
+    ang = np.where(ang <= max_rad, share * ang, 0.0)
+    return Rotation.from_rotvec(axis / np.maximum(sin, 1e-12)[:, None] * ang[:, None]).as_matrix()
+
+
 def _on_curve(knots: tuple[tuple[float, float], ...], x: np.ndarray | float) -> np.ndarray:
     """A config curve's (x, value) knots, linear between them and held at the ends."""
     k = np.asarray(knots, float)
@@ -983,13 +995,9 @@ class MapLocaliser:
         kids = np.where(nk > 1e-9, kids / np.maximum(nk, 1e-9), pred[idx, 0])
         want = np.where((p_vis[idx] > 0.5)[:, None], kids, pred[idx, 0])
         have = self._R_map_cam()[idx] @ d
-        axis = np.cross(have, want)
-        sin = np.linalg.norm(axis, axis=1)
-        ang = np.arctan2(sin, np.einsum("ij,ij->i", have, want))
         # Only small turns: a large one would put the particle on another reading of the view (the
         # other child's axis, a mirror roll) that the VO's orientation, not the heading, must rule out.
-        ang = np.where(ang <= max_rad, ang, 0.0)
-        turn = Rotation.from_rotvec(axis / np.maximum(sin, 1e-12)[:, None] * ang[:, None]).as_matrix()
+        turn = _shortest_turns(have, want, max_rad)
         self.R[idx] = turn @ self.R[idx]  # turned in the map, about the particle's own camera centre
 
     def _weight(
@@ -1248,10 +1256,7 @@ class MapLocaliser:
         # The donor's camera, turned as its branch turns into the new one (the scope looks down the
         # airway it is in), and for half of them rolled at random about the new branch: after a loss
         # the roll may be what went wrong (a mirror-image carina).
-        axis = np.cross(tan_donor, tan)
-        sin = np.linalg.norm(axis, axis=1)
-        ang = np.arctan2(sin, np.einsum("ij,ij->i", tan_donor, tan))
-        turn = Rotation.from_rotvec(axis / np.maximum(sin, 1e-12)[:, None] * ang[:, None]).as_matrix()
+        turn = _shortest_turns(tan_donor, tan)
         roll = np.where(rng.random(k) < c.reinject_roll_share, rng.uniform(-math.pi, math.pi, k), 0.0)
         roll_m = Rotation.from_rotvec(tan * roll[:, None]).as_matrix()
         jitter = Rotation.from_rotvec(rng.normal(0.0, 0.03, (k, 3))).as_matrix()

@@ -160,6 +160,13 @@ def _run(loc: MapLocaliser, inputs) -> list[MapEstimate]:
     return [loc.update(*x) for x in inputs]
 
 
+def _blacked_out(inputs, frames: range) -> list:
+    return [
+        (x[0], None, None, np.zeros((0, 3)), np.zeros(0, np.int64), np.zeros(0), None) if i in frames else x
+        for i, x in enumerate(inputs)
+    ]
+
+
 def _s_along(airway: AirwayMap, truth: np.ndarray) -> np.ndarray:
     """Each true pose's distance along its branch (mm), as the estimate's ``s_mm`` gives it."""
     return airway.nearest(truth[:, :3, 3])[1]
@@ -512,11 +519,7 @@ def test_with_an_unknown_start_view_the_roll_is_open_and_the_estimate_stays_on_t
 
 def test_after_a_three_second_blackout_it_comes_back_within_three_seconds(airway):
     truth, _b, inputs = synthetic_run(airway, 14.0, seed=4)
-    blind = range(50, 80)  # 3 s with nothing measured
-    inputs = [
-        (x[0], None, None, np.zeros((0, 3)), np.zeros(0, np.int64), np.zeros(0), None) if i in blind else x
-        for i, x in enumerate(inputs)
-    ]
+    inputs = _blacked_out(inputs, range(50, 80))  # 3 s with nothing measured
     est = _run(MapLocaliser(airway, registration=_known_roll(airway), seed=5), inputs)
     err = np.linalg.norm(np.array([e.position_mm for e in est]) - truth[:, :3, 3], axis=1)
     assert est[75].status == "lost"  # nothing for 2.5 s
