@@ -53,6 +53,18 @@ class MapLocaliserConfig:
     kappa_walk_log: float = 0.05  # per sqrt(s): the cue's scale drifts (seen 0.9x to 1.7x within one minute)
     speed_walk_mm_s2: float = 1.5  # how fast a particle's own speed wanders with no looming cue
     blind_speed_mm_s: float = 3.0  # the spread of speeds a blind particle may take (operator: 2-6)
+    # With no VO rotation (a blackout, a lost VO) each particle's camera turns by this share of its
+    # centreline's turn: the tip is steered along the airway, lagging its bends. Held (0), a cloud
+    # that went on into a child unseen looks tens of degrees off the view there and is taken by the
+    # other child or the carina ahead (seen: 337, into LUL.1 turning 32 deg, never back in two of
+    # three filter seeds). The simulated camera takes 0.5-0.75 of the centreline's turn over 3 s
+    # (median 11 deg off; held 24, all of it 17; scratch follow_frac.py). 3 s blackouts at 1/4, 1/2
+    # and 3/4 of each of the 25 simulated procedures (bench, held-out 320-327 and 330-337), more
+    # than 3 s to be back: 7 of 75 held, 2 with 0.5 and with 0.625, 1 with 0.75 (309 at 3/4, never,
+    # as with every share), 3 with all of the turn (scratch relocpos.py). Redrawing the blind
+    # particles' speeds around standing still as well was not kept (with all of the turn and the
+    # curve before: 9 of 75 against 6).
+    blind_turn_share: float = 0.75
     # A step without a looming cue (missing for 30 to 40 % of the frames of some procedures, in runs
     # of seconds where the flow fit fails, often as the scope goes on through a carina) relaxes each
     # particle's speed toward the cue's recent mean (this time constant, s), at its own kappa. Before,
@@ -652,7 +664,8 @@ class MapLocaliser:
         wall stops the real tip.
 
     Relocalisation: when no measurement has come for ``blind_after_s``, the particles
-    coast on their own speeds (so they spread), and when measurements come back a share
+    coast on their own speeds (so they spread), their cameras turning with their airway
+    (``blind_turn_share``), and when measurements come back a share
     of them is re-drawn around the last confident estimate and along its neighbouring
     branches (parent, siblings, children, grandchildren); the same happens when the
     measurements fit the particles much worse than they have been fitting (the
@@ -906,7 +919,10 @@ class MapLocaliser:
         jump = rng.random(n) < min(1.0, c.jump_per_s * dt)
         self.s[jump] += rng.normal(0.0, c.jump_sigma_mm, int(jump.sum()))
         self._cross_branches(d, forward_map)
+        tan_before = tan
         _, tan, _ = self.geo.at(self.b, self.s)
+        if not vo_ok and c.blind_turn_share > 0:  # no VO rotation: turn with the airway (see config)
+            self.R = _shortest_turns(tan_before, tan, share=c.blind_turn_share) @ self.R
         self.o = self._perpendicular(self.o, tan)
 
     def _R_vo_start(self) -> np.ndarray:

@@ -528,6 +528,54 @@ def test_after_a_three_second_blackout_it_comes_back_within_three_seconds(airway
     assert est[-1].status in ("ok", "ambiguous")
 
 
+@pytest.mark.parametrize("seed", [0, 1])
+def test_after_a_blackout_through_the_carina_into_the_sharper_child_it_comes_back(airway, seed):
+    """The scope goes on into the left main bronchus unseen, turning with it. With no VO the cloud's
+    cameras must turn as their airway does; held at the trachea's axis, the particles that went the
+    right way look tens of degrees off the view and never win it back (nor with half the turn
+    here, where the camera takes all of it within 10 mm). bench navigation measures the 3 s."""
+    trachea = airway[airway.root]
+    truth, branches, inputs = synthetic_run(airway, (trachea.length_mm - 5.0) / SPEED_MM_S + 6.0, 4, 1)
+    start = int((trachea.length_mm - 11.0) / SPEED_MM_S * FPS)  # 6 mm before the trachea's end
+    end = start + 30  # 3 s later, 6 mm into the child
+    assert branches[end] == trachea.children[1]
+    loc = MapLocaliser(airway, registration=_known_roll(airway), seed=seed)
+    est = _run(loc, _blacked_out(inputs, range(start, end)))
+    err = np.linalg.norm(np.array([e.position_mm for e in est]) - truth[:, :3, 3], axis=1)
+    on = (err < 5.0) & (np.array([e.branch_id for e in est]) == branches)
+    back = [i for i in range(end, len(est) - 5) if on[i : i + 5].all()]
+    assert back and (back[0] - end) / FPS <= 4.0, (err[end::5].round(1), [e.branch_id for e in est[end::5]])
+
+
+def test_a_blind_particle_crossing_into_a_child_turns_its_camera_by_the_share_of_the_bend(airway):
+    config = dataclasses.replace(MapLocaliserConfig(), rot_walk_blind_rad=0.0)  # no walk: the turn alone
+    loc = MapLocaliser(airway, config=config, registration=_known_roll(airway), seed=3)
+    trachea = airway[airway.root]
+    lmb = loc.geo.index[trachea.children[1]]
+    loc.s[:] = loc.geo.length[loc.b] - 1.0
+    loc.v[:] = SPEED_MM_S
+    _c, tan_trachea, _r = loc.geo.at(loc.b, loc.s)
+    axis_before = loc._R_map_cam()[:, :, 2].copy()
+    nothing = (None, None, np.zeros((0, 3)), np.zeros(0, np.int64), np.zeros(0), None)
+    loc.update(0.0, *nothing)
+    loc.update(1.0, *nothing)
+    went = loc.b == lmb
+    assert went.sum() > 20
+    _c, tan_child, _r = loc.geo.at(loc.b[went], loc.s[went])
+    bend = np.degrees(np.arccos(np.einsum("ij,ij->i", tan_trachea[went], tan_child)))
+    turned = np.degrees(np.arccos(np.einsum("ij,ij->i", axis_before[went], loc._R_map_cam()[went][:, :, 2])))
+    assert np.median(bend) > 25.0  # the LMB leaves the trachea at tens of degrees
+    assert np.abs(turned - config.blind_turn_share * bend).max() < 2.0
+    held = dataclasses.replace(config, blind_turn_share=0.0)
+    loc = MapLocaliser(airway, config=held, registration=_known_roll(airway), seed=3)
+    loc.s[:] = loc.geo.length[loc.b] - 1.0
+    loc.v[:] = SPEED_MM_S
+    axis_before = loc._R_map_cam()[:, :, 2].copy()
+    loc.update(0.0, *nothing)
+    loc.update(1.0, *nothing)
+    assert np.allclose(loc._R_map_cam()[:, :, 2], axis_before)
+
+
 def test_a_state_dict_round_trip_gives_identical_next_estimates(airway):
     _t, _b, inputs = synthetic_run(airway, 4.0, seed=6)
     a = MapLocaliser(airway, seed=7)
