@@ -169,22 +169,14 @@ class MapLocaliserConfig:
     # off there), which a ray spread widened near carinas had stood in for: the estimate crossed
     # early. Bench navigation, 3 filter seeds, map row: top-1 95.7 -> 96.4 % and 95.6 -> 96.2 %
     # held-out; ATE 2.26 -> 2.18 and 1.97 -> 1.91 mm; held-out within 5 mm 98.6 -> 97.1 %.
-    # Then every knot 0.25 child radii shallower, since with the branch named at the bend (see
-    # _before_bend) every cue's likelihood along the airway peaked 0.5-1.5 mm behind the truth near
-    # a carina. 3 filter seeds, map row, before -> after: bench procedures ATE 2.16 -> 2.04 mm,
-    # within 5 mm 95.3 -> 97.1 %, top-1 96.6 -> 96.3 % (all of it one filter seed of 313 lost for
-    # 3 s at t = 30 s, which another seed of the old curve loses for 1 s); held-out 320-327 2.02 ->
-    # 1.83 mm, top-1 96.3 -> 96.6 %; new procedures 330-337 2.29 -> 2.01 mm, 95.2 -> 95.9 %. On
-    # the 17 bench and held-out together (before the blind turn): old 2.09 mm, 96.5 %; this 1.94,
-    # 96.5; half the shift 2.03, 96.2; this with lumen_depth_power 1.0, 1.90 mm, 96.4 %.
     child_depth_curve: tuple[tuple[float, float], ...] = (
-        (0.5, 3.5),
-        (1.25, 2.25),
-        (1.75, 2.0),
-        (2.5, 1.75),
-        (3.5, 1.5),
-        (5.0, 1.0),
-        (7.0, 0.5),
+        (0.5, 3.75),
+        (1.25, 2.5),
+        (1.75, 2.25),
+        (2.5, 2.0),
+        (3.5, 1.75),
+        (5.0, 1.25),
+        (7.0, 0.75),
     )
     # Each lumen box's angular half-extent (Heading.half_angles_rad) against atan(r / D), with r the
     # map's radius of the opening the ray is read as and D the distance to where the particle sees
