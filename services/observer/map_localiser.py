@@ -60,11 +60,10 @@ class MapLocaliserConfig:
     # three filter seeds). The simulated camera takes 0.5-0.75 of the centreline's turn over 3 s
     # (median 11 deg off; held 24, all of it 17; scratch follow_frac.py). 3 s blackouts at 1/4, 1/2
     # and 3/4 of each of the 25 simulated procedures (bench, held-out 320-327 and 330-337), more
-    # than 3 s to be back: 7 of 75 held, 2 with 0.5 and with 0.625, 1 with 0.75 (309 at 3/4, never,
-    # as with every share), 3 with all of the turn (scratch relocpos.py). Redrawing the blind
-    # particles' speeds around standing still as well was not kept (with all of the turn and the
-    # curve before: 9 of 75 against 6).
-    blind_turn_share: float = 0.75
+    # than 3 s to be back: 8 of 75 held, 3 with 0.5, 5 with 0.75, 6 with all of the turn (scratch
+    # relocpos.py; with the shallower opening curve tried beside it, 7, 2, 1 and 3). Redrawing the
+    # blind particles' speeds around standing still as well was not kept (9 of 75, all of the turn).
+    blind_turn_share: float = 0.5
     # A step without a looming cue (missing for 30 to 40 % of the frames of some procedures, in runs
     # of seconds where the flow fit fails, often as the scope goes on through a carina) relaxes each
     # particle's speed toward the cue's recent mean (this time constant, s), at its own kappa. Before,
@@ -169,6 +168,9 @@ class MapLocaliserConfig:
     # off there), which a ray spread widened near carinas had stood in for: the estimate crossed
     # early. Bench navigation, 3 filter seeds, map row: top-1 95.7 -> 96.4 % and 95.6 -> 96.2 %
     # held-out; ATE 2.26 -> 2.18 and 1.97 -> 1.91 mm; held-out within 5 mm 98.6 -> 97.1 %.
+    # Every knot 0.25 shallower scored better in the map row (ATE 2.16 -> 2.04, held-out 2.02 ->
+    # 1.83 mm; top-1 96.6 -> 96.3 and 96.3 -> 96.6 %) but with the start view unknown took the wrong
+    # bronchus in runs of 309 and 324 (6.6 and 15.0 mm): not kept.
     child_depth_curve: tuple[tuple[float, float], ...] = (
         (0.5, 3.75),
         (1.25, 2.5),

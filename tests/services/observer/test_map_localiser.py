@@ -529,22 +529,28 @@ def test_after_a_three_second_blackout_it_comes_back_within_three_seconds(airway
 
 
 @pytest.mark.parametrize("seed", [0, 1])
-def test_after_a_blackout_through_the_carina_into_the_sharper_child_it_comes_back(airway, seed):
-    """The scope goes on into the left main bronchus unseen, turning with it. With no VO the cloud's
-    cameras must turn as their airway does; held at the trachea's axis, the particles that went the
-    right way look tens of degrees off the view and never win it back (nor with half the turn
-    here, where the camera takes all of it within 10 mm). bench navigation measures the 3 s."""
+def test_after_a_blackout_into_the_sharper_child_it_comes_back_if_the_cameras_turn(airway, seed):
+    """The scope goes on into the left main bronchus unseen, its camera taking all of the airway's
+    turn within 10 mm. With no VO the cloud's cameras must turn as their airway does; held at the
+    trachea's axis, the particles that went the right way look tens of degrees off the view and
+    never win it back. (The default share is fitted to the simulator's camera, which takes about
+    half; bench navigation measures it.)"""
     trachea = airway[airway.root]
     truth, branches, inputs = synthetic_run(airway, (trachea.length_mm - 5.0) / SPEED_MM_S + 6.0, 4, 1)
     start = int((trachea.length_mm - 11.0) / SPEED_MM_S * FPS)  # 6 mm before the trachea's end
     end = start + 30  # 3 s later, 6 mm into the child
     assert branches[end] == trachea.children[1]
-    loc = MapLocaliser(airway, registration=_known_roll(airway), seed=seed)
-    est = _run(loc, _blacked_out(inputs, range(start, end)))
-    err = np.linalg.norm(np.array([e.position_mm for e in est]) - truth[:, :3, 3], axis=1)
-    on = (err < 5.0) & (np.array([e.branch_id for e in est]) == branches)
-    back = [i for i in range(end, len(est) - 5) if on[i : i + 5].all()]
-    assert back and (back[0] - end) / FPS <= 4.0, (err[end::5].round(1), [e.branch_id for e in est[end::5]])
+    inputs = _blacked_out(inputs, range(start, end))
+    back_after = {}
+    for share in (0.0, 1.0):
+        config = dataclasses.replace(MapLocaliserConfig(), blind_turn_share=share)
+        est = _run(MapLocaliser(airway, config=config, registration=_known_roll(airway), seed=seed), inputs)
+        err = np.linalg.norm(np.array([e.position_mm for e in est]) - truth[:, :3, 3], axis=1)
+        on = (err < 5.0) & (np.array([e.branch_id for e in est]) == branches)
+        back = [i for i in range(end, len(est) - 5) if on[i : i + 5].all()]
+        back_after[share] = (back[0] - end) / FPS if back else None
+    assert back_after[0.0] is None
+    assert back_after[1.0] is not None and back_after[1.0] <= 3.0
 
 
 def test_a_blind_particle_crossing_into_a_child_turns_its_camera_by_the_share_of_the_bend(airway):
