@@ -160,11 +160,12 @@ def _run(loc: MapLocaliser, inputs) -> list[MapEstimate]:
     return [loc.update(*x) for x in inputs]
 
 
+# A step's measurements, after its time, when nothing is measured: no VO, heading, lumens or speed.
+_NOTHING = (None, None, np.zeros((0, 3)), np.zeros(0, np.int64), np.zeros(0), None)
+
+
 def _blacked_out(inputs, frames: range) -> list:
-    return [
-        (x[0], None, None, np.zeros((0, 3)), np.zeros(0, np.int64), np.zeros(0), None) if i in frames else x
-        for i, x in enumerate(inputs)
-    ]
+    return [(x[0], *_NOTHING) if i in frames else x for i, x in enumerate(inputs)]
 
 
 def _s_along(airway: AirwayMap, truth: np.ndarray) -> np.ndarray:
@@ -554,18 +555,21 @@ def test_after_a_blackout_into_the_sharper_child_it_comes_back_if_the_cameras_tu
 
 
 def test_a_blind_particle_crossing_into_a_child_turns_its_camera_by_the_share_of_the_bend(airway):
+    def blind_second_from_the_trachea_end(config):
+        """(localiser after 1 s blind going on at SPEED_MM_S from 1 mm before the trachea's end,
+        the cameras' axes before, the centreline's tangents before)."""
+        loc = MapLocaliser(airway, config=config, registration=_known_roll(airway), seed=3)
+        loc.s[:] = loc.geo.length[loc.b] - 1.0
+        loc.v[:] = SPEED_MM_S
+        _c, tan, _r = loc.geo.at(loc.b, loc.s)
+        axis = loc._R_map_cam()[:, :, 2].copy()
+        loc.update(0.0, *_NOTHING)
+        loc.update(1.0, *_NOTHING)
+        return loc, axis, tan
+
     config = dataclasses.replace(MapLocaliserConfig(), rot_walk_blind_rad=0.0)  # no walk: the turn alone
-    loc = MapLocaliser(airway, config=config, registration=_known_roll(airway), seed=3)
-    trachea = airway[airway.root]
-    lmb = loc.geo.index[trachea.children[1]]
-    loc.s[:] = loc.geo.length[loc.b] - 1.0
-    loc.v[:] = SPEED_MM_S
-    _c, tan_trachea, _r = loc.geo.at(loc.b, loc.s)
-    axis_before = loc._R_map_cam()[:, :, 2].copy()
-    nothing = (None, None, np.zeros((0, 3)), np.zeros(0, np.int64), np.zeros(0), None)
-    loc.update(0.0, *nothing)
-    loc.update(1.0, *nothing)
-    went = loc.b == lmb
+    loc, axis_before, tan_trachea = blind_second_from_the_trachea_end(config)
+    went = loc.b == loc.geo.index[airway[airway.root].children[1]]  # into the LMB
     assert went.sum() > 20
     _c, tan_child, _r = loc.geo.at(loc.b[went], loc.s[went])
     bend = np.degrees(np.arccos(np.einsum("ij,ij->i", tan_trachea[went], tan_child)))
@@ -573,12 +577,7 @@ def test_a_blind_particle_crossing_into_a_child_turns_its_camera_by_the_share_of
     assert np.median(bend) > 25.0  # the LMB leaves the trachea at tens of degrees
     assert np.abs(turned - config.blind_turn_share * bend).max() < 2.0
     held = dataclasses.replace(config, blind_turn_share=0.0)
-    loc = MapLocaliser(airway, config=held, registration=_known_roll(airway), seed=3)
-    loc.s[:] = loc.geo.length[loc.b] - 1.0
-    loc.v[:] = SPEED_MM_S
-    axis_before = loc._R_map_cam()[:, :, 2].copy()
-    loc.update(0.0, *nothing)
-    loc.update(1.0, *nothing)
+    loc, axis_before, _tan = blind_second_from_the_trachea_end(held)
     assert np.allclose(loc._R_map_cam()[:, :, 2], axis_before)
 
 
@@ -598,7 +597,7 @@ def test_bad_inputs_do_not_crash_and_give_finite_estimates(airway):
     loc = MapLocaliser(airway, seed=8)
     nan4 = np.full((4, 4), np.nan)
     bad = [
-        (0.0, None, None, np.zeros((0, 3)), np.zeros(0, np.int64), np.zeros(0), None),
+        (0.0, *_NOTHING),
         (0.1, nan4, np.array([np.nan, 0, 1.0]), np.zeros((0, 3)), np.zeros(0, np.int64), np.zeros(0), np.nan),
         (0.2, np.eye(4), np.zeros(3), np.zeros((2, 3)), np.array([1, 2]), np.array([1.0, 1.0]), math.inf),
         (
@@ -689,7 +688,7 @@ def test_the_patient_right_comes_from_the_frame_or_else_the_main_bronchi(airway)
 
 def test_the_config_has_a_particle_count_the_filter_runs_with(airway):
     loc = MapLocaliser(airway, MapLocaliserConfig(n_particles=100), seed=10)
-    e = loc.update(0.0, None, None, np.zeros((0, 3)), np.zeros(0, np.int64), np.zeros(0), None)
+    e = loc.update(0.0, *_NOTHING)
     assert len(loc.s) == 100
     assert e.n_eff == pytest.approx(100.0)
 
